@@ -1,0 +1,37 @@
+# Thin targets; each is one visible command.  `make run` and `make test` install
+# what they need first (a virtual environment in .venv).
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: install generate check-generated test run bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[derive,dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+generate: $(STAMP)
+	$(PY) -m derive --out generated
+
+check-generated: $(STAMP)
+	$(PY) -m derive --check generated
+
+test: check-generated
+	$(PY) -m pytest
+
+run: $(STAMP)
+	$(PY) -m pmcalib run --out out/
+
+bench: $(STAMP)
+	$(PY) benchmarks/run.py
+
+lint: $(STAMP)
+	$(PY) -m ruff check src derive tests benchmarks generated
+
+clean:
+	rm -rf $(VENV) out build *.egg-info src/*.egg-info

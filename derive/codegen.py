@@ -1,0 +1,120 @@
+"""Turn derived expressions into the pieces of vectorised NumPy functions.
+
+Each generated function body is laid out as: inputs unpacked by name, the
+named intermediates it needs, numbered common subexpressions (``_tmp0 = …``),
+then the outputs.  The printer records every NumPy function it uses, so the
+template imports exactly those.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import sympy as sp
+from sympy.printing.numpy import NumPyPrinter
+
+from derive.calculus import GenerationError, check_declared
+from derive.model import Step
+
+
+class Printer(NumPyPrinter):
+    """NumPy printer that names functions bare (``cos``) and records them."""
+
+    def __init__(self) -> None:
+        super().__init__(
+            {"fully_qualified_modules": False, "allow_unknown_functions": False, "order": "old"}
+        )
+
+    def used(self) -> list[str]:
+        names: set[str] = set()
+        for module, members in self.module_imports.items():
+            if module != "numpy":
+                raise GenerationError(f"generated code would need module {module}")
+            names |= members
+        return sorted(names)
+
+
+@dataclass
+class Body:
+    """The statements of one generated function, as (target, code) pairs."""
+
+    intermediates: list[tuple[str, str]] = field(default_factory=list)
+    temporaries: list[tuple[str, str]] = field(default_factory=list)
+    outputs: list[tuple[str, str]] = field(default_factory=list)
+    ops: int = 0
+
+    @property
+    def names(self) -> set[str]:
+        return {t for t, _ in self.intermediates}
+
+
+def needed_steps(exprs: Sequence[sp.Expr], steps: Sequence[Step]) -> list[Step]:
+    """The steps the expressions use, directly or through other steps, in order."""
+    need: set[sp.Symbol] = set()
+    for e in exprs:
+        need |= e.free_symbols
+    chosen = []
+    for s in reversed(tuple(steps)):
+        if s.symbol in need:
+            chosen.append(s)
+            need |= s.expr.free_symbols
+    return list(reversed(chosen))
+
+
+def build_body(
+    printer: Printer,
+    outputs: Sequence[tuple[str, sp.Expr]],
+    steps: Sequence[Step],
+    allowed: set[sp.Symbol],
+    where: str,
+    *,
+    cse: bool = True,
+) -> Body:
+    """Emit ``target = expr`` for each output, sharing common subexpressions.
+
+    ``allowed`` are the function's declared inputs; a step or output that uses
+    anything else stops generation.
+    """
+    body = Body()
+    exprs = [e for _, e in outputs]
+    declared = set(allowed)
+    for s in needed_steps(exprs, steps):
+        check_declared(s.expr, declared, f"{where}: {s.symbol.name}")
+        declared.add(s.symbol)
+        body.intermediates.append((s.symbol.name, printer.doprint(s.expr)))
+        body.ops += sp.count_ops(s.expr)
+    for (target, e) in outputs:
+        check_declared(e, declared, f"{where}: {target}")
+    if cse and exprs:
+        replacements, reduced = sp.cse(
+            exprs, symbols=sp.numbered_symbols("_tmp"), order="canonical"
+        )
+    else:
+        replacements, reduced = [], exprs
+    replacements, reduced = _inline_trivial(replacements, reduced)
+    for sym, e in replacements:
+        body.temporaries.append((sym.name, printer.doprint(e)))
+        body.ops += sp.count_ops(e)
+    for (target, _), e in zip(outputs, reduced, strict=True):
+        body.outputs.append((target, printer.doprint(e)))
+        body.ops += sp.count_ops(e)
+    return body
+
+
+def _inline_trivial(replacements, reduced):
+    """Put back CSE terms not worth a name (``-x``, ``2*y``): they only hurt reading."""
+    pending = list(replacements)
+    kept = []
+    while pending:
+        sym, e = pending.pop(0)
+        if sp.count_ops(e) <= 1 and len(e.free_symbols) <= 1:
+            sub = {sym: e}
+            pending = [(s, v.xreplace(sub)) for s, v in pending]
+            reduced = [r.xreplace(sub) for r in reduced]
+            continue
+        kept.append((sym, e))
+    # renumber so the names stay consecutive
+    names = {s: sp.Symbol(f"_tmp{i}") for i, (s, _) in enumerate(kept)}
+    kept = [(names[s], v.xreplace(names)) for s, v in kept]
+    return kept, [r.xreplace(names) for r in reduced]

@@ -1,0 +1,366 @@
+"""Generate ``generated/<mechanism>.py`` and ``generated/<mechanism>.md``.
+
+    python -m derive --out generated        # what `make generate` runs
+    python -m derive --check generated      # what `make check-generated` runs
+
+Every mechanism module in ``derive/mechanisms/`` is checked (declared symbols),
+differentiated, its closed forms verified, and rendered through the jinja2
+templates in ``derive/templates/``.  Output is byte-for-byte deterministic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import hashlib
+import importlib
+import pkgutil
+import sys
+import tempfile
+from pathlib import Path
+
+import jinja2
+import sympy as sp
+
+from derive import calculus, codegen
+from derive.calculus import GenerationError
+from derive.model import ClosedForm, Mechanism
+
+ROOT = Path(__file__).resolve().parent
+TEMPLATES = ROOT / "templates"
+
+
+def discover() -> list[Mechanism]:
+    """Every ``MECHANISM`` defined in a module of ``derive.mechanisms``, by name."""
+    import derive.mechanisms as package
+
+    found = []
+    for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda i: i.name):
+        module = importlib.import_module(f"derive.mechanisms.{info.name}")
+        mech = getattr(module, "MECHANISM", None)
+        if isinstance(mech, Mechanism):
+            if mech.name != info.name:
+                raise GenerationError(
+                    f"derive/mechanisms/{info.name}.py defines mechanism {mech.name!r}; "
+                    "the file and the mechanism must share a name"
+                )
+            found.append(mech)
+    return found
+
+
+def input_hash() -> str:
+    """SHA-256 over our own inputs (derive/*.py, templates), never library versions."""
+    h = hashlib.sha256()
+    files = sorted(p for p in ROOT.rglob("*") if p.is_file() and p.suffix in (".py", ".jinja"))
+    for path in files:
+        h.update(path.relative_to(ROOT).as_posix().encode())
+        h.update(b"\0")
+        h.update(path.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()[:16]
+
+
+def environment() -> jinja2.Environment:
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(TEMPLATES),
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
+        keep_trailing_newline=True,
+        autoescape=False,
+    )
+    env.filters["block"] = _block
+    return env
+
+
+def _block(lines: list[str], width: int) -> str:
+    """Indent each line (lines may hold newlines) by ``width`` spaces; no trailing newline."""
+    parts = [part for line in lines for part in line.split("\n")]
+    return "\n".join((" " * width + p) if p else "" for p in parts)
+
+
+# --- Building the template context ----------------------------------------------
+
+
+class Latex:
+    """LaTeX for one mechanism, with its declared symbol names."""
+
+    def __init__(self, mech: Mechanism) -> None:
+        self.names = mech.latex_names()
+
+    def __call__(self, expr: sp.Expr) -> str:
+        return sp.latex(expr, symbol_names=self.names, order="old")
+
+    def factor(self, expr: sp.Expr) -> str:
+        """LaTeX of ``expr`` as a factor of a product, parenthesised where needed."""
+        text = self(expr)
+        if isinstance(expr, sp.Add) or expr.could_extract_minus_sign():
+            return rf"\left({text}\right)"
+        return text
+
+
+def _function(name, args, doc, prelude, body, alloc, result, *, guarded=False, post=()):
+    return {
+        "name": name,
+        "args": args,
+        "doc": doc,
+        "prelude": prelude,
+        "body": body,
+        "alloc": alloc,
+        "result": result,
+        "guarded": guarded,
+        "post": list(post),
+    }
+
+
+def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
+    """Everything the templates need for one mechanism."""
+    calculus.check_mechanism(mech)
+    verifications = calculus.verify(mech) if verify else []
+    tex = Latex(mech)
+    printer = codegen.Printer()
+    P, J, X, C = mech.params, mech.joints, mech.pose, mech.constraints
+    m = len(C)
+    params = {q.symbol for q in P}
+    joints = {q.symbol for q in J}
+    pose = {q.symbol for q in X}
+    steps = mech.intermediates
+
+    unpack_p = [f"{q.name} = _p[{i}]" for i, q in enumerate(P)]
+    unpack_q = [f"{q.name} = _q[:, {i}]" for i, q in enumerate(J)]
+    unpack_x = [f"{q.name} = _x[:, {i}]" for i, q in enumerate(X)]
+    conv = {
+        "p": "_p = np.asarray(p, dtype=np.float64)",
+        "q": "_q = np.asarray(q, dtype=np.float64)",
+        "x": "_x = np.asarray(x, dtype=np.float64)",
+    }
+    args_pqx = ["p", "q", "x"]
+    prelude_pqx = [conv["p"], conv["q"], conv["x"], "_n = _q.shape[0]",
+                   *unpack_p, *unpack_q, *unpack_x]
+    shape_doc = [
+        f"p : ({len(P)},) parameters in PARAMS order",
+        f"q : (N, {len(J)}) joints in JOINTS order",
+        f"x : (N, {len(X)}) poses in POSE order",
+    ]
+    defining = [f"{c.name}: ${tex(c.expr)} = 0$ ({c.comment})" for c in C]
+
+    groups = {"params": P, "pose": X, "joints": J}
+    partials = {g: calculus.jacobian(mech, qs) for g, qs in groups.items()}
+    functions = []
+
+    f_out = [(f"_out[:, {i}]", c.expr) for i, c in enumerate(C)]
+    functions.append(_function(
+        "constraints", args_pqx,
+        [f"({'N'}, {m}) loop-closure residuals f ({m}) at N poses.", "", *defining, "",
+         *shape_doc],
+        prelude_pqx,
+        codegen.build_body(printer, f_out, steps, params | joints | pose, "constraints", cse=cse),
+        f"_out = np.empty((_n, {m}))", "_out",
+    ))
+
+    for g, qs in groups.items():
+        entries = [
+            (f"_out[:, {i}, {j}]", pt.result)
+            for i, row in enumerate(partials[g]) for j, pt in enumerate(row) if not pt.is_zero
+        ]
+        functions.append(_function(
+            f"jacobian_{g}", args_pqx,
+            [f"(N, {m}, {len(qs)}) jacobian of f ({m}) wrt {g} ({len(qs)}).", "",
+             f"Nonzero entries only ({len(entries)} of {m * len(qs)}); see "
+             f"{mech.name}.md for each formula.", "", *defining, "", *shape_doc],
+            prelude_pqx,
+            codegen.build_body(printer, entries, steps, params | joints | pose,
+                               f"jacobian_{g}", cse=cse),
+            f"_out = np.zeros((_n, {m}, {len(qs)}))", "_out",
+        ))
+
+    lin = [(f"_f[:, {i}]", c.expr) for i, c in enumerate(C)] + [
+        (f"_jac[:, {i}, {j}]", pt.result)
+        for i, row in enumerate(partials["params"]) for j, pt in enumerate(row) if not pt.is_zero
+    ]
+    functions.append(_function(
+        "linearize", args_pqx,
+        [f"Residuals f (N, {m}) and jacobian_params (N, {m}, {len(P)}) in one pass.", "",
+         "The two share their subexpressions; this is what the Gauss-Newton runner calls.", "",
+         *shape_doc],
+        prelude_pqx,
+        codegen.build_body(printer, lin, steps, params | joints | pose, "linearize", cse=cse),
+        f"_f = np.empty((_n, {m}))\n_jac = np.zeros((_n, {m}, {len(P)}))", "_f, _jac",
+    ))
+
+    def closed(form: ClosedForm | None, fname: str, given, given_name, solved, mode_arg):
+        if form is None:
+            return None
+        given_symbols = {q.symbol for q in given}
+        modes = [mq.symbol for mq in form.modes]
+        if len(modes) == 1:
+            unpack_m = [f"{modes[0].name} = np.asarray({mode_arg}, dtype=np.float64)"]
+        else:
+            unpack_m = [f"_m = np.asarray({mode_arg}, dtype=np.float64)"] + [
+                f"{s.name} = _m[..., {i}]" for i, s in enumerate(modes)
+            ]
+        arr = "_x" if given_name == "x" else "_q"
+        prelude = [conv["p"], conv[given_name], f"_n = {arr}.shape[0]", *unpack_p,
+                   *(unpack_x if given_name == "x" else unpack_q), *unpack_m]
+        outs = [(f"_out[:, {i}]", form.outputs[o.symbol]) for i, o in enumerate(solved)]
+        post = [f"_out[:, {i}] = _wrap(_out[:, {i}])" for i, o in enumerate(solved)
+                if o.symbol in form.wrap]
+        post.append("_out[~np.isfinite(_out).all(axis=1)] = np.nan")
+        body = codegen.build_body(printer, outs, form.steps,
+                                  params | given_symbols | set(modes), fname, cse=cse)
+        mode_doc = ", ".join(mq.name for mq in form.modes)
+        doc = [
+            f"(N, {len(solved)}) {'joints' if fname.startswith('inverse') else 'poses'} "
+            f"from {'poses' if given_name == 'x' else 'joints'}; NaN rows where unreachable.",
+            "",
+            f"p : ({len(P)},) parameters in PARAMS order",
+            f"{given_name} : (N, {len(given)}) "
+            f"{'poses in POSE' if given_name == 'x' else 'joints in JOINTS'} order",
+            f"{mode_arg} : the branch signs ({mode_doc}), each +1 or -1",
+        ]
+        return _function(fname, ["p", given_name, mode_arg], doc, prelude, body,
+                         f"_out = np.empty((_n, {len(solved)}))", "_out",
+                         guarded=True, post=post)
+
+    for fn in (
+        closed(mech.inverse_kinematics, "inverse_kinematics", X, "x", J, "working"),
+        closed(mech.forward_kinematics, "forward_kinematics", J, "q", X, "assembly"),
+    ):
+        if fn is not None:
+            functions.append(fn)
+
+    if mech.drawing is not None:
+        names = list(mech.drawing.points)
+        outs = []
+        for i, n in enumerate(names):
+            px, py = mech.drawing.points[n]
+            outs += [(f"_out[:, {i}, 0]", px), (f"_out[:, {i}, 1]", py)]
+        functions.append(_function(
+            "drawing_points", args_pqx,
+            [f"(N, {len(names)}, 2) the points DRAWING_POINTS of the mechanism in each pose.",
+             "", *shape_doc],
+            prelude_pqx,
+            codegen.build_body(printer, outs, steps, params | joints | pose, "drawing_points",
+                               cse=cse),
+            f"_out = np.empty((_n, {len(names)}, 2))", "_out",
+        ))
+
+    sparsity = [
+        [j for j, pt in enumerate(row) if not pt.is_zero] for row in partials["params"]
+    ]
+    by_label = {v.label: v for v in verifications}
+    closed_forms = [
+        (label, form, by_label[label])
+        for label, form in (("inverse kinematics", mech.inverse_kinematics),
+                            ("forward kinematics", mech.forward_kinematics))
+        if form is not None and label in by_label
+    ]
+    return {
+        "closed_forms": closed_forms,
+        "derivations": {g: [_derivation_row(mech, tex, row) for row in partials[g]]
+                        for g in groups},
+        "mech": mech,
+        "tex": tex,
+        "functions": functions,
+        "imports": printer.used(),
+        "partials": partials,
+        "groups": groups,
+        "sparsity": sparsity,
+        "verifications": verifications,
+        "angles": [q.name for q in mech.inputs if q.unit == "rad"],
+    }
+
+
+def _derivation_row(mech: Mechanism, tex: Latex, row: list[calculus.Partial]) -> dict:
+    """The LaTeX lines of each nonzero partial of one constraint, and its zero entries."""
+    names = {c.name: c.latex for c in mech.constraints}
+    nonzero, zero = [], []
+    for pt in row:
+        var = pt.variable.latex
+        if pt.is_zero:
+            zero.append(var)
+            continue
+        f = names[pt.constraint]
+        lhs = rf"\frac{{\partial {f}}}{{\partial {var}}}"
+        lines = []
+        if pt.chain:
+            symbolic = [rf"\frac{{\partial {f}}}{{\partial {tex(o)}}}"
+                        rf"\frac{{\partial {tex(o)}}}{{\partial {var}}}" for o, _, _ in pt.chain]
+            values = [tex.factor(outer) if inner == 1 else
+                      rf"{tex.factor(outer)}\,{tex.factor(inner)}" for _, outer, inner in pt.chain]
+            if pt.direct != 0:
+                symbolic.insert(0, rf"\left.{lhs}\right|_{{\text{{direct}}}}")
+                values.insert(0, tex.factor(pt.direct))
+            lines.append(f"{lhs} &= " + " + ".join(symbolic))
+            lines.append("&= " + " + ".join(values))
+            lines.append(f"&= {tex(pt.result)}")
+        else:
+            lines.append(f"{lhs} &= {tex(pt.result)}")
+        nonzero.append(lines)
+    return {"nonzero": nonzero, "zero": zero}
+
+
+def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[Path]:
+    """Write every output file for ``mechanisms`` into ``out``; return their paths."""
+    env = environment()
+    digest = input_hash()
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    names = []
+    for mech in mechanisms:
+        ctx = build(mech, cse=cse)
+        ctx["input_hash"] = digest
+        for template, suffix in (("mechanism.py.jinja", ".py"), ("mechanism.md.jinja", ".md")):
+            text = env.get_template(template).render(**ctx)
+            path = out / f"{mech.name}{suffix}"
+            path.write_text(text, encoding="utf-8", newline="\n")
+            written.append(path)
+        names.append(mech.name)
+    init = env.get_template("__init__.py.jinja").render(names=names, input_hash=digest)
+    (out / "__init__.py").write_text(init, encoding="utf-8", newline="\n")
+    written.append(out / "__init__.py")
+    return written
+
+
+def check(target: Path) -> int:
+    """Regenerate into a temporary folder and diff against ``target``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        fresh = render(discover(), Path(tmp))
+        fresh_names = {p.name for p in fresh}
+        committed = {p.name for p in target.glob("*") if p.suffix in (".py", ".md")}
+        problems = 0
+        for name in sorted(fresh_names | committed):
+            new = Path(tmp) / name
+            old = target / name
+            a = old.read_text(encoding="utf-8").splitlines(keepends=True) if old.exists() else []
+            b = new.read_text(encoding="utf-8").splitlines(keepends=True) if new.exists() else []
+            if a != b:
+                problems += 1
+                sys.stdout.writelines(difflib.unified_diff(
+                    a, b, fromfile=f"{target.name}/{name} (committed)",
+                    tofile=f"{target.name}/{name} (regenerated)"))
+    if problems:
+        print(f"\n{problems} generated file(s) differ from derive/ and its templates; "
+              "run `make generate` and commit generated/.", file=sys.stderr)
+        return 1
+    print(f"{target}/ is up to date ({len(fresh_names)} files).")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m derive", description=__doc__.split("\n")[0])
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--out", type=Path, help="write the generated files here")
+    group.add_argument("--check", type=Path, help="fail if this folder is not up to date")
+    parser.add_argument("--no-cse", action="store_true", help="emit without common "
+                        "subexpression elimination (for testing)")
+    args = parser.parse_args(argv)
+    try:
+        if args.check is not None:
+            return check(args.check)
+        for path in render(discover(), args.out, cse=not args.no_cse):
+            print(f"wrote {path}")
+    except GenerationError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0

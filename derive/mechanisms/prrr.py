@@ -1,0 +1,155 @@
+"""PR-RR planar parallel manipulator: the seed's robot, written as its notes are.
+
+Two legs carry the end effector X = (x, y):
+
+* the prismatic leg slides along a rail through the base point P1, inclined at
+  gamma1; the slider O1 sits d1 along the rail, and a passive link of length
+  l21 joins O1 to X;
+* the revolute leg turns a crank of length l12 about the base point P2 by the
+  joint angle theta2 (whose zero is offset by gamma2), reaching the elbow O2; a
+  passive link of length l22 joins O2 to X.
+
+Closing the loop P1 -> O1 -> X <- O2 <- P2 gives one equation per passive link.
+"""
+
+from sympy import Matrix, acos, atan2, sqrt
+
+from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
+from derive.vectors import Loop, norm2, unit
+
+# --- Parameters d (the seed's vector, in its order) --------------------------
+l21 = quantity("l21", "mm", "passive link O1–X of the prismatic leg", "l_{21}",
+               reference=80.0, spread=4.0)
+l22 = quantity("l22", "mm", "passive link O2–X of the revolute leg", "l_{22}",
+               reference=70.0, spread=4.0)
+l12 = quantity("l12", "mm", "crank P2–O2 of the revolute leg", "l_{12}",
+               reference=50.0, spread=4.0)
+gamma1 = quantity("gamma1", "rad", "inclination of the prismatic joint's rail", r"\gamma_1",
+                  reference=1.5707963267948966, spread=0.1)
+gamma2 = quantity("gamma2", "rad", "zero offset of the revolute joint", r"\gamma_2",
+                  reference=0.0, spread=0.1)
+P1x = quantity("P1x", "mm", "base point of the rail, x", "P_{1x}", reference=-60.0, spread=4.0)
+P1y = quantity("P1y", "mm", "base point of the rail, y", "P_{1y}", reference=-90.0, spread=4.0)
+P2x = quantity("P2x", "mm", "pivot of the crank, x", "P_{2x}", reference=50.0, spread=4.0)
+P2y = quantity("P2y", "mm", "pivot of the crank, y", "P_{2y}", reference=-20.0, spread=4.0)
+
+# --- Joints q and pose X -----------------------------------------------------
+d1 = quantity("d1", "mm", "slider travel along the rail", "d_1", sample_range=(20.0, 170.0))
+theta2 = quantity("theta2", "rad", "crank angle", r"\theta_2", sample_range=(-3.14, 3.14))
+x = quantity("x", "mm", "end effector, x", "x")
+y = quantity("y", "mm", "end effector, y", "y")
+
+s1 = sign("s1", "working mode of the prismatic leg: which of the two rail points at distance "
+          "l21 from X", "s_1")
+s2 = sign("s2", "working mode of the revolute leg: elbow on the left (+1) or right (-1) of P2→X",
+          "s_2")
+sigma = sign("sigma", "assembly mode: sign of the z-component of (O2 − O1) × (X − O1)", r"\sigma")
+
+P1 = Matrix([P1x.symbol, P1y.symbol])
+P2 = Matrix([P2x.symbol, P2y.symbol])
+X = Matrix([x.symbol, y.symbol])
+
+# --- The vector loop ---------------------------------------------------------
+loop = Loop()
+# slider of the prismatic leg: P1 moved d1 along the rail direction (cos γ1, sin γ1)
+O1 = loop.point("O1", P1 + d1.symbol * unit(gamma1.symbol),
+                "slider: P1 moved d1 along the rail")
+# elbow of the revolute leg: P2 plus the crank l12 at the angle θ2 + γ2
+O2 = loop.point("O2", P2 + l12.symbol * unit(theta2.symbol + gamma2.symbol),
+                "elbow: the crank l12 turned to θ2 + γ2 about P2")
+
+# --- Loop closure: each passive link keeps its length ------------------------
+# f1: X is l21 away from the slider O1
+f1 = norm2(X - O1) - l21.symbol**2
+# f2: X is l22 away from the elbow O2
+f2 = norm2(X - O2) - l22.symbol**2
+
+# --- Inverse kinematics: each leg on its own ---------------------------------
+ik = Loop()
+w = X - P1
+# t: how far along the rail the foot of the perpendicular from X lies
+t = ik.scalar("t", w.dot(unit(gamma1.symbol)), "distance along the rail to the foot of the "
+              "perpendicular from X")
+# the slider sits on the rail where the circle of radius l21 about X crosses it
+d1_ik = t + s1.symbol * sqrt(l21.symbol**2 - (norm2(w) - t**2))
+v = X - P2
+# r: distance from the crank pivot to X
+r = ik.scalar("r", sqrt(norm2(v)), "distance from the crank pivot P2 to X")
+# law of cosines in the triangle P2, O2, X, then remove the zero offset γ2
+theta2_ik = (atan2(v[1], v[0])
+             + s2.symbol * acos((l12.symbol**2 + r**2 - l22.symbol**2) / (2 * l12.symbol * r))
+             - gamma2.symbol)
+
+# --- Forward kinematics: intersect circle(O1, l21) with circle(O2, l22) ------
+fk = Loop(reuse=loop)
+dx = fk.scalar("dx", O2[0] - O1[0], "O1→O2, x", r"\Delta_x")
+dy = fk.scalar("dy", O2[1] - O1[1], "O1→O2, y", r"\Delta_y")
+D = fk.scalar("D", sqrt(dx**2 + dy**2), "distance between the two link ends O1, O2")
+# foot of X on the line O1→O2, measured from O1 (law of cosines)
+a_ = fk.scalar("b", (l21.symbol**2 - l22.symbol**2 + D**2) / (2 * D),
+               "distance from O1 to the foot of X on the line O1O2")
+h = fk.scalar("h", sqrt(l21.symbol**2 - a_**2), "height of X above the line O1O2")
+# X = O1 + b·(O2 − O1)/D + σ·h·perp(O2 − O1)/D,  perp(u) = (−u_y, u_x)
+x_fk = O1[0] + (a_ * dx - sigma.symbol * h * dy) / D
+y_fk = O1[1] + (a_ * dy + sigma.symbol * h * dx) / D
+
+MECHANISM = Mechanism(
+    name="prrr",
+    title="PR-RR planar parallel manipulator",
+    summary=(
+        "Two legs hold the end effector X = (x, y). The **prismatic leg** slides along a "
+        "rail through the base point P1 at the inclination γ1; its slider O1 sits d1 along "
+        "the rail and a passive link of length l21 joins it to X. The **revolute leg** turns "
+        "a crank of length l12 about the base point P2 by the joint angle θ2, whose zero is "
+        "offset by γ2, reaching the elbow O2; a passive link of length l22 joins O2 to X. "
+        "The actuated joints are d1 and θ2; calibration refines the nine geometric "
+        "parameters from measured end-effector positions."
+    ),
+    params=(l21, l22, l12, gamma1, gamma2, P1x, P1y, P2x, P2y),
+    joints=(d1, theta2),
+    pose=(x, y),
+    intermediates=loop.steps,
+    constraints=(
+        Constraint("f1", f1, "the passive link O1–X has length l21", "f_1"),
+        Constraint("f2", f2, "the passive link O2–X has length l22", "f_2"),
+    ),
+    inverse_kinematics=ClosedForm(
+        steps=ik.steps,
+        outputs={d1.symbol: d1_ik, theta2.symbol: theta2_ik},
+        modes=(s1, s2),
+        wrap=(theta2.symbol,),
+        explanation=(
+            "Each leg is solved on its own. The slider must lie on the rail at distance "
+            "l21 from X: projecting X − P1 on the rail direction gives t, and the two "
+            "crossings of the rail with the circle of radius l21 about X lie "
+            "±sqrt(l21² − (|X − P1|² − t²)) from there (s1 picks one). The crank angle "
+            "follows from the law of cosines in the triangle P2, O2, X (s2 picks the elbow "
+            "side); θ2 is wrapped to (−π, π]. A negative square root or an arccos argument "
+            "outside [−1, 1] means X is out of reach: the row is NaN."
+        ),
+    ),
+    forward_kinematics=ClosedForm(
+        steps=fk.steps,
+        outputs={x.symbol: x_fk, y.symbol: y_fk},
+        modes=(sigma,),
+        explanation=(
+            "The joints place O1 and O2; X lies on the circle of radius l21 about O1 and "
+            "on the circle of radius l22 about O2. With D = |O2 − O1|, the foot of X on the "
+            "line O1O2 is b = (l21² − l22² + D²)/(2D) from O1 and X is h = sqrt(l21² − b²) "
+            "off that line, on the side σ: σ is the sign of the z-component of "
+            "(O2 − O1) × (X − O1), which equals σ·h·D. When the circles do not meet "
+            "(h imaginary) the row is NaN."
+        ),
+    ),
+    drawing=Drawing(
+        points={
+            "P1": (P1[0], P1[1]),
+            "O1": (O1[0], O1[1]),
+            "P2": (P2[0], P2[1]),
+            "O2": (O2[0], O2[1]),
+            "X": (X[0], X[1]),
+        },
+        links=(("P1", "O1", "rail"), ("O1", "X", "link"), ("P2", "O2", "link"),
+               ("O2", "X", "link")),
+    ),
+)

@@ -1,0 +1,43 @@
+"""pmcalib: calibrate parallel manipulators from machine-derived loop-closure constraints.
+
+    >>> import pmcalib
+    >>> robot = pmcalib.default_robot()
+    >>> robot.mechanism.params[:3]
+    ('l21', 'l22', 'l12')
+
+Importing pmcalib loads NumPy only; SymPy is needed only to regenerate
+``pmcalib.generated`` and matplotlib only to draw figures.
+"""
+
+from pmcalib.calibration import CalibrationResult, Iteration, calibrate
+from pmcalib.errors import (
+    CalibrationError,
+    DivergedError,
+    InputError,
+    PmcalibError,
+    RankDeficientError,
+)
+from pmcalib.mechanisms import Mechanism, available, mechanism
+from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
+from pmcalib.simulation import Measurements, simulate
+
+__all__ = [
+    "CalibrationError",
+    "CalibrationResult",
+    "DivergedError",
+    "InputError",
+    "Iteration",
+    "Measurements",
+    "Mechanism",
+    "PmcalibError",
+    "RankDeficientError",
+    "Robot",
+    "available",
+    "builtin_robots",
+    "calibrate",
+    "default_robot",
+    "load_robot",
+    "mechanism",
+    "simulate",
+]
+__version__ = "0.1.0"

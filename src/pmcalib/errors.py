@@ -1,0 +1,39 @@
+"""Exceptions.  Each message names the file, row, column or parameter at fault.
+
+``InputError`` means the input is bad (exit code 2 on the command line);
+``CalibrationError`` means valid data could not be calibrated (exit code 1).
+"""
+
+from __future__ import annotations
+
+
+class PmcalibError(Exception):
+    """Base class of every error pmcalib raises on purpose."""
+
+    exit_code = 1
+
+
+class InputError(PmcalibError, ValueError):
+    """A file, argument or array is missing, malformed or inconsistent."""
+
+    exit_code = 2
+
+
+class CalibrationError(PmcalibError):
+    """The data are valid but the parameters could not be estimated."""
+
+    exit_code = 1
+
+
+class DivergedError(CalibrationError):
+    """A Gauss-Newton step made the residual grow, or produced non-finite values."""
+
+
+class RankDeficientError(CalibrationError):
+    """The identification Jacobian is rank deficient: the data cannot tell some
+    parameters apart.  ``combination`` maps parameter names to the weights of a
+    direction in parameter space that leaves the residuals unchanged."""
+
+    def __init__(self, message: str, combination: dict[str, float] | None = None) -> None:
+        super().__init__(message)
+        self.combination = combination or {}

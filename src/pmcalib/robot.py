@@ -1,0 +1,237 @@
+"""Robot files (TOML): a mechanism, its nominal parameters, limits, modes, workspace.
+
+A virtual robot adds ``[true]`` (the hidden parameters that simulate the
+measurements) and ``[measurement]`` (``noise_std`` in mm).  Values may be
+numbers or short arithmetic strings using ``pi`` (``"pi/2 + 0.015"``).
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+import operator
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.errors import InputError
+from pmcalib.mechanisms import Mechanism, available, mechanism
+
+BUILTIN_DIR = "robots"
+
+
+@dataclass(frozen=True)
+class Robot:
+    """A robot: which mechanism, its nominal geometry, and how it may move."""
+
+    mechanism: Mechanism
+    source: str
+    name: str
+    nominal: npt.NDArray[np.float64]
+    joint_limits: npt.NDArray[np.float64]  # (len(JOINTS), 2)
+    working: tuple[int, ...]
+    assembly: tuple[int, ...]
+    workspace: npt.NDArray[np.float64]  # (len(POSE), 2)
+    true: npt.NDArray[np.float64] | None = None
+    noise_std: float = 0.0
+    joint_noise_std: npt.NDArray[np.float64] | None = None
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def is_virtual(self) -> bool:
+        return self.true is not None
+
+    def by_name(self, values: npt.ArrayLike) -> dict[str, float]:
+        return dict(zip(self.mechanism.params, map(float, np.asarray(values)), strict=True))
+
+    @property
+    def assembly_arg(self) -> float | tuple[int, ...]:
+        """The assembly mode as the generated forward_kinematics takes it."""
+        return float(self.assembly[0]) if len(self.assembly) == 1 else self.assembly
+
+
+# --- Safe numbers ---------------------------------------------------------------
+
+_BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+           ast.Div: operator.truediv}
+_UNARY = {ast.UAdd: operator.pos, ast.USub: operator.neg}
+
+
+def parse_number(value: Any, where: str) -> float:
+    """A float from a TOML number or an arithmetic string with ``pi`` (never eval'd)."""
+    if isinstance(value, bool):
+        raise InputError(f"{where}: expected a number, got {value!r}")
+    if isinstance(value, int | float):
+        number = float(value)
+    elif isinstance(value, str):
+        try:
+            number = _arith(ast.parse(value, mode="eval").body)
+        except (SyntaxError, ValueError, ZeroDivisionError) as exc:
+            raise InputError(f"{where}: cannot read {value!r} as a number ({exc})") from None
+    else:
+        raise InputError(f"{where}: expected a number, got {value!r}")
+    if not math.isfinite(number):
+        raise InputError(f"{where}: {value!r} is not finite")
+    return number
+
+
+def _arith(node: ast.AST) -> float:
+    if isinstance(node, ast.Constant) and isinstance(node.value, int | float) \
+            and not isinstance(node.value, bool):
+        return float(node.value)
+    if isinstance(node, ast.Name) and node.id == "pi":
+        return math.pi
+    if isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
+        return _BINARY[type(node.op)](_arith(node.left), _arith(node.right))
+    if isinstance(node, ast.UnaryOp) and type(node.op) in _UNARY:
+        return _UNARY[type(node.op)](_arith(node.operand))
+    raise ValueError("only numbers, pi, + - * / and parentheses are allowed")
+
+
+# --- Loading ---------------------------------------------------------------------
+
+
+def builtin_robots() -> tuple[str, ...]:
+    """Names of the robot files shipped inside the package."""
+    folder = resources.files("pmcalib").joinpath(BUILTIN_DIR)
+    return tuple(sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml")))
+
+
+def default_robot() -> Robot:
+    """The embedded virtual PR-RR robot of DESIGN.md."""
+    return load_robot("prrr")
+
+
+def load_robot(source: str | Path) -> Robot:
+    """A robot from a TOML file, or a built-in robot by name (see builtin_robots())."""
+    path = Path(source)
+    if isinstance(source, str) and not path.suffix and source in builtin_robots():
+        text = resources.files("pmcalib").joinpath(BUILTIN_DIR, f"{source}.toml").read_text(
+            encoding="utf-8")
+        return parse_robot(text, f"<built-in robot {source}>")
+    if not path.is_file():
+        hint = f"; built-in robots: {', '.join(builtin_robots())}" if not path.suffix else ""
+        raise InputError(f"{path}: robot file not found{hint}")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read robot file ({exc})") from None
+    return parse_robot(text, str(path))
+
+
+def parse_robot(text: str, source: str) -> Robot:
+    """Validate a robot description; every error names ``source`` and the key."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: not valid TOML ({exc})") from None
+    known = {"mechanism", "name", "nominal", "true", "joint_limits", "modes", "workspace",
+             "measurement"}
+    for key in data:
+        if key not in known:
+            raise InputError(f"{source}: unknown section or key [{key}]; expected "
+                             f"{', '.join(sorted(known))}")
+    if "mechanism" not in data:
+        raise InputError(f"{source}: missing 'mechanism' (one of {', '.join(available())})")
+    name = data["mechanism"]
+    if not isinstance(name, str) or name not in available():
+        raise InputError(f"{source}: unknown mechanism {name!r}; available: "
+                         f"{', '.join(available())}")
+    mech = mechanism(name)
+
+    def table(key: str, required: bool = True) -> dict[str, Any] | None:
+        value = data.get(key)
+        if value is None:
+            if required:
+                raise InputError(f"{source}: missing section [{key}]")
+            return None
+        if not isinstance(value, dict):
+            raise InputError(f"{source}: [{key}] must be a table")
+        return value
+
+    def by_names(key: str, names: tuple[str, ...], kind: str) -> dict[str, Any]:
+        values = table(key)
+        assert values is not None
+        for n in values:
+            if n not in names:
+                raise InputError(f"{source}: [{key}] names {kind} {n!r}, which mechanism "
+                                 f"{mech.name} does not have ({kind}s: {', '.join(names)})")
+        for n in names:
+            if n not in values:
+                raise InputError(f"{source}: [{key}] is missing {kind} {n!r}")
+        return values
+
+    def vector(key: str) -> npt.NDArray[np.float64]:
+        values = by_names(key, mech.params, "parameter")
+        return np.array([parse_number(values[n], f"{source}: [{key}] {n}") for n in mech.params])
+
+    def intervals(key: str, names: tuple[str, ...], kind: str) -> npt.NDArray[np.float64]:
+        values = by_names(key, names, kind)
+        out = np.empty((len(names), 2))
+        for i, n in enumerate(names):
+            pair = values[n]
+            if not isinstance(pair, list) or len(pair) != 2:
+                raise InputError(f"{source}: [{key}] {n} must be [lo, hi]")
+            lo = parse_number(pair[0], f"{source}: [{key}] {n} lo")
+            hi = parse_number(pair[1], f"{source}: [{key}] {n} hi")
+            if lo > hi:
+                raise InputError(f"{source}: [{key}] {n} has lo {lo:g} > hi {hi:g}")
+            out[i] = lo, hi
+        return out
+
+    nominal = vector("nominal")
+    true = vector("true") if "true" in data else None
+    limits = intervals("joint_limits", mech.joints, "joint")
+    workspace = intervals("workspace", mech.pose, "pose coordinate")
+
+    modes = table("modes")
+    assert modes is not None
+
+    def signs(key: str, names: tuple[str, ...]) -> tuple[int, ...]:
+        if not names:
+            return ()
+        if key not in modes:
+            raise InputError(f"{source}: [modes] is missing {key!r} "
+                             f"({len(names)} sign(s): {', '.join(names)})")
+        value = modes[key]
+        value = [value] if not isinstance(value, list) else value
+        if len(value) != len(names) or any(v not in (1, -1) or isinstance(v, bool)
+                                           for v in value):
+            raise InputError(f"{source}: [modes] {key} must be {len(names)} sign(s) +1 or -1 "
+                             f"for {', '.join(names)}, got {modes[key]!r}")
+        return tuple(int(v) for v in value)
+
+    working = signs("working", mech.working_modes)
+    assembly = signs("assembly", mech.assembly_modes)
+
+    noise = 0.0
+    joint_noise = None
+    measurement = table("measurement", required=False)
+    if measurement is not None:
+        for key in measurement:
+            if key not in ("noise_std", "joint_noise_std"):
+                raise InputError(f"{source}: [measurement] has unknown key {key!r}")
+        if "noise_std" in measurement:
+            noise = parse_number(measurement["noise_std"], f"{source}: [measurement] noise_std")
+            if noise < 0:
+                raise InputError(f"{source}: [measurement] noise_std must be >= 0")
+        if "joint_noise_std" in measurement:
+            jn = measurement["joint_noise_std"]
+            if not isinstance(jn, dict):
+                raise InputError(f"{source}: [measurement] joint_noise_std must be a table "
+                                 "of joint = std")
+            joint_noise = np.zeros(len(mech.joints))
+            for key, v in jn.items():
+                if key not in mech.joints:
+                    raise InputError(f"{source}: [measurement] joint_noise_std names joint "
+                                     f"{key!r}, which mechanism {mech.name} does not have")
+                joint_noise[mech.joints.index(key)] = parse_number(
+                    v, f"{source}: [measurement] joint_noise_std {key}")
+    label = data.get("name", Path(source).stem if not source.startswith("<") else name)
+    return Robot(mech, source, str(label), nominal, limits, working, assembly, workspace,
+                 true, noise, joint_noise, data)

@@ -1,0 +1,123 @@
+"""Gauss-Newton recovers known parameters; bad data end in specific errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import pmcalib
+from pmcalib.selection import grid, reachable
+
+
+def _default_poses(step=10.0):
+    robot = pmcalib.default_robot()
+    q, ok = reachable(robot, grid(robot, step))
+    return robot, q[ok]
+
+
+def test_recovers_true_parameters_from_noise_free_data():
+    robot, q = _default_poses()
+    meas = pmcalib.simulate(robot, q, noise_std=0.0)
+    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    assert result.converged
+    assert result.iterations <= 6
+    np.testing.assert_allclose(result.values, robot.true, rtol=1e-9, atol=1e-9)
+    assert result.residual_norm < 1e-8
+
+
+def test_recovers_true_parameters_from_noisy_data():
+    robot, q = _default_poses()
+    meas = pmcalib.simulate(robot, q, noise_std=0.05, seed=2021)
+    result = pmcalib.calibrate("prrr", robot.by_name(robot.nominal), meas.joints, meas.poses)
+    assert result.converged and 2 <= result.iterations <= 6
+    err = result.values - robot.true
+    rad = np.array([robot.mechanism.units[n] == "rad" for n in robot.mechanism.params])
+    assert np.all(np.abs(err[~rad]) < 0.2), dict(zip(robot.mechanism.params, err, strict=True))
+    assert np.all(np.abs(err[rad]) < 0.005)
+    # the residual norms fall monotonically and the steps shrink
+    norms = [it.residual_norm for it in result.history] + [result.residual_norm]
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(norms, norms[1:], strict=False))
+    assert result.history[-1].step_norm < result.history[0].step_norm * 1e-3
+    assert result.parameters["l21"] == result.values[0]
+
+
+def test_simulate_drops_unreachable_poses_and_reports_them():
+    robot, q = _default_poses()
+    meas = pmcalib.simulate(robot, q, seed=0)
+    assert len(meas) + len(meas.dropped) == len(q)
+    assert len(meas.dropped) > 0, "the default robot has grid poses the true robot cannot reach"
+    assert "dropped" in meas.dropped_message()
+    assert np.isfinite(meas.poses).all()
+
+
+def test_simulation_is_seeded():
+    robot, q = _default_poses()
+    a = pmcalib.simulate(robot, q, seed=5)
+    b = pmcalib.simulate(robot, q, seed=5)
+    c = pmcalib.simulate(robot, q, seed=6)
+    np.testing.assert_array_equal(a.poses, b.poses)
+    assert not np.array_equal(a.poses, c.poses)
+
+
+def test_rank_deficient_data_name_the_inseparable_parameters():
+    """With the slider never moving, gamma1 cannot be told from P1x, P1y."""
+    robot, q = _default_poses(5.0)
+    q = q.copy()
+    q[:, 0] = 60.0  # slider fixed: only theta2 moves
+    meas = pmcalib.simulate(robot, q, noise_std=0.0)
+    with pytest.raises(pmcalib.RankDeficientError) as info:
+        pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    combo = info.value.combination
+    assert "gamma1" in combo and ("P1x" in combo or "P1y" in combo)
+    assert "cannot tell apart" in str(info.value)
+
+
+def test_a_diverging_solve_is_reported():
+    robot, q = _default_poses()
+    meas = pmcalib.simulate(robot, q, noise_std=0.0)
+    wild = robot.by_name(robot.nominal)
+    wild["P1y"] = 500.0  # the rail's base point half a metre off
+    with pytest.raises(pmcalib.DivergedError, match="residual grew"):
+        pmcalib.calibrate(robot.mechanism, wild, meas.joints, meas.poses, max_iterations=50)
+
+
+@pytest.mark.parametrize(
+    ("initial", "message"),
+    [({"l21": 1.0}, "missing parameter"),
+     ({**dict.fromkeys(pmcalib.mechanism("prrr").params, 1.0), "l99": 2.0}, "no parameter 'l99'"),
+     (np.ones(8), "expected 9 values"),
+     (np.full(9, np.nan), "not finite")],
+)
+def test_bad_initial_values_name_the_parameter(initial, message):
+    robot, q = _default_poses()
+    meas = pmcalib.simulate(robot, q, noise_std=0.0)
+    with pytest.raises(pmcalib.InputError, match=message):
+        pmcalib.calibrate("prrr", initial, meas.joints, meas.poses)
+
+
+def test_bad_rows_are_named():
+    robot, q = _default_poses()
+    meas = pmcalib.simulate(robot, q, noise_std=0.0)
+    x = meas.poses.copy()
+    x[3, 1] = np.nan
+    with pytest.raises(pmcalib.InputError, match="row 3, column y"):
+        pmcalib.calibrate("prrr", robot.nominal, meas.joints, x)
+    with pytest.raises(pmcalib.InputError, match="too few"):
+        pmcalib.calibrate("prrr", robot.nominal, meas.joints[:4], meas.poses[:4])
+    with pytest.raises(pmcalib.InputError, match="shape"):
+        pmcalib.calibrate("prrr", robot.nominal, meas.joints[:, :1], meas.poses)
+
+
+def test_unknown_mechanism_is_named():
+    with pytest.raises(pmcalib.InputError, match="unknown mechanism 'hexapod'"):
+        pmcalib.mechanism("hexapod")
+
+
+def test_default_robot_matches_design():
+    robot = pmcalib.default_robot()
+    assert robot.mechanism.params == ("l21", "l22", "l12", "gamma1", "gamma2", "P1x", "P1y",
+                                      "P2x", "P2y")
+    np.testing.assert_allclose(robot.nominal[3], np.pi / 2)
+    np.testing.assert_allclose(robot.true[3], np.pi / 2 + 0.015)
+    assert robot.working == (1, -1) and robot.assembly == (-1,)
+    assert robot.noise_std == 0.05

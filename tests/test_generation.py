@@ -1,0 +1,93 @@
+"""Generation is deterministic, the committed generated/ is current, and the
+generated modules need NumPy only."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import sympy as sp
+
+from derive import calculus
+from derive.generate import check, discover, render
+from derive.model import ClosedForm, Constraint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def test_generation_is_deterministic_across_hash_seeds(tmp_path):
+    outs = []
+    for seed in ("0", "12345"):
+        out = tmp_path / seed
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        subprocess.run([sys.executable, "-m", "derive", "--out", str(out)], cwd=ROOT, env=env,
+                       check=True, capture_output=True)
+        outs.append(_tree(out))
+    assert outs[0] == outs[1]
+
+
+def test_committed_generated_folder_is_up_to_date(capsys):
+    assert check(ROOT / "generated") == 0, capsys.readouterr().out
+
+
+def test_generated_headers_have_banner_and_no_versions():
+    for path in (ROOT / "generated").glob("*.py"):
+        text = path.read_text()
+        assert "do not edit" in text and "make generate" in text
+        assert "Input hash:" in text
+        assert sp.__version__ not in text
+
+
+def test_generated_modules_import_without_sympy():
+    code = ("import sys, pmcalib, pmcalib.generated.prrr as m; "
+            "assert 'sympy' not in sys.modules and 'matplotlib' not in sys.modules, "
+            "[k for k in sys.modules if k.startswith(('sympy', 'matplotlib'))]; print(m.PARAMS)")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True)
+    assert "l21" in out.stdout
+
+
+def _prrr():
+    return next(m for m in discover() if m.name == "prrr")
+
+
+def test_undeclared_symbol_is_refused(tmp_path):
+    mech = _prrr()
+    stray = sp.Symbol("l99", real=True)
+    bad = Constraint("f3", mech.constraints[0].expr + stray, "bad", "f_3")
+    mech.constraints = (*mech.constraints, bad)
+    try:
+        with pytest.raises(calculus.GenerationError, match="undeclared symbol.*l99"):
+            render([mech], tmp_path)
+    finally:
+        mech.constraints = mech.constraints[:-1]
+
+
+def test_wrong_closed_form_is_caught(tmp_path):
+    mech = _prrr()
+    good = mech.inverse_kinematics
+    d1 = next(q.symbol for q in mech.joints if q.name == "d1")
+    outputs = dict(good.outputs)
+    outputs[d1] = outputs[d1] + sp.Rational(1, 1000)  # a 1 µm error
+    mech.inverse_kinematics = ClosedForm(good.steps, outputs, good.modes, good.explanation,
+                                         good.wrap)
+    try:
+        with pytest.raises(calculus.GenerationError, match="does not satisfy the constraints"):
+            render([mech], tmp_path)
+    finally:
+        mech.inverse_kinematics = good
+
+
+def test_symbolic_check_proves_true_and_rejects_false_identities():
+    x, g = sp.symbols("x g", real=True)
+    assert calculus._is_zero_symbolically(sp.cos(g) ** 2 + sp.sin(g) ** 2 - 1)
+    assert calculus._is_zero_symbolically(sp.sqrt(x**2 + 1) ** 2 - x**2 - 1)
+    assert not calculus._is_zero_symbolically(sp.cos(g) ** 2 - 1)
+    assert not calculus._is_zero_symbolically(sp.sqrt(x**2) - x)
