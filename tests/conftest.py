@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import pmcalib
+from pmcalib.selection import singularity_margin
 
 MECHANISMS = pmcalib.available()
 
@@ -17,27 +18,26 @@ def perturbed(robot: pmcalib.Robot, rng: np.random.Generator, scale: float = 1.0
     return robot.nominal + scale * spread * rng.uniform(-1, 1, size=len(spread))
 
 
-def configurations(name: str, rng: np.random.Generator, n: int = 64, cond_max: float = 1e3):
+def configurations(name: str, rng: np.random.Generator, n: int = 64, margin: float = 0.1):
     """(p, q, x, assembly): n valid poses of one parameter set, away from singularities.
 
     Poses are drawn in the robot's workspace, joints come from inverse
-    kinematics in its working modes, and the pose is recomputed by forward
-    kinematics on a perturbed parameter set; poses whose ∂f/∂pose or
-    ∂f/∂joints is ill-conditioned are dropped.
+    kinematics in its working modes on a perturbed parameter set, and only
+    poses that forward kinematics in its assembly mode gives back are kept;
+    poses closer to a singularity
+    than ``margin`` (pmcalib.selection.singularity_margin) are dropped.
     """
     robot = pmcalib.load_robot(name)
     mech = robot.mechanism
     p = perturbed(robot, rng)
     lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
     x0 = rng.uniform(lo, hi, size=(20 * n, len(lo)))
-    q = mech.inverse_kinematics(robot.nominal, x0, np.array(robot.working, float))
-    q = q[np.isfinite(q).all(axis=1)]
+    q = mech.inverse_kinematics(p, x0, np.array(robot.working, float))
     x = mech.forward_kinematics(p, q, robot.assembly_arg)
-    keep = np.isfinite(x).all(axis=1)
+    # keep poses that are in the robot's assembly mode as well as its working modes
+    keep = np.isfinite(x).all(axis=1) & (np.abs(x - x0) < 1e-6).all(axis=1)
     q, x = q[keep], x[keep]
-    jx = mech.jacobian_pose(p, q, x)
-    jq = mech.jacobian_joints(p, q, x)
-    good = (np.linalg.cond(jx) < cond_max) & (np.linalg.cond(jq) < cond_max)
+    good = singularity_margin(robot, q, x, p) > margin
     q, x = q[good][:n], x[good][:n]
     assert len(q) >= n // 2, f"{name}: too few valid random configurations"
     return p, q, x, robot.assembly_arg

@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import pmcalib
+from pmcalib.selection import singularity_margin
 
 
 def _all_signs(n):
@@ -40,26 +41,64 @@ def test_constraints_vanish_at_forward_kinematics_in_every_assembly_mode(name, s
         assert np.abs(f).max() < 1e-8
 
 
+def _joint_error(mech, a, b):
+    diff = a - b
+    for j, joint in enumerate(mech.joints):
+        if joint in mech.angles:
+            diff[:, j] = _angle_diff(a[:, j], b[:, j])
+    return np.abs(diff).max(axis=1)
+
+
 @pytest.mark.parametrize("name", MECHANISMS)
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
-def test_inverse_of_forward_returns_the_joints_in_its_working_mode(name, seed):
+def test_inverse_of_forward_returns_the_joints_in_one_working_mode(name, seed):
+    """Random joints within the limits -> FK in each assembly mode -> some working mode of
+    the IK gives the joints back, and every working mode satisfies the constraints."""
     rng = np.random.default_rng(seed)
     robot = pmcalib.load_robot(name)
     mech = robot.mechanism
-    p, q, x, _ = configurations(name, rng)
-    # in the robot's own working modes the IK must give back the joints it came from
-    q_back = mech.inverse_kinematics(p, x, np.array(robot.working, float))
-    diff = q_back - q
-    for j, joint in enumerate(mech.joints):
-        if joint in mech.angles:
-            diff[:, j] = _angle_diff(q_back[:, j], q[:, j])
-    assert np.abs(diff).max() < 1e-8
-    # and every working mode gives joints that satisfy the constraints
+    p = perturbed(robot, rng)
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    q = rng.uniform(lo, hi, size=(400, len(lo)))
+    for asm in _all_signs(len(mech.assembly_modes)):
+        arg = float(asm[0]) if len(asm) == 1 else asm
+        x = mech.forward_kinematics(p, q, arg)
+        ok = np.isfinite(x).all(axis=1)
+        ok[ok] &= singularity_margin(robot, q[ok], x[ok], p) > 0.05
+        qs, xs = q[ok], x[ok]
+        assert len(qs) > 10
+        best = np.full(len(qs), np.inf)
+        for w in _all_signs(len(mech.working_modes)):
+            qw = mech.inverse_kinematics(p, xs, w)
+            found = np.isfinite(qw).all(axis=1)
+            assert np.abs(mech.constraints(p, qw[found], xs[found])).max() < 1e-8
+            err = np.where(found, _joint_error(mech, np.nan_to_num(qw), qs), np.inf)
+            best = np.minimum(best, err)
+        assert best.max() < 1e-7
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_forward_of_inverse_returns_the_pose_in_one_assembly_mode(name, seed):
+    rng = np.random.default_rng(seed)
+    robot = pmcalib.load_robot(name)
+    mech = robot.mechanism
+    p = perturbed(robot, rng)
+    lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
+    x0 = rng.uniform(lo, hi, size=(400, len(lo)))
     for w in _all_signs(len(mech.working_modes)):
-        qw = mech.inverse_kinematics(p, x, w)
-        ok = np.isfinite(qw).all(axis=1)
-        assert np.abs(mech.constraints(p, qw[ok], x[ok])).max() < 1e-8
+        q = mech.inverse_kinematics(p, x0, w)
+        ok = np.isfinite(q).all(axis=1)
+        ok[ok] &= singularity_margin(robot, q[ok], x0[ok], p) > 0.05
+        best = np.full(int(ok.sum()), np.inf)
+        for asm in _all_signs(len(mech.assembly_modes)):
+            arg = float(asm[0]) if len(asm) == 1 else asm
+            x = mech.forward_kinematics(p, q[ok], arg)
+            err = np.abs(np.nan_to_num(x, nan=np.inf) - x0[ok]).max(axis=1)
+            best = np.minimum(best, err)
+        assert best.max(initial=0.0) < 1e-7
 
 
 @pytest.mark.parametrize("name", MECHANISMS)

@@ -41,3 +41,43 @@ def reachable(robot: Robot, poses: npt.ArrayLike, params: npt.ArrayLike | None =
         scale = 1e-6 * (1.0 + np.abs(x).max(initial=1.0))
         ok &= (np.abs(x_fk - x) <= scale).all(axis=1)
     return q, ok
+
+
+def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
+                       params: npt.ArrayLike | None = None) -> npt.NDArray[np.float64]:
+    """A dimensionless distance of each pose from singularities, in [0, 1].
+
+    Each constraint's row is divided by the length of its ∂f/∂pose row, so
+    that all constraints weigh alike whatever their units.  Then
+
+    * the inverse condition number of the normalised ∂f/∂pose is 0 at a
+      type-II (forward kinematic) singularity, where the legs stop holding the
+      end effector (for the PR-RR: X, O1 and O2 collinear);
+    * the inverse condition number of the normalised ∂f/∂joints, with each
+      joint column scaled by its RMS over the given poses, is 0 at a type-I
+      (inverse kinematic) singularity, where two working modes meet.
+
+    The margin is the smaller of the two; rows where either Jacobian is not
+    finite get 0.
+    """
+    mech = robot.mechanism
+    p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    x = np.asarray(x, dtype=np.float64)
+    if len(q) == 0:
+        return np.zeros(0)
+    jx = mech.jacobian_pose(p, q, x)
+    jq = mech.jacobian_joints(p, q, x)
+    rows = np.linalg.norm(jx, axis=2, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        jx_n = jx / rows
+        jq_n = jq / rows
+        finite = np.isfinite(jx_n).all(axis=(1, 2)) & np.isfinite(jq_n).all(axis=(1, 2))
+        cols = np.sqrt(np.mean(np.where(finite[:, None, None], jq_n, 0.0) ** 2, axis=(0, 1)))
+        jq_n = jq_n / np.where(cols > 0, cols, 1.0)
+    margin = np.zeros(len(q))
+    if finite.any():
+        sx = np.linalg.svd(jx_n[finite], compute_uv=False)
+        sq = np.linalg.svd(jq_n[finite], compute_uv=False)
+        margin[finite] = np.minimum(sx[:, -1] / sx[:, 0], sq[:, -1] / sq[:, 0])
+    return margin
