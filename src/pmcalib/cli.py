@@ -7,6 +7,7 @@ Exit codes: 0 success; 2 bad input (usage, unreadable or invalid file);
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from pmcalib.calibration import calibrate
@@ -65,6 +66,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Modules that add subcommands: each has ``register(subparsers)``, which adds
+#: its parser and sets ``func``; heavy imports belong inside ``func``.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pmcalib", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -76,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     run.add_argument("--out", help="output folder")
     run.set_defaults(func=cmd_run)
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).register(sub)
     return parser
 
 
