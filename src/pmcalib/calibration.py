@@ -19,7 +19,7 @@ from pmcalib.linalg import least_squares_step
 from pmcalib.mechanisms import Mechanism, mechanism
 
 #: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖).
-STEP_TOLERANCE = 1e-10
+STEP_TOLERANCE = 1e-8
 MAX_ITERATIONS = 20
 
 

@@ -1,4 +1,4 @@
-"""Command line: ``pmcalib run`` and friends.
+"""pmcalib command line: run the whole experiment, or each step on its own.
 
 Exit codes: 0 success; 2 bad input (usage, unreadable or invalid file);
 1 the data could not be calibrated (diverged, rank deficient).
@@ -9,79 +9,274 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from pathlib import Path
 
-from pmcalib.calibration import calibrate
-from pmcalib.errors import PmcalibError
-from pmcalib.robot import Robot, default_robot, load_robot
-from pmcalib.selection import grid, reachable
+import numpy as np
+
+from pmcalib import io, report
+from pmcalib.calibration import calibrate, parameter_vector
+from pmcalib.errors import InputError, PmcalibError
+from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
+from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, select_uniform
 from pmcalib.simulation import simulate
-
-
-def _format_value(robot: Robot, name: str, value: float) -> str:
-    return f"{value:.6f}" if robot.mechanism.units[name] == "rad" else f"{value:.4f}"
-
-
-def parameter_table(robot: Robot, result) -> str:
-    mech = robot.mechanism
-    head = f"{'parameter':<10} {'unit':<4} {'nominal':>12} {'calibrated':>12}"
-    if robot.true is not None:
-        head += f" {'true':>12} {'error':>10}"
-    lines = [head, "-" * len(head)]
-    for i, name in enumerate(mech.params):
-        unit = mech.units[name]
-        row = (f"{name:<10} {unit:<4} {_format_value(robot, name, robot.nominal[i]):>12} "
-               f"{_format_value(robot, name, result.values[i]):>12}")
-        if robot.true is not None:
-            err = result.values[i] - robot.true[i]
-            row += f" {_format_value(robot, name, robot.true[i]):>12} {err:>+10.2e}"
-        lines.append(row)
-    return "\n".join(lines)
-
-
-def convergence_table(result) -> str:
-    lines = [f"{'iteration':>9} {'|f|':>12} {'|Δd|':>12}"]
-    for it in result.history:
-        lines.append(f"{it.iteration:>9d} {it.residual_norm:>12.4e} {it.step_norm:>12.4e}")
-    lines.append(f"{'final':>9} {result.residual_norm:>12.4e}")
-    return "\n".join(lines)
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    robot = load_robot(args.robot) if args.robot else default_robot()
-    poses = grid(robot, args.step)
-    q, ok = reachable(robot, poses)
-    meas = simulate(robot, q[ok], seed=args.seed)
-    print(f"robot: {robot.name} ({robot.mechanism.title})")
-    print(f"{int(ok.sum())} reachable grid poses at step {args.step:g} mm; "
-          f"{len(meas)} measured")
-    if len(meas.dropped):
-        print(meas.dropped_message())
-    result = calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
-    print()
-    print(parameter_table(robot, result))
-    print()
-    print(convergence_table(result))
-    print(f"\n{'converged' if result.converged else 'did not converge'} after "
-          f"{result.iterations} iterations: {result.stop_reason}")
-    return 0
-
 
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
 COMMAND_MODULES: tuple[str, ...] = ()
 
 
+def _robot(arg: str | None) -> Robot:
+    return default_robot() if arg is None else load_robot(arg)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0 or not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value >= 0 or not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
+    return value
+
+
+def _print_calibration(robot: Robot, result, std_errors) -> None:
+    print(report.text_table(report.parameter_header(robot, True),
+                            report.parameter_rows(robot, result, std_errors)))
+    print()
+    print(report.text_table(report.CONVERGENCE_HEADER, report.convergence_rows(result)))
+    state = "converged" if result.converged else "did not converge"
+    print(f"\n{state} after {result.iterations} iterations: {result.stop_reason}")
+
+
+# --- commands ----------------------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from pmcalib.experiment import run
+
+    robot = _robot(args.robot)
+    if robot.true is None:
+        raise InputError(f"{robot.source}: `run` simulates the measurements, so the robot "
+                         "needs a [true] section; for a real robot use select → measure → "
+                         "calibrate → validate")
+    print(f"robot: {robot.name} ({robot.mechanism.title}) from {robot.source}")
+    outcome = run(robot, args.out, budget=None if args.step else args.budget, step=args.step,
+                  margin=args.margin, seed=args.seed, noise_std=args.noise,
+                  max_iterations=args.max_iterations)
+    print()
+    _print_calibration(robot, outcome.result, outcome.std_errors)
+    v = outcome.validation
+    print()
+    print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(v)))
+    print(f"\nvalidation at {v.before_stats.n} held-out poses: RMS position error "
+          f"{v.before_stats.rms:.3f} mm -> {v.after_stats.rms:.4f} mm")
+    print(f"report: {Path(args.out) / 'report.md'} (and points.csv, measurements.csv, "
+          "result.json, fig1_points.png, fig2_convergence.png, fig3_error_map.png)")
+    return 0
+
+
+def cmd_select(args: argparse.Namespace) -> int:
+    from pmcalib.experiment import points_csv
+
+    robot = load_robot(args.robot)
+    io.refuse_overwrite(args.out, args.robot)
+    sel = select_uniform(robot, budget=None if args.step else args.budget, step=args.step,
+                         min_margin=args.margin)
+    io.atomic_write(args.out, points_csv(robot, sel))
+    how = "given" if args.step else f"largest count not over the budget {args.budget}"
+    print(f"{len(sel)} calibration poses at grid step {sel.step:g} mm ({how}; "
+          f"{sel.grid_size} grid poses) -> {args.out}")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from pmcalib.experiment import measurements_csv
+
+    robot = load_robot(args.robot)
+    mech = robot.mechanism
+    io.refuse_overwrite(args.out, args.robot, args.points)
+    table = io.read_table(args.points, mech.joints, mech.pose, what="points",
+                          min_rows=1)
+    meas = simulate(robot, table.stack(mech.joints), noise_std=args.noise, seed=args.seed)
+    sigma = robot.noise_std if args.noise is None else args.noise
+    note = f"simulated on the [true] parameters, noise σ = {sigma:g} mm, seed {args.seed}"
+    if len(meas.dropped):
+        lines = ", ".join(str(int(table.lines[i])) for i in meas.dropped[:20])
+        msg = (f"dropped {len(meas.dropped)} pose(s) the true robot cannot reach "
+               f"({args.points} lines {lines}{' …' if len(meas.dropped) > 20 else ''})")
+        print(msg, file=sys.stderr)
+        note += "; " + msg
+    if len(meas) == 0:
+        raise InputError(f"{args.points}: the true robot reaches none of the poses")
+    io.atomic_write(args.out, measurements_csv(robot, meas, note))
+    print(f"{len(meas)} measured poses -> {args.out}")
+    return 0
+
+
+def read_measurements(robot: Robot, path: str) -> io.Table:
+    mech = robot.mechanism
+    table = io.read_table(path, mech.joints + mech.pose, what="measurements")
+    if len(table) < mech.min_poses:
+        raise InputError(f"{path}: {len(table)} poses are too few to calibrate "
+                         f"{len(mech.params)} parameters of {mech.name}: need at least "
+                         f"{mech.min_poses}")
+    return table
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from pmcalib.experiment import final_std_errors, result_document
+
+    robot = load_robot(args.robot)
+    mech = robot.mechanism
+    io.refuse_overwrite(args.out, args.robot, args.measurements)
+    table = read_measurements(robot, args.measurements)
+    q, x = table.stack(mech.joints), table.stack(mech.pose)
+    result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations)
+    std = final_std_errors(result, q, x)
+    doc = result_document(robot, result, std, measurements=str(args.measurements))
+    io.atomic_write(args.out, io.format_json(doc))
+    _print_calibration(robot, result, std)
+    print(f"\nresult -> {args.out}")
+    return 0 if result.converged else 1
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from pmcalib.validation import validate_measured, validate_virtual, validation_poses
+
+    robot = load_robot(args.robot)
+    mech = robot.mechanism
+    doc = io.read_json(args.result)
+    if doc.get("mechanism") != mech.name:
+        raise InputError(f"{args.result}: result is for mechanism {doc.get('mechanism')!r} "
+                         f"but {args.robot} is a {mech.name}")
+    params = doc.get("parameters")
+    if not isinstance(params, dict):
+        raise InputError(f"{args.result}: missing 'parameters'")
+    values = parameter_vector(mech, params, what=f"{args.result} parameters")
+    if args.measurements:
+        table = read_measurements(robot, args.measurements)
+        v = validate_measured(robot, values, table.stack(mech.joints), table.stack(mech.pose))
+    else:
+        if robot.true is None:
+            raise InputError(f"{args.robot}: a real robot (no [true] section) is validated "
+                             "against held-out measurements: pass --measurements FILE")
+        step = args.step if args.step else select_uniform(robot, budget=args.budget).step
+        v = validate_virtual(robot, values, validation_poses(robot, step))
+    print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(v)))
+    print(f"\n{v.method} at {v.before_stats.n} poses: RMS {v.before_stats.rms:.4f} mm "
+          f"(nominal) -> {v.after_stats.rms:.4f} mm (calibrated)")
+    if args.out:
+        io.refuse_overwrite(args.out, args.robot, args.result, args.measurements)
+        io.atomic_write(args.out, io.format_json(v.as_dict()))
+    return 0
+
+
+# --- parser ------------------------------------------------------------------------
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pmcalib", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="pmcalib", description=__doc__.split("\n\n")[0],
+        epilog="Exit codes: 0 success, 1 the data could not be calibrated, 2 bad input.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    run = sub.add_parser("run", help="simulate and calibrate a virtual robot",
-                         description="Simulate measurements on a virtual robot and calibrate "
-                                     "it from its nominal parameters.")
-    run.add_argument("--robot", help="robot TOML file (default: the embedded PR-RR robot)")
-    run.add_argument("--step", type=float, default=10.0, help="grid step in mm (default 10)")
+    robots = ", ".join(builtin_robots())
+
+    def robot_arg(p, required: bool) -> None:
+        p.add_argument("--robot", required=required, metavar="FILE",
+                       help="robot TOML file, or a built-in robot by name "
+                            f"({robots})" + ("" if required else
+                                             "; default: the embedded PR-RR robot"))
+
+    def budget_args(p) -> None:
+        g = p.add_mutually_exclusive_group()
+        g.add_argument("--budget", type=_positive_int, default=DEFAULT_BUDGET, metavar="N",
+                       help=f"largest number of calibration poses (default {DEFAULT_BUDGET})")
+        g.add_argument("--step", type=_positive_float, metavar="H",
+                       help="fixed grid step in mm instead of a budget")
+
+    run = sub.add_parser("run", help="the whole experiment on a virtual robot",
+                         description="Select calibration poses, simulate measurements on the "
+                                     "virtual robot's true parameters, calibrate from nominal, "
+                                     "validate on held-out poses, and write the report, "
+                                     "figures and files into the output folder.")
+    robot_arg(run, required=False)
+    run.add_argument("--out", default="out", metavar="DIR",
+                     help="output folder (default: out)")
+    budget_args(run)
+    run.add_argument("--margin", type=_nonneg_float, default=DEFAULT_MARGIN,
+                     help=f"singularity margin in [0, 1] (default {DEFAULT_MARGIN})")
     run.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    run.add_argument("--out", help="output folder")
+    run.add_argument("--noise", type=_nonneg_float, metavar="SIGMA",
+                     help="measurement noise in mm (default: the robot's noise_std)")
+    run.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
     run.set_defaults(func=cmd_run)
+
+    sel = sub.add_parser("select", help="choose calibration poses (points.csv)",
+                         description="Grid the robot's workspace, keep the poses whose "
+                                     "analytic inverse kinematics is within the joint limits, "
+                                     "round-trips through the forward kinematics and keeps the "
+                                     "singularity margin; write them as points.csv.")
+    robot_arg(sel, required=True)
+    sel.add_argument("--out", required=True, metavar="FILE", help="points CSV to write")
+    budget_args(sel)
+    sel.add_argument("--margin", type=_nonneg_float, default=DEFAULT_MARGIN,
+                     help=f"singularity margin in [0, 1] (default {DEFAULT_MARGIN})")
+    sel.set_defaults(func=cmd_select)
+
+    sim = sub.add_parser("simulate", help="measure points on a virtual robot",
+                         description="Measure the poses a virtual robot's true parameters "
+                                     "reach at the joints of a points file, with noise.")
+    robot_arg(sim, required=True)
+    sim.add_argument("--points", required=True, metavar="FILE", help="points CSV (joints)")
+    sim.add_argument("--out", required=True, metavar="FILE", help="measurements CSV to write")
+    sim.add_argument("--noise", type=_nonneg_float, metavar="SIGMA",
+                     help="noise std in mm (default: the robot's noise_std)")
+    sim.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    sim.set_defaults(func=cmd_simulate)
+
+    cal = sub.add_parser("calibrate", help="calibrate from measurements",
+                         description="Gauss-Newton from the robot's nominal parameters on the "
+                                     "loop-closure residuals of the measured poses.")
+    robot_arg(cal, required=True)
+    cal.add_argument("--measurements", required=True, metavar="FILE",
+                     help="CSV with the joint and pose columns")
+    cal.add_argument("--out", required=True, metavar="FILE", help="result JSON to write")
+    cal.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
+    cal.set_defaults(func=cmd_calibrate)
+
+    val = sub.add_parser("validate", help="position error before and after calibration",
+                         description="Position error of the nominal and the calibrated "
+                                     "parameters: against held-out measurements, or, for a "
+                                     "virtual robot, against its true parameters on a grid "
+                                     "offset by half a step.")
+    robot_arg(val, required=True)
+    val.add_argument("--result", required=True, metavar="FILE", help="result JSON")
+    val.add_argument("--measurements", metavar="FILE",
+                     help="held-out measurements CSV (a real robot)")
+    budget_args(val)
+    val.add_argument("--out", metavar="FILE", help="write the statistics as JSON")
+    val.set_defaults(func=cmd_validate)
+
     for module in COMMAND_MODULES:
         importlib.import_module(module).register(sub)
     return parser
@@ -95,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     except PmcalibError as exc:
         print(f"pmcalib: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except KeyboardInterrupt:
+        print("pmcalib: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -81,3 +82,89 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
         sq = np.linalg.svd(jq_n[finite], compute_uv=False)
         margin[finite] = np.minimum(sx[:, -1] / sx[:, 0], sq[:, -1] / sq[:, 0])
     return margin
+
+
+#: Default singularity margin (see singularity_margin): poses closer than this
+#: to a type-I or type-II singularity are not used for calibration.
+DEFAULT_MARGIN = 0.05
+DEFAULT_BUDGET = 250
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Usable calibration poses from a workspace grid."""
+
+    step: float
+    poses: npt.NDArray[np.float64]
+    joints: npt.NDArray[np.float64]
+    margin: npt.NDArray[np.float64]
+    grid_size: int
+    budget: int | None
+    min_margin: float
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def usable(robot: Robot, poses: npt.ArrayLike, min_margin: float = DEFAULT_MARGIN,
+           params: npt.ArrayLike | None = None):
+    """(poses, joints, margin) of the grid poses the robot can use, duplicates dropped."""
+    x = np.asarray(poses, dtype=np.float64)
+    q, ok = reachable(robot, x, params)
+    x, q = x[ok], q[ok]
+    margin = singularity_margin(robot, q, x, params)
+    keep = margin > min_margin
+    x, q, margin = x[keep], q[keep], margin[keep]
+    _, first = np.unique(np.round(x, 9), axis=0, return_index=True)
+    first = np.sort(first)
+    return x[first], q[first], margin[first]
+
+
+def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
+                   step: float | None = None, min_margin: float = DEFAULT_MARGIN,
+                   ) -> Selection:
+    """The seed's method: grid the workspace, keep poses the robot can use.
+
+    With ``step`` given, that grid step is used.  Otherwise the step is chosen
+    so that the number of usable poses is the largest not over ``budget``: a
+    coarse estimate from the point density, then a sweep of steps on a 0.01 mm
+    lattice around it.
+    """
+    if step is None and budget is None:
+        raise InputError("give a point budget or a grid step")
+    if budget is not None and budget < robot.mechanism.min_poses:
+        raise InputError(f"budget {budget} is too small: mechanism {robot.mechanism.name} "
+                         f"needs at least {robot.mechanism.min_poses} poses")
+    if not min_margin >= 0:
+        raise InputError(f"singularity margin must be >= 0, got {min_margin}")
+
+    def at(h: float) -> Selection:
+        g = grid(robot, h)
+        x, q, m = usable(robot, g, min_margin)
+        return Selection(h, x, q, m, len(g), budget, min_margin)
+
+    if step is not None:
+        return at(float(step))
+    extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
+    dims = len(robot.mechanism.pose)
+    h = extent / 20.0
+    probe = at(h)
+    if len(probe) == 0:
+        probe = at(h / 4)
+        h = h / 4
+        if len(probe) == 0:
+            raise InputError(f"{robot.source}: no usable pose in the [workspace]: check the "
+                             "workspace bounds, joint limits and modes")
+    estimate = h * (len(probe) / budget) ** (1.0 / dims)
+    best: Selection | None = None
+    lattice = 0.01 * max(1.0, extent / 200.0)
+    for h in np.arange(np.floor(0.85 * estimate / lattice),
+                       np.ceil(1.3 * estimate / lattice) + 1) * lattice:
+        if h <= 0:
+            continue
+        s = at(float(np.round(h, 6)))
+        if len(s) <= budget and (best is None or len(s) > len(best)):
+            best = s
+    if best is None:
+        raise InputError(f"could not find a grid step with at most {budget} usable poses")
+    return best

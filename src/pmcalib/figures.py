@@ -1,0 +1,150 @@
+"""The run's figures as PNG bytes (matplotlib, headless; imported only when drawing)."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.robot import Robot
+
+LINK_STYLES = {
+    "rail": {"color": "0.35", "linewidth": 5, "alpha": 0.5, "solid_capstyle": "butt"},
+    "link": {"color": "tab:blue", "linewidth": 2.5},
+    "ground": {"color": "0.2", "linewidth": 1.5, "linestyle": "--"},
+}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight", metadata={"Software": None})
+    _pyplot().close(fig)
+    return buf.getvalue()
+
+
+def _label(robot: Robot, name: str) -> str:
+    return f"{name} [{robot.mechanism.units[name]}]"
+
+
+def _planar_axes(robot: Robot) -> tuple[int, int]:
+    """The first two pose coordinates measured in mm (the plane the robot moves in)."""
+    mm = [i for i, n in enumerate(robot.mechanism.pose) if robot.mechanism.units[n] == "mm"]
+    if len(mm) < 2:
+        mm = list(range(min(2, len(robot.mechanism.pose))))
+    return mm[0], mm[1] if len(mm) > 1 else mm[0]
+
+
+def draw_robot(ax, robot: Robot, params: npt.ArrayLike, q: npt.ArrayLike, x: npt.ArrayLike,
+               ) -> None:
+    """The mechanism in one pose: its drawing points and links (from the generated module)."""
+    mech = robot.mechanism
+    if not hasattr(mech.module, "drawing_points"):
+        return
+    pts = mech.drawing_points(params, np.atleast_2d(q), np.atleast_2d(x))[0]
+    where = dict(zip(mech.DRAWING_POINTS, pts, strict=True))
+    for a, b, style in mech.DRAWING_LINKS:
+        pa, pb = where[a], where[b]
+        ax.plot([pa[0], pb[0]], [pa[1], pb[1]], **LINK_STYLES.get(style, LINK_STYLES["link"]),
+                zorder=3)
+    for name, (px, py) in where.items():
+        ax.plot(px, py, "o", color="k", markersize=5, zorder=4)
+        ax.annotate(name, (px, py), textcoords="offset points", xytext=(5, 5), fontsize=9,
+                    zorder=5)
+
+
+def _workspace_box(ax, robot: Robot, i: int, j: int) -> None:
+    (x0, x1), (y0, y1) = robot.workspace[i], robot.workspace[j]
+    ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="0.6", linewidth=1,
+            linestyle=":", label="workspace grid bounds")
+
+
+def points_figure(robot: Robot, joints: npt.NDArray[np.float64],
+                  poses: npt.NDArray[np.float64], step: float | None) -> bytes:
+    """Figure 1: the calibration points in joint space and in Cartesian space."""
+    plt = _pyplot()
+    mech = robot.mechanism
+    fig, (aj, ac) = plt.subplots(1, 2, figsize=(11, 4.8))
+    jn = mech.joints
+    if len(jn) >= 2:
+        aj.scatter(joints[:, 0], joints[:, 1], s=10, color="tab:red")
+        aj.set_xlabel(_label(robot, jn[0]))
+        aj.set_ylabel(_label(robot, jn[1]))
+    else:
+        aj.plot(joints[:, 0], "o", markersize=3, color="tab:red")
+        aj.set_ylabel(_label(robot, jn[0]))
+    aj.set_title(f"joint space: {len(joints)} calibration points")
+    aj.grid(alpha=0.3)
+    i, j = _planar_axes(robot)
+    ac.scatter(poses[:, i], poses[:, j], s=10, color="tab:green", label="calibration points")
+    _workspace_box(ax=ac, robot=robot, i=i, j=j)
+    centre = np.argmin(np.linalg.norm(poses - np.median(poses, axis=0), axis=1))
+    draw_robot(ac, robot, robot.nominal, joints[centre], poses[centre])
+    ac.set_xlabel(_label(robot, mech.pose[i]))
+    ac.set_ylabel(_label(robot, mech.pose[j]))
+    title = "Cartesian space"
+    if step is not None:
+        title += f" (grid step {step:g} mm)"
+    ac.set_title(title)
+    ac.set_aspect("equal", adjustable="datalim")
+    ac.grid(alpha=0.3)
+    ac.legend(loc="upper right", fontsize=8)
+    fig.suptitle(f"{robot.name}: calibration points", fontsize=12)
+    return _png(fig)
+
+
+def convergence_figure(residual_norms: list[float], step_norms: list[float]) -> bytes:
+    """Figure 2: (a) ‖f‖ per iteration and (b) ‖Δd‖ per iteration, log scale."""
+    plt = _pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    a.semilogy(range(len(residual_norms)), residual_norms, "o-", color="tab:blue")
+    a.set_xlabel("iteration k")
+    a.set_ylabel("‖f(d_k)‖ (residual norm)")
+    a.set_title("(a) error vector norm")
+    a.grid(alpha=0.3, which="both")
+    b.semilogy(range(len(step_norms)), step_norms, "s-", color="tab:orange")
+    b.set_xlabel("iteration k")
+    b.set_ylabel("‖Δd_k‖")
+    b.set_title("(b) parameter update norm")
+    b.grid(alpha=0.3, which="both")
+    for ax in (a, b):
+        ax.xaxis.get_major_locator().set_params(integer=True)
+    fig.suptitle("Gauss-Newton convergence", fontsize=12)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def error_map_figure(robot: Robot, poses: npt.NDArray[np.float64],
+                     before: npt.NDArray[np.float64], after: npt.NDArray[np.float64]) -> bytes:
+    """Figure 3: position error over the workspace before and after, one colour scale."""
+    plt = _pyplot()
+    from matplotlib.colors import LogNorm
+
+    i, j = _planar_axes(robot)
+    lo = max(min(before.min(), after.min()), 1e-4)
+    hi = max(before.max(), after.max(), lo * 10)
+    norm = LogNorm(vmin=lo, vmax=hi)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), sharex=True, sharey=True,
+                             layout="constrained")
+    for ax, err, title in ((axes[0], before, "before (nominal parameters)"),
+                           (axes[1], after, "after calibration")):
+        sc = ax.scatter(poses[:, i], poses[:, j], c=np.maximum(err, lo), cmap="viridis",
+                        norm=norm, s=18, marker="s")
+        rms = float(np.sqrt(np.mean(err**2)))
+        ax.set_title(f"{title}\nRMS {rms:.3g} mm, max {err.max():.3g} mm", fontsize=10)
+        ax.set_xlabel(_label(robot, robot.mechanism.pose[i]))
+        ax.set_aspect("equal", adjustable="box")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(_label(robot, robot.mechanism.pose[j]))
+    fig.colorbar(sc, ax=axes, label="position error [mm] (log scale)", shrink=0.9)
+    fig.suptitle("position error at validation poses", fontsize=12)
+    return _png(fig)

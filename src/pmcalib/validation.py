@@ -1,0 +1,122 @@
+"""How much accuracy a calibration bought, on poses not used to calibrate.
+
+Virtual robot: a controller that believes the parameters p̂ commands a target
+pose X by the joints q = IK(p̂, X); the true robot then goes to FK(p_true, q).
+The position error is |FK(p_true, IK(p̂, X)) − X| over the coordinates in mm,
+for p̂ = nominal (before) and p̂ = calibrated (after).
+
+Real robot: held-out measurements (q, X_measured); the error is the distance
+between the pose predicted from the joints, FK(p̂, q), and the measured one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.errors import InputError
+from pmcalib.robot import Robot
+from pmcalib.selection import grid, usable
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    """Position error statistics in mm."""
+
+    rms: float
+    p95: float
+    max: float
+    n: int
+
+    @classmethod
+    def of(cls, errors: npt.NDArray[np.float64]) -> ErrorStats:
+        e = np.asarray(errors, dtype=np.float64)
+        return cls(float(np.sqrt(np.mean(e**2))), float(np.percentile(e, 95)),
+                   float(np.max(e)), len(e))
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"rms": self.rms, "p95": self.p95, "max": self.max, "n": self.n}
+
+
+@dataclass(frozen=True)
+class Validation:
+    """Errors before (nominal) and after (calibrated) at the validation poses."""
+
+    method: str
+    poses: npt.NDArray[np.float64]
+    before: npt.NDArray[np.float64]
+    after: npt.NDArray[np.float64]
+
+    @property
+    def before_stats(self) -> ErrorStats:
+        return ErrorStats.of(self.before)
+
+    @property
+    def after_stats(self) -> ErrorStats:
+        return ErrorStats.of(self.after)
+
+    @property
+    def improvement(self) -> float:
+        return self.before_stats.rms / max(self.after_stats.rms, 1e-300)
+
+    def as_dict(self) -> dict:
+        return {"method": self.method, "before": self.before_stats.as_dict(),
+                "after": self.after_stats.as_dict(), "improvement": self.improvement,
+                "unit": "mm"}
+
+
+def _length_columns(robot: Robot) -> npt.NDArray[np.bool_]:
+    mech = robot.mechanism
+    return np.array([mech.units[n] == "mm" for n in mech.pose])
+
+
+def validation_poses(robot: Robot, step: float) -> npt.NDArray[np.float64]:
+    """Usable poses of the grid offset by half a step (none of them a calibration pose)."""
+    x, _, _ = usable(robot, grid(robot, step, offset=step / 2))
+    if len(x) == 0:
+        raise InputError("no usable validation pose on the half-step offset grid")
+    return x
+
+
+def validate_virtual(robot: Robot, calibrated: npt.ArrayLike,
+                     poses: npt.ArrayLike) -> Validation:
+    """Errors of nominal and calibrated parameters against the true robot."""
+    if robot.true is None:
+        raise InputError(f"{robot.source}: not a virtual robot (no [true] section); validate "
+                         "against held-out measurements instead")
+    mech = robot.mechanism
+    x = np.asarray(poses, dtype=np.float64)
+    mm = _length_columns(robot)
+    working = np.array(robot.working, dtype=np.float64)
+
+    def error(p):
+        q = mech.inverse_kinematics(p, x, working)
+        reached = mech.forward_kinematics(robot.true, q, robot.assembly_arg)
+        return np.linalg.norm((reached - x)[:, mm], axis=1)
+
+    before, after = error(robot.nominal), error(np.asarray(calibrated, dtype=np.float64))
+    ok = np.isfinite(before) & np.isfinite(after)
+    if not ok.any():
+        raise InputError("no validation pose is reachable by the true robot")
+    return Validation("virtual: |FK(true, IK(p, X)) - X|", x[ok], before[ok], after[ok])
+
+
+def validate_measured(robot: Robot, calibrated: npt.ArrayLike, joints: npt.ArrayLike,
+                      poses: npt.ArrayLike) -> Validation:
+    """Errors of the poses predicted from held-out joint readings against the measured ones."""
+    mech = robot.mechanism
+    q = np.asarray(joints, dtype=np.float64)
+    x = np.asarray(poses, dtype=np.float64)
+    mm = _length_columns(robot)
+
+    def error(p):
+        predicted = mech.forward_kinematics(p, q, robot.assembly_arg)
+        return np.linalg.norm((predicted - x)[:, mm], axis=1)
+
+    before, after = error(robot.nominal), error(np.asarray(calibrated, dtype=np.float64))
+    ok = np.isfinite(before) & np.isfinite(after)
+    if not ok.any():
+        raise InputError("no held-out measurement can be predicted by forward kinematics")
+    return Validation("measured: |FK(p, q) - X_measured|", x[ok], before[ok], after[ok])

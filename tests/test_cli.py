@@ -1,0 +1,241 @@
+"""End-to-end command-line tests in temporary folders, and every bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pmcalib
+from pmcalib.cli import main
+from pmcalib.robot import BUILTIN_DIR
+
+PNG = b"\x89PNG\r\n\x1a\n"
+ROBOT_TEXT = (Path(pmcalib.__file__).parent / BUILTIN_DIR / "prrr.toml").read_text()
+
+
+def _robot_file(tmp_path: Path, text: str = ROBOT_TEXT, name: str = "robot.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    code = main(["run", "--out", str(out)])
+    return code, out
+
+
+def test_run_writes_report_figures_and_files(full_run):
+    code, out = full_run
+    assert code == 0
+    for name in ("points.csv", "measurements.csv", "result.json", "report.md",
+                 "fig1_points.png", "fig2_convergence.png", "fig3_error_map.png"):
+        assert (out / name).is_file(), name
+    for png in out.glob("*.png"):
+        data = png.read_bytes()
+        assert data.startswith(PNG) and len(data) > 10_000
+    report = (out / "report.md").read_text()
+    assert "| parameter | unit | nominal | calibrated | change" in report
+    for name in pmcalib.mechanism("prrr").params:
+        assert f"| {name} |" in report
+    assert "![convergence](fig2_convergence.png)" in report
+
+
+def test_run_result_meets_the_issue_targets(full_run):
+    _, out = full_run
+    doc = json.loads((out / "result.json").read_text())
+    robot = pmcalib.default_robot()
+    for key in ("mechanism", "parameters", "initial", "std_errors", "converged", "iterations",
+                "n_poses", "residual_rms"):
+        assert key in doc, key
+    assert doc["converged"] and 2 <= len(doc["iterations"]) <= 5
+    assert 200 <= doc["n_poses"] <= 250
+    for name, true in robot.by_name(robot.true).items():
+        tol = 0.005 if robot.mechanism.units[name] == "rad" else 0.2
+        assert abs(doc["parameters"][name] - true) < tol, name
+    v = doc["validation"]
+    assert v["before"]["rms"] > 1.0 and v["after"]["rms"] < 0.05
+    assert doc["selection"]["n_points"] <= 250
+
+
+def test_select_simulate_calibrate_validate_by_hand(tmp_path):
+    robot = _robot_file(tmp_path)
+    points, meas, result = tmp_path / "points.csv", tmp_path / "meas.csv", tmp_path / "r.json"
+    assert main(["select", "--robot", str(robot), "--out", str(points), "--budget", "80"]) == 0
+    n_points = sum(1 for line in points.read_text().splitlines()
+                   if line and not line.startswith("#")) - 1
+    assert 60 <= n_points <= 80
+    assert main(["simulate", "--robot", str(robot), "--points", str(points), "--out",
+                 str(meas), "--seed", "3"]) == 0
+    assert main(["calibrate", "--robot", str(robot), "--measurements", str(meas), "--out",
+                 str(result)]) == 0
+    doc = json.loads(result.read_text())
+    assert doc["converged"]
+    stats = tmp_path / "v.json"
+    assert main(["validate", "--robot", str(robot), "--result", str(result), "--out",
+                 str(stats)]) == 0
+    v = json.loads(stats.read_text())
+    assert v["after"]["rms"] < v["before"]["rms"] / 10
+    # a real robot validates against held-out measurements
+    assert main(["validate", "--robot", str(robot), "--result", str(result),
+                 "--measurements", str(meas)]) == 0
+
+
+def test_step_fixes_the_grid(tmp_path):
+    points = tmp_path / "p.csv"
+    assert main(["select", "--robot", "prrr", "--out", str(points), "--step", "20"]) == 0
+    assert "step 20 mm" in points.read_text()
+
+
+def test_console_script_and_module_help():
+    out = subprocess.run([sys.executable, "-m", "pmcalib", "--help"], capture_output=True,
+                         text=True, check=True)
+    assert "run" in out.stdout and "calibrate" in out.stdout
+    for cmd in ("run", "select", "simulate", "calibrate", "validate"):
+        res = subprocess.run([sys.executable, "-m", "pmcalib", cmd, "--help"],
+                             capture_output=True, text=True)
+        assert res.returncode == 0 and "usage" in res.stdout
+
+
+# --- bad input: one-line error naming the file and row/column/parameter, exit code, no output
+
+
+def _measurements(tmp_path: Path) -> Path:
+    robot = pmcalib.default_robot()
+    from pmcalib.selection import select_uniform
+
+    sel = select_uniform(robot, budget=40)
+    m = pmcalib.simulate(robot, sel.joints, seed=1)
+    path = tmp_path / "good.csv"
+    rows = ["# test data", "d1,theta2,x,y"] + [",".join(map(repr, r)) for r in
+                                                np.hstack([m.joints, m.poses]).tolist()]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def _calibrate_fails(tmp_path, capsys, csv_text: str, expected: str, code: int = 2) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text(csv_text)
+    out = tmp_path / "result.json"
+    assert main(["calibrate", "--robot", "prrr", "--measurements", str(bad), "--out",
+                 str(out)]) == code
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert expected in err, err
+    assert not out.exists()
+    assert not list(tmp_path.glob(".result.json*"))
+
+
+def _lines(tmp_path):
+    return _measurements(tmp_path).read_text().splitlines()
+
+
+def test_missing_column(tmp_path, capsys):
+    lines = _lines(tmp_path)
+    text = "\n".join([",".join(c for c in line.split(",")[:3]) for line in lines[1:]])
+    _calibrate_fails(tmp_path, capsys, text, "missing column 'y'")
+
+
+def test_unknown_column(tmp_path, capsys):
+    lines = _lines(tmp_path)
+    text = "\n".join([lines[1] + ",z"] + [line + ",0" for line in lines[2:]])
+    _calibrate_fails(tmp_path, capsys, text, "unknown column 'z'")
+
+
+@pytest.mark.parametrize("value", ["abc", "nan", "inf"])
+def test_bad_value_names_line_and_column(tmp_path, capsys, value):
+    lines = _lines(tmp_path)
+    cells = lines[4].split(",")
+    cells[2] = value
+    lines[4] = ",".join(cells)
+    _calibrate_fails(tmp_path, capsys, "\n".join(lines), "line 5, column x")
+
+
+def test_empty_file(tmp_path, capsys):
+    _calibrate_fails(tmp_path, capsys, "# nothing here\n", "empty")
+
+
+def test_too_few_poses(tmp_path, capsys):
+    lines = _lines(tmp_path)
+    _calibrate_fails(tmp_path, capsys, "\n".join(lines[:5]), "too few")
+
+
+def _robot_fails(tmp_path, capsys, text: str, expected: str) -> None:
+    robot = _robot_file(tmp_path, text, "bad_robot.toml")
+    out = tmp_path / "points.csv"
+    assert main(["select", "--robot", str(robot), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and expected in err and "bad_robot.toml" in err, err
+    assert not out.exists()
+
+
+def test_robot_missing_a_parameter(tmp_path, capsys):
+    _robot_fails(tmp_path, capsys, ROBOT_TEXT.replace("l12 = 50.0\n", "", 1),
+                 "[nominal] is missing parameter 'l12'")
+
+
+def test_robot_with_a_parameter_the_mechanism_lacks(tmp_path, capsys):
+    _robot_fails(tmp_path, capsys, ROBOT_TEXT.replace("l12 = 50.0\n", "l12 = 50.0\nl13 = 1.0\n",
+                                                      1), "parameter 'l13'")
+
+
+def test_robot_with_unknown_mechanism(tmp_path, capsys):
+    _robot_fails(tmp_path, capsys, ROBOT_TEXT.replace('mechanism = "prrr"',
+                                                      'mechanism = "hexapod"'),
+                 "unknown mechanism 'hexapod'")
+
+
+def test_robot_with_inverted_joint_limits(tmp_path, capsys):
+    _robot_fails(tmp_path, capsys, ROBOT_TEXT.replace("d1 = [0.0, 180.0]", "d1 = [180.0, 0.0]"),
+                 "d1 has lo 180 > hi 0")
+
+
+def test_budget_zero_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["select", "--robot", "prrr", "--out", str(tmp_path / "p.csv"), "--budget", "0"])
+    assert info.value.code == 2
+    assert "must be at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "p.csv").exists()
+
+
+def test_input_is_never_overwritten(tmp_path, capsys):
+    meas = _measurements(tmp_path)
+    before = meas.read_text()
+    assert main(["calibrate", "--robot", "prrr", "--measurements", str(meas), "--out",
+                 str(meas)]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert meas.read_text() == before
+
+
+def test_rank_deficient_data_exit_1(tmp_path, capsys):
+    robot = pmcalib.default_robot()
+    from pmcalib.selection import select_uniform
+
+    sel = select_uniform(robot, step=8.0)
+    q = sel.joints.copy()
+    q[:, 0] = 60.0
+    m = pmcalib.simulate(robot, q, noise_std=0.0)
+    path = tmp_path / "fixed_slider.csv"
+    path.write_text("d1,theta2,x,y\n" + "\n".join(
+        ",".join(map(repr, r)) for r in np.hstack([m.joints, m.poses]).tolist()) + "\n")
+    out = tmp_path / "r.json"
+    assert main(["calibrate", "--robot", "prrr", "--measurements", str(path), "--out",
+                 str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "cannot tell apart" in err and "gamma1" in err
+    assert not out.exists()
+
+
+def test_run_failure_leaves_no_output(tmp_path, capsys):
+    text = ROBOT_TEXT.replace('P1y = -90.0', 'P1y = 400.0', 1)
+    robot = _robot_file(tmp_path, text, "far.toml")
+    out = tmp_path / "out"
+    code = main(["run", "--robot", str(robot), "--out", str(out)])
+    assert code in (1, 2)
+    assert not out.exists() or not any(out.iterdir())
