@@ -9,7 +9,14 @@ import numpy as np
 from pmcalib import figures, io, report
 from pmcalib.calibration import CalibrationResult, calibrate
 from pmcalib.robot import Robot
-from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, Selection, select_uniform
+from pmcalib.selection import (
+    DEFAULT_BUDGET,
+    DEFAULT_MARGIN,
+    Selection,
+    grid,
+    select_uniform,
+    usable,
+)
 from pmcalib.simulation import Measurements, simulate
 from pmcalib.validation import Validation, validate_virtual, validation_poses
 
@@ -98,7 +105,9 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     steps = [it.step_norm for it in result.history]
     pngs = {"points": "fig1_points.png", "convergence": "fig2_convergence.png",
             "error_map": "fig3_error_map.png"}
-    folder.add(pngs["points"], figures.points_figure(robot, sel.joints, sel.poses, sel.step))
+    region, _, _ = usable(robot, grid(robot, sel.step / 3), margin)
+    folder.add(pngs["points"], figures.points_figure(robot, sel.joints, sel.poses, sel.step,
+                                                     region))
     folder.add(pngs["convergence"], figures.convergence_figure(norms, steps))
     folder.add(pngs["error_map"], figures.error_map_figure(robot, val.poses, val.before,
                                                            val.after))

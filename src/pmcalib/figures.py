@@ -69,8 +69,13 @@ def _workspace_box(ax, robot: Robot, i: int, j: int) -> None:
 
 
 def points_figure(robot: Robot, joints: npt.NDArray[np.float64],
-                  poses: npt.NDArray[np.float64], step: float | None) -> bytes:
-    """Figure 1: the calibration points in joint space and in Cartesian space."""
+                  poses: npt.NDArray[np.float64], step: float | None,
+                  region: npt.NDArray[np.float64] | None = None) -> bytes:
+    """Figure 1: the calibration points in joint space and in Cartesian space.
+
+    ``region``, if given, are usable poses of a finer grid, drawn faintly as the
+    usable workspace behind the points.
+    """
     plt = _pyplot()
     mech = robot.mechanism
     fig, (aj, ac) = plt.subplots(1, 2, figsize=(11, 4.8))
@@ -85,7 +90,11 @@ def points_figure(robot: Robot, joints: npt.NDArray[np.float64],
     aj.set_title(f"joint space: {len(joints)} calibration points")
     aj.grid(alpha=0.3)
     i, j = _planar_axes(robot)
-    ac.scatter(poses[:, i], poses[:, j], s=10, color="tab:green", label="calibration points")
+    if region is not None and len(region):
+        ac.scatter(region[:, i], region[:, j], s=4, color="0.85", marker="s", linewidths=0,
+                   label="usable workspace", zorder=1)
+    ac.scatter(poses[:, i], poses[:, j], s=10, color="tab:green", label="calibration points",
+               zorder=2)
     _workspace_box(ax=ac, robot=robot, i=i, j=j)
     centre = np.argmin(np.linalg.norm(poses - np.median(poses, axis=0), axis=1))
     draw_robot(ac, robot, robot.nominal, joints[centre], poses[centre])
