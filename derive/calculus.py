@@ -342,7 +342,9 @@ def verify_numerically(
     Joints are drawn in their sample ranges and parameters near their
     references.  For each assembly mode, FK gives a pose; the constraints must
     vanish there to ``tolerance``; IK of that pose in every working mode must
-    satisfy them too, and one working mode must give the joints back.
+    satisfy them too, and one working mode must give the joints back.  A
+    mechanism without closed-form FK draws poses in their sample ranges
+    instead and checks the IK of each (no round trips then).
     Returns, per closed form, (configurations checked, round trips).
     """
     num = _Numeric(mech)
@@ -364,8 +366,25 @@ def verify_numerically(
                 f"pose={[float(v) for v in x]}"
             )
 
+    sampled = mech.joints if num.fk else mech.pose
+    unranged = [s.name for s in sampled if s.sample_range is None]
+    if (num.fk or num.ik) and unranged:
+        raise GenerationError(
+            f"{mech.name}: give {', '.join(unranged)} a sample_range: the closed forms are "
+            f"verified at random {'joints' if num.fk else 'poses'}"
+        )
+
     for _ in range(samples):
         p = [mpmath.mpf(q.reference + q.spread * rng.uniform(-1, 1)) for q in mech.params]
+        if not num.fk:
+            # no forward kinematics: check the inverse kinematics at random poses
+            x = [mpmath.mpf(rng.uniform(*c.sample_range)) for c in mech.pose]
+            for ik_mode in ik_modes:
+                q_ik = _real(num.ik(*p, *x, *ik_mode.values()))
+                if q_ik is not None:
+                    assert_closed(f"inverse kinematics ({_mode_label(ik_mode)})", p, q_ik, x)
+                    checked["inverse kinematics"] += 1
+            continue
         q = [mpmath.mpf(rng.uniform(*j.sample_range)) for j in mech.joints]
         for fk_mode in fk_modes:
             x = _real(num.fk(*p, *q, *fk_mode.values()))

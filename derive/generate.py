@@ -193,7 +193,9 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
             return None
         given_symbols = {q.symbol for q in given}
         modes = [mq.symbol for mq in form.modes]
-        if len(modes) == 1:
+        if not modes:
+            unpack_m = []  # a single branch: the argument is accepted and ignored
+        elif len(modes) == 1:
             unpack_m = [f"{modes[0].name} = np.asarray({mode_arg}, dtype=np.float64)"]
         else:
             unpack_m = [f"_m = np.asarray({mode_arg}, dtype=np.float64)"] + [
@@ -216,7 +218,8 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
             f"p : ({len(P)},) parameters in PARAMS order",
             f"{given_name} : (N, {len(given)}) "
             f"{'poses in POSE' if given_name == 'x' else 'joints in JOINTS'} order",
-            f"{mode_arg} : the branch signs ({mode_doc}), each +1 or -1",
+            f"{mode_arg} : the branch signs ({mode_doc}), each +1 or -1" if modes else
+            f"{mode_arg} : ignored (a single branch; accepted so every mechanism is called alike)",
         ]
         return _function(fname, ["p", given_name, mode_arg], doc, prelude, body,
                          f"_out = np.empty((_n, {len(solved)}))", "_out",
