@@ -41,6 +41,12 @@ class Robot:
     noise_std: float = 0.0
     joint_noise_std: npt.NDArray[np.float64] | None = None
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    #: the configuration that defines the branch where there is no closed form
+    #: (``[modes] reference_pose`` / ``reference_joints``); see pmcalib.kinematics
+    reference_pose: npt.NDArray[np.float64] | None = None
+    reference_joints: npt.NDArray[np.float64] | None = None
+    #: noise of the angular pose coordinates, rad (``[measurement] angle_noise_std``)
+    angle_noise_std: float = 0.0
 
     @property
     def is_virtual(self) -> bool:
@@ -48,6 +54,20 @@ class Robot:
 
     def by_name(self, values: npt.ArrayLike) -> dict[str, float]:
         return dict(zip(self.mechanism.params, map(float, np.asarray(values)), strict=True))
+
+    def pose_noise_std(self, noise_std: float | None = None) -> npt.NDArray[np.float64]:
+        """(len(POSE),) noise of each measured pose coordinate.
+
+        Lengths get ``noise_std`` (default: the robot's, mm), angles the robot's
+        ``angle_noise_std`` scaled by the same factor, so 0 is noise-free.
+        """
+        sigma = self.noise_std if noise_std is None else float(noise_std)
+        if self.noise_std > 0:
+            angle = self.angle_noise_std * sigma / self.noise_std
+        else:
+            angle = self.angle_noise_std if noise_std is None else 0.0
+        return np.array([angle if n in self.mechanism.angles else sigma
+                         for n in self.mechanism.pose])
 
     @property
     def assembly_arg(self) -> float | tuple[int, ...]:
@@ -209,17 +229,55 @@ def parse_robot(text: str, source: str) -> Robot:
     working = signs("working", mech.working_modes)
     assembly = signs("assembly", mech.assembly_modes)
 
+    def configuration(key: str, names: tuple[str, ...], kind: str,
+                      needed: bool) -> npt.NDArray[np.float64] | None:
+        if key not in modes:
+            if needed:
+                raise InputError(f"{source}: [modes] is missing {key!r}, a table of "
+                                 f"{', '.join(names)}: mechanism {mech.name} has no "
+                                 f"closed-form {'forward' if kind == 'pose' else 'inverse'} "
+                                 "kinematics, so this configuration defines its branch")
+            return None
+        value = modes[key]
+        if not isinstance(value, dict):
+            raise InputError(f"{source}: [modes] {key} must be a table such as "
+                             f"{{ {', '.join(f'{n} = 0.0' for n in names)} }}")
+        for n in value:
+            if n not in names:
+                raise InputError(f"{source}: [modes] {key} names {n!r}, which is not a "
+                                 f"{kind} coordinate of {mech.name} ({', '.join(names)})")
+        missing = [n for n in names if n not in value]
+        if missing:
+            raise InputError(f"{source}: [modes] {key} is missing {', '.join(missing)}")
+        return np.array([parse_number(value[n], f"{source}: [modes] {key} {n}")
+                         for n in names])
+
+    for key in modes:
+        if key not in ("working", "assembly", "reference_pose", "reference_joints"):
+            raise InputError(f"{source}: [modes] has unknown key {key!r}; expected working, "
+                             "assembly, reference_pose, reference_joints")
+    reference_pose = configuration("reference_pose", mech.pose, "pose",
+                                   not mech.has_forward_kinematics)
+    reference_joints = configuration("reference_joints", mech.joints, "joint",
+                                     not mech.has_inverse_kinematics)
+
     noise = 0.0
+    angle_noise = 0.0
     joint_noise = None
     measurement = table("measurement", required=False)
     if measurement is not None:
         for key in measurement:
-            if key not in ("noise_std", "joint_noise_std"):
+            if key not in ("noise_std", "angle_noise_std", "joint_noise_std"):
                 raise InputError(f"{source}: [measurement] has unknown key {key!r}")
         if "noise_std" in measurement:
             noise = parse_number(measurement["noise_std"], f"{source}: [measurement] noise_std")
             if noise < 0:
                 raise InputError(f"{source}: [measurement] noise_std must be >= 0")
+        if "angle_noise_std" in measurement:
+            angle_noise = parse_number(measurement["angle_noise_std"],
+                                       f"{source}: [measurement] angle_noise_std")
+            if angle_noise < 0:
+                raise InputError(f"{source}: [measurement] angle_noise_std must be >= 0")
         if "joint_noise_std" in measurement:
             jn = measurement["joint_noise_std"]
             if not isinstance(jn, dict):
@@ -234,4 +292,4 @@ def parse_robot(text: str, source: str) -> Robot:
                     v, f"{source}: [measurement] joint_noise_std {key}")
     label = data.get("name", Path(source).stem if not source.startswith("<") else name)
     return Robot(mech, source, str(label), nominal, limits, working, assembly, workspace,
-                 true, noise, joint_noise, data)
+                 true, noise, joint_noise, data, reference_pose, reference_joints, angle_noise)

@@ -8,6 +8,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import InputError
+from pmcalib.kinematics import forward_kinematics, inverse_kinematics
 from pmcalib.robot import Robot
 
 
@@ -29,15 +30,14 @@ def reachable(robot: Robot, poses: npt.ArrayLike, params: npt.ArrayLike | None =
     A pose is usable when its IK exists, the joints are within the joint limits
     and the forward kinematics in the robot's assembly mode gives the pose back.
     """
-    mech = robot.mechanism
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     x = np.asarray(poses, dtype=np.float64)
-    q = mech.inverse_kinematics(p, x, np.array(robot.working, dtype=np.float64))
+    q = inverse_kinematics(robot, p, x)
     ok = np.isfinite(q).all(axis=1)
     lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     with np.errstate(invalid="ignore"):
         ok &= ((q >= lo) & (q <= hi)).all(axis=1)
-        x_fk = mech.forward_kinematics(p, q, robot.assembly_arg)
+        x_fk = forward_kinematics(robot, p, q)
         scale = 1e-6 * (1.0 + np.abs(x).max(initial=1.0))
         ok &= (np.abs(x_fk - x) <= scale).all(axis=1)
     return q, ok

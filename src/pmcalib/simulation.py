@@ -8,6 +8,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import InputError
+from pmcalib.kinematics import forward_kinematics
 from pmcalib.robot import Robot
 
 
@@ -48,8 +49,11 @@ def simulate(
     """Measure the poses the true robot reaches at ``joints`` (N, len(JOINTS)).
 
     Forward kinematics on the robot's ``[true]`` parameters in its assembly
-    mode gives each pose; Gaussian noise of ``noise_std`` mm (default: the
-    robot's own) is added to every pose coordinate, and optionally
+    mode (pmcalib.kinematics: the closed form, or Newton's method from the
+    robot's reference configuration) gives each pose; Gaussian noise of
+    ``noise_std`` mm (default: the robot's own) is added to every length pose
+    coordinate, and to angular ones the robot's ``angle_noise_std`` scaled
+    alike (Robot.pose_noise_std), and optionally
     ``joint_noise_std`` (per joint) to the joint readings that are reported.
     Poses the true robot cannot reach are dropped and listed in ``dropped``.
     """
@@ -57,8 +61,6 @@ def simulate(
         raise InputError(f"{robot.source}: robot has no [true] section, so it cannot be "
                          "simulated (it is a real robot: measure it)")
     mech = robot.mechanism
-    if not mech.has_forward_kinematics:
-        raise InputError(f"mechanism {mech.name} has no closed-form forward kinematics")
     q = np.asarray(joints, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] != len(mech.joints):
         raise InputError(f"joints must be (N, {len(mech.joints)}) in the order "
@@ -67,15 +69,15 @@ def simulate(
         bad = int(np.flatnonzero(~np.isfinite(q).all(axis=1))[0])
         raise InputError(f"joints row {bad} is not finite")
     generator = rng if rng is not None else np.random.default_rng(seed)
-    sigma = robot.noise_std if noise_std is None else float(noise_std)
-    x = mech.forward_kinematics(robot.true, q, robot.assembly_arg)
+    sigma = robot.pose_noise_std(noise_std)
+    x = forward_kinematics(robot, robot.true, q)
     reachable = np.isfinite(x).all(axis=1)
     rows = np.flatnonzero(reachable)
     dropped = np.flatnonzero(~reachable)
     x = x[rows]
     q_meas = q[rows].copy()
-    if sigma > 0:
-        x = x + generator.normal(0.0, sigma, size=x.shape)
+    if np.any(sigma > 0):
+        x = x + generator.normal(0.0, 1.0, size=x.shape) * sigma
     jn = robot.joint_noise_std if joint_noise_std is None else np.asarray(joint_noise_std, float)
     if jn is not None and np.any(jn > 0):
         q_meas = q_meas + generator.normal(0.0, 1.0, size=q_meas.shape) * jn

@@ -1,0 +1,420 @@
+"""Forward and inverse kinematics of any generated mechanism.
+
+Where the generated module has a closed form, that is used, in the branch the
+robot's modes select.  Otherwise the loop-closure constraints
+
+    f(p, q, x) = 0
+
+are solved by Newton's method with the generated Jacobians ∂f/∂x (FK) or
+∂f/∂q (IK), continued along a straight path from a **reference
+configuration** (q_ref, x_ref), which defines the branch: the assembly mode
+for FK, the working mode for IK.  Along the path the unknown is predicted from
+the tangent (−(∂f/∂u)⁻¹ ∂f/∂k dk) and corrected by Newton; a row fails, and is
+reported, when Newton does not converge, when ∂f/∂u is numerically singular,
+when the sign of det ∂f/∂u changes (the path crossed a singularity into
+another branch), or when the corrector jumps far from the prediction.  Failing
+rows are retried with finer steps; what still fails is NaN with a status, never
+a wrong branch.
+
+Every solve is vectorised over the N rows (batched k×k solves).  Nothing here
+knows any mechanism: units decide the default step lengths (mm, rad).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.errors import PmcalibError
+from pmcalib.mechanisms import Mechanism, mechanism
+from pmcalib.robot import Robot
+
+#: Status codes of a solved row.
+OK = 0
+INVALID_INPUT = 1  # a non-finite input row
+UNREACHABLE = 2  # the closed form has no real solution
+NO_CONVERGENCE = 3  # Newton did not converge at some point of the path
+SINGULAR = 4  # the Jacobian wrt the unknowns is numerically singular
+BRANCH_CHANGE = 5  # the path crossed a singularity (det changed sign) or jumped
+
+STATUS_TEXT = {
+    OK: "solved",
+    INVALID_INPUT: "input not finite",
+    UNREACHABLE: "out of reach (the closed form has no real solution)",
+    NO_CONVERGENCE: "Newton's method did not converge along the path",
+    SINGULAR: "the Jacobian wrt the unknowns is singular along the path",
+    BRANCH_CHANGE: "the path from the reference configuration leaves its branch "
+                   "(crosses a singularity)",
+}
+
+#: Default largest change per continuation step, by unit of the driven variable.
+MAX_STEP = {"mm": 5.0, "rad": 0.05}
+#: Newton stops when every |Δu| <= XTOL · (1 + |u|).
+XTOL = 1e-11
+MAX_NEWTON = 20
+#: Inverse condition number (rows and columns equilibrated) below which ∂f/∂u is singular.
+SINGULAR_TOLERANCE = 1e-9
+#: Each retry of failing rows uses this many times more continuation steps.
+REFINE = 4
+RETRIES = 2
+
+
+class KinematicsError(PmcalibError):
+    """Kinematics cannot be attempted (no reference configuration, non-square system)."""
+
+    exit_code = 2
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """Joints (len(JOINTS),) and pose (len(POSE),) that satisfy the constraints together."""
+
+    joints: npt.NDArray[np.float64]
+    pose: npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Solution:
+    """Solved rows (NaN where failed), a status code per row, and the method used."""
+
+    values: npt.NDArray[np.float64]
+    status: npt.NDArray[np.int8]
+    method: str  # "closed form" or "newton"
+
+    @property
+    def ok(self) -> npt.NDArray[np.bool_]:
+        return self.status == OK
+
+    def failures(self) -> dict[str, int]:
+        """How many rows failed, by reason."""
+        codes, counts = np.unique(self.status[self.status != OK], return_counts=True)
+        return {STATUS_TEXT[int(c)]: int(n) for c, n in zip(codes, counts, strict=True)}
+
+    def message(self, label: str = "row") -> str:
+        bad = np.flatnonzero(~self.ok)
+        if len(bad) == 0:
+            return ""
+        reasons = "; ".join(f"{n} {text}" for text, n in self.failures().items())
+        shown = ", ".join(str(int(i)) for i in bad[:10])
+        more = f" and {len(bad) - 10} more" if len(bad) > 10 else ""
+        return f"{len(bad)} {label}(s) not solved ({reasons}): rows {shown}{more}"
+
+
+# --- Public functions -------------------------------------------------------------
+
+
+def forward_kinematics(target: Robot | Mechanism | str, p: npt.ArrayLike, q: npt.ArrayLike,
+                       assembly: npt.ArrayLike | None = None, *,
+                       reference: Configuration | None = None,
+                       method: str = "auto") -> npt.NDArray[np.float64]:
+    """(N, len(POSE)) poses from joints; NaN rows where not solved.
+
+    See :func:`solve_forward` for the arguments.
+    """
+    return solve_forward(target, p, q, assembly, reference=reference, method=method).values
+
+
+def inverse_kinematics(target: Robot | Mechanism | str, p: npt.ArrayLike, x: npt.ArrayLike,
+                       working: npt.ArrayLike | None = None, *,
+                       reference: Configuration | None = None,
+                       method: str = "auto") -> npt.NDArray[np.float64]:
+    """(N, len(JOINTS)) joints from poses; NaN rows where not solved.
+
+    See :func:`solve_inverse` for the arguments.
+    """
+    return solve_inverse(target, p, x, working, reference=reference, method=method).values
+
+
+def solve_forward(target: Robot | Mechanism | str, p: npt.ArrayLike, q: npt.ArrayLike,
+                  assembly: npt.ArrayLike | None = None, *,
+                  reference: Configuration | None = None, method: str = "auto",
+                  max_step: dict[str, float] | None = None) -> Solution:
+    """Poses at joints ``q`` (N, len(JOINTS)) for parameters ``p`` (PARAMS order).
+
+    Parameters
+    ----------
+    target : a Robot (its assembly mode and reference configuration are the
+        defaults), a mechanism or its name
+    assembly : the closed form's branch signs (default: the robot's)
+    reference : the configuration whose branch Newton's method keeps (default:
+        the robot's, see :func:`reference_configuration`)
+    method : "auto" (closed form where the module has one), "closed" or "newton"
+    max_step : largest change of a joint per continuation step, by unit
+    """
+    robot, mech = _resolve(target)
+    p = np.asarray(p, dtype=np.float64)
+    q = _rows(q, len(mech.joints), "q")
+    if _use_closed(mech, "forward_kinematics", method):
+        if assembly is None:
+            assembly = _robot_required(robot, "assembly mode").assembly_arg
+        return _closed(mech.forward_kinematics(p, q, assembly), q)
+    ref = reference if reference is not None else \
+        reference_configuration(_robot_required(robot, "reference configuration"), p)
+    return _continue(mech, p, "q", q, ref, max_step)
+
+
+def solve_inverse(target: Robot | Mechanism | str, p: npt.ArrayLike, x: npt.ArrayLike,
+                  working: npt.ArrayLike | None = None, *,
+                  reference: Configuration | None = None, method: str = "auto",
+                  max_step: dict[str, float] | None = None) -> Solution:
+    """Joints at poses ``x`` (N, len(POSE)); as :func:`solve_forward`, with the
+    working modes for the closed form's branch.  Newton's joint angles are not
+    wrapped: they move continuously from the reference."""
+    robot, mech = _resolve(target)
+    p = np.asarray(p, dtype=np.float64)
+    x = _rows(x, len(mech.pose), "x")
+    if _use_closed(mech, "inverse_kinematics", method):
+        if working is None:
+            working = np.array(_robot_required(robot, "working modes").working, dtype=float)
+        return _closed(mech.inverse_kinematics(p, x, working), x)
+    ref = reference if reference is not None else \
+        reference_configuration(_robot_required(robot, "reference configuration"), p)
+    return _continue(mech, p, "x", x, ref, max_step)
+
+
+def reference_configuration(robot: Robot, params: npt.ArrayLike | None = None,
+                            ) -> Configuration:
+    """The robot's branch-defining configuration for parameters ``params``.
+
+    From the robot file's ``[modes] reference_pose`` (and ``reference_joints``
+    where the mechanism has no closed-form IK): the joints follow from the
+    closed-form IK in the robot's working modes, or the pose from the
+    closed-form FK in its assembly mode, or, with neither, the stated pose is
+    corrected by Newton at the stated joints.  A robot that states neither but
+    has both closed forms uses the centre of its workspace.
+    """
+    mech = robot.mechanism
+    p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
+    x_ref, q_ref = robot.reference_pose, robot.reference_joints
+    where = f"{robot.source}: [modes]"
+    if x_ref is None and q_ref is None:
+        if not (mech.has_inverse_kinematics and mech.has_forward_kinematics):
+            raise KinematicsError(f"{where} needs reference_pose: mechanism {mech.name} has "
+                                  "no closed form to find its branch from")
+        x_ref = robot.workspace.mean(axis=1)
+    if x_ref is not None and mech.has_inverse_kinematics:
+        q = mech.inverse_kinematics(p, x_ref[None], np.array(robot.working, dtype=float))[0]
+        if not np.isfinite(q).all():
+            raise KinematicsError(f"{where} reference pose {list(map(float, x_ref))} is out "
+                                  "of reach in the robot's working modes")
+        if mech.has_forward_kinematics:
+            x = mech.forward_kinematics(p, q[None], robot.assembly_arg)[0]
+            if not np.allclose(x, x_ref, atol=1e-6 * (1 + np.abs(x_ref).max())):
+                raise KinematicsError(f"{where} reference pose {list(map(float, x_ref))} is "
+                                      "not in the robot's assembly mode")
+        return Configuration(q, np.array(x_ref, dtype=np.float64))
+    if q_ref is not None and mech.has_forward_kinematics:
+        x = mech.forward_kinematics(p, q_ref[None], robot.assembly_arg)[0]
+        if not np.isfinite(x).all():
+            raise KinematicsError(f"{where} reference joints {list(map(float, q_ref))} do "
+                                  "not assemble in the robot's assembly mode")
+        return Configuration(np.array(q_ref, dtype=np.float64), x)
+    if q_ref is None or x_ref is None:
+        raise KinematicsError(f"{where} needs both reference_joints and reference_pose for "
+                              f"mechanism {mech.name}, which has no closed-form kinematics")
+    x, ok, _ = _newton(mech, p, "q", q_ref[None], np.array(x_ref, dtype=float)[None])
+    if not ok.all():
+        raise KinematicsError(f"{where} reference pose does not close the loop at the "
+                              "reference joints")
+    return Configuration(np.array(q_ref, dtype=np.float64), x[0])
+
+
+# --- Internals ----------------------------------------------------------------------
+
+
+def _resolve(target: Robot | Mechanism | str) -> tuple[Robot | None, Mechanism]:
+    if isinstance(target, Robot):
+        return target, target.mechanism
+    return None, mechanism(target)
+
+
+def _robot_required(robot: Robot | None, what: str) -> Robot:
+    if robot is None:
+        raise KinematicsError(f"the {what} is needed: pass it, or pass a robot instead of a "
+                              "mechanism")
+    return robot
+
+
+def _rows(a: npt.ArrayLike, k: int, name: str) -> npt.NDArray[np.float64]:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != k:
+        raise KinematicsError(f"{name} must be (N, {k}); got shape {arr.shape}")
+    return arr
+
+
+def _use_closed(mech: Mechanism, fn: str, method: str) -> bool:
+    if method not in ("auto", "closed", "newton"):
+        raise KinematicsError(f"method must be 'auto', 'closed' or 'newton', not {method!r}")
+    has = hasattr(mech.module, fn)
+    if method == "closed" and not has:
+        raise KinematicsError(f"mechanism {mech.name} has no closed-form {fn}")
+    return has and method != "newton"
+
+
+def _closed(values: npt.NDArray[np.float64], given: npt.NDArray[np.float64]) -> Solution:
+    status = np.where(np.isfinite(values).all(axis=1), OK, UNREACHABLE).astype(np.int8)
+    status[~np.isfinite(given).all(axis=1)] = INVALID_INPUT
+    return Solution(values, status, "closed form")
+
+
+class _System:
+    """f and its Jacobians with the unknown u and the driving variable k named."""
+
+    def __init__(self, mech: Mechanism, p: npt.NDArray[np.float64], known: str) -> None:
+        self.mech, self.p, self.known = mech, p, known
+        if known == "q":  # forward kinematics: unknown pose
+            self.jac_u, self.jac_k = mech.jacobian_pose, mech.jacobian_joints
+            self.unknown_names = mech.pose
+        else:  # inverse kinematics: unknown joints
+            self.jac_u, self.jac_k = mech.jacobian_joints, mech.jacobian_pose
+            self.unknown_names = mech.joints
+        if len(mech.constraint_names) != len(self.unknown_names):
+            raise KinematicsError(
+                f"mechanism {mech.name}: {len(mech.constraint_names)} constraints for "
+                f"{len(self.unknown_names)} unknowns; Newton's method needs a square system")
+
+    def args(self, k, u):
+        return (self.p, k, u) if self.known == "q" else (self.p, u, k)
+
+    def f(self, k, u):
+        return self.mech.constraints(*self.args(k, u))
+
+    def ju(self, k, u):
+        return self.jac_u(*self.args(k, u))
+
+    def jk(self, k, u):
+        return self.jac_k(*self.args(k, u))
+
+
+def _equilibrated(j: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Rows, then columns, scaled to unit length (NaN-safe)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        j = j / np.linalg.norm(j, axis=2, keepdims=True)
+        return j / np.linalg.norm(j, axis=1, keepdims=True)
+
+
+def _health(j: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray]:
+    """(sign of det, inverse condition number) of each equilibrated Jacobian."""
+    e = _equilibrated(j)
+    finite = np.isfinite(e).all(axis=(1, 2))
+    sign = np.zeros(len(j))
+    rcond = np.zeros(len(j))
+    if finite.any():
+        sign[finite] = np.sign(np.linalg.det(e[finite]))
+        s = np.linalg.svd(e[finite], compute_uv=False)
+        rcond[finite] = s[:, -1] / s[:, 0]
+    return sign, rcond
+
+
+def _solve(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]
+           ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """Batched a x = b for (N, k, k) a; rows with a singular a are NaN and flagged."""
+    ok = np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
+    out = np.full(b.shape, np.nan)
+    if ok.any():
+        _, rcond = _health(a[ok])
+        good = rcond > SINGULAR_TOLERANCE
+        idx = np.flatnonzero(ok)[good]
+        if len(idx):
+            out[idx] = np.linalg.solve(a[idx], b[idx][..., None])[..., 0]
+        ok[np.flatnonzero(ok)[~good]] = False
+    return out, ok
+
+
+def _newton(mech: Mechanism, p, known: str, k, u0, system: _System | None = None):
+    """Newton on u at fixed k for every row; returns (u, converged, singular)."""
+    sys_ = system if system is not None else _System(mech, p, known)
+    u = np.array(u0, dtype=np.float64)
+    n = len(u)
+    converged = np.zeros(n, dtype=bool)
+    singular = np.zeros(n, dtype=bool)
+    active = np.isfinite(u).all(axis=1) & np.isfinite(k).all(axis=1)
+    for _ in range(MAX_NEWTON):
+        idx = np.flatnonzero(active)
+        if len(idx) == 0:
+            break
+        f = sys_.f(k[idx], u[idx])
+        du, ok = _solve(sys_.ju(k[idx], u[idx]), -f)
+        singular[idx[~ok]] = True
+        active[idx[~ok]] = False
+        idx, du = idx[ok], du[ok]
+        u[idx] += du
+        done = (np.abs(du) <= XTOL * (1.0 + np.abs(u[idx]))).all(axis=1)
+        converged[idx[done]] = True
+        active[idx[done]] = False
+    return u, converged, singular
+
+
+def _continue(mech: Mechanism, p, known: str, k_target, ref: Configuration,
+              max_step: dict[str, float] | None) -> Solution:
+    system = _System(mech, p, known)
+    k_names = mech.joints if known == "q" else mech.pose
+    k0 = np.asarray(ref.joints if known == "q" else ref.pose, dtype=np.float64)
+    u0 = np.asarray(ref.pose if known == "q" else ref.joints, dtype=np.float64)
+    steps = {**MAX_STEP, **(max_step or {})}
+    limit = np.array([steps.get(mech.units[n], 1.0) for n in k_names])
+    # the reference itself, made exact for these parameters
+    u_ref, conv, _ = _newton(mech, p, known, k0[None], u0[None], system)
+    if not conv[0]:
+        raise KinematicsError(f"the reference configuration does not close the loop of "
+                              f"{mech.name} for these parameters")
+    sign_ref, _ = _health(system.ju(k0[None], u_ref))
+
+    n = len(k_target)
+    values = np.full((n, len(system.unknown_names)), np.nan)
+    status = np.full(n, NO_CONVERGENCE, dtype=np.int8)
+    valid = np.isfinite(k_target).all(axis=1)
+    status[~valid] = INVALID_INPUT
+    span = np.abs(k_target - k0) / limit
+    base = np.maximum(1, np.ceil(np.nan_to_num(span.max(axis=1, initial=0.0))))
+    todo = np.flatnonzero(valid)
+    for attempt in range(RETRIES + 1):
+        if len(todo) == 0:
+            break
+        count = base[todo] * REFINE**attempt
+        u, code = _track(system, k0, u_ref[0], sign_ref[0], k_target[todo], count)
+        good = code == OK
+        values[todo[good]] = u[good]
+        status[todo] = code
+        todo = todo[~good]
+    return Solution(values, status, "newton")
+
+
+def _track(system: _System, k0, u0, sign0, k1, count):
+    """Predictor-corrector from (k0, u0) to each row of k1 in count[i] equal steps."""
+    n = len(k1)
+    k = np.tile(k0, (n, 1))
+    u = np.tile(u0, (n, 1))
+    dk = (k1 - k0) / count[:, None]
+    code = np.full(n, OK, dtype=np.int8)
+    alive = np.ones(n, dtype=bool)
+    for s in range(1, int(count.max(initial=0)) + 1):
+        idx = np.flatnonzero(alive & (count >= s))
+        if len(idx) == 0:
+            break
+        ki, ui = k[idx], u[idx]
+        # predictor: the tangent du = -(∂f/∂u)⁻¹ ∂f/∂k dk
+        rhs = -np.einsum("nij,nj->ni", system.jk(ki, ui), dk[idx])
+        du, ok = _solve(system.ju(ki, ui), rhs)
+        k_next = np.where(count[idx, None] == s, k1[idx], ki + dk[idx])
+        u_pred = ui + np.where(ok[:, None], du, 0.0)
+        u_new, conv, sing = _newton(system.mech, system.p, system.known, k_next, u_pred,
+                                    system)
+        fail = ~conv
+        code[idx[fail & sing]] = SINGULAR
+        code[idx[fail & ~sing]] = NO_CONVERGENCE
+        sign, rcond = _health(system.ju(k_next, u_new))
+        crossed = conv & (sign != sign0)
+        # the corrector may only refine the prediction, not jump to another branch
+        size = np.abs(np.where(ok[:, None], du, u_new - ui)).max(axis=1)
+        jump = np.abs(u_new - u_pred).max(axis=1)
+        jumped = conv & (jump > 0.5 * size + 1e-9 * (1.0 + np.abs(u_new).max(axis=1)))
+        code[idx[crossed | jumped]] = BRANCH_CHANGE
+        singular = conv & ~crossed & (rcond <= SINGULAR_TOLERANCE)
+        code[idx[singular]] = SINGULAR
+        alive[idx[code[idx] != OK]] = False
+        k[idx], u[idx] = k_next, u_new
+    u[~alive] = np.nan
+    return u, code
