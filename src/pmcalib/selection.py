@@ -47,8 +47,10 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
                        params: npt.ArrayLike | None = None) -> npt.NDArray[np.float64]:
     """A dimensionless distance of each pose from singularities, in [0, 1].
 
-    Each constraint's row is divided by the length of its ∂f/∂pose row, so
-    that all constraints weigh alike whatever their units.  Then
+    Pose columns of each unit are scaled by their RMS over the given poses
+    (so millimetres and radians compare), then each constraint's row is
+    divided by the length of its ∂f/∂pose row, so that all constraints weigh
+    alike whatever their units.  Then
 
     * the inverse condition number of the normalised ∂f/∂pose is 0 at a
       type-II (forward kinematic) singularity, where the legs stop holding the
@@ -68,6 +70,14 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
         return np.zeros(0)
     jx = mech.jacobian_pose(p, q, x)
     jq = mech.jacobian_joints(p, q, x)
+    # pose coordinates of different units (mm, rad) made comparable: the columns of
+    # each unit scaled by one RMS over the given poses (a single unit is untouched)
+    units = [mech.units[n] for n in mech.pose]
+    usable = np.isfinite(jx).all(axis=(1, 2))
+    for unit in sorted(set(units)):
+        c = [j for j, u in enumerate(units) if u == unit]
+        rms = float(np.sqrt(np.mean(jx[usable][:, :, c] ** 2))) if usable.any() else 0.0
+        jx[:, :, c] /= rms if rms > 0 else 1.0
     rows = np.linalg.norm(jx, axis=2, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         jx_n = jx / rows
