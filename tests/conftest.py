@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import pmcalib
+from pmcalib import kinematics
 from pmcalib.selection import singularity_margin
 
 MECHANISMS = pmcalib.available()
@@ -23,17 +24,18 @@ def configurations(name: str, rng: np.random.Generator, n: int = 64, margin: flo
 
     Poses are drawn in the robot's workspace, joints come from inverse
     kinematics in its working modes on a perturbed parameter set, and only
-    poses that forward kinematics in its assembly mode gives back are kept;
-    poses closer to a singularity
-    than ``margin`` (pmcalib.selection.singularity_margin) are dropped.
+    poses that forward kinematics in its assembly mode gives back are kept
+    (pmcalib.kinematics: the closed forms, or Newton's method from the robot's
+    reference configuration where the mechanism has none); poses closer to a
+    singularity than ``margin`` (pmcalib.selection.singularity_margin) are
+    dropped.
     """
     robot = pmcalib.load_robot(name)
-    mech = robot.mechanism
     p = perturbed(robot, rng)
     lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
     x0 = rng.uniform(lo, hi, size=(20 * n, len(lo)))
-    q = mech.inverse_kinematics(p, x0, np.array(robot.working, float))
-    x = mech.forward_kinematics(p, q, robot.assembly_arg)
+    q = kinematics.inverse_kinematics(robot, p, x0)
+    x = kinematics.forward_kinematics(robot, p, q)
     # keep poses that are in the robot's assembly mode as well as its working modes
     keep = np.isfinite(x).all(axis=1) & (np.abs(x - x0) < 1e-6).all(axis=1)
     q, x = q[keep], x[keep]

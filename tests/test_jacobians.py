@@ -116,5 +116,10 @@ def test_cse_and_no_cse_give_the_same_numbers(tmp_path):
         for fn in ("constraints", "jacobian_params", "jacobian_joints", "jacobian_pose"):
             np.testing.assert_allclose(getattr(mech, fn)(p, q, x), getattr(plain, fn)(p, q, x),
                                        rtol=1e-12, atol=1e-9, err_msg=f"{name}.{fn}")
-        np.testing.assert_allclose(mech.forward_kinematics(p, q, asm),
-                                   plain.forward_kinematics(p, q, asm), rtol=1e-12)
+        if mech.has_forward_kinematics:
+            np.testing.assert_allclose(mech.forward_kinematics(p, q, asm),
+                                       plain.forward_kinematics(p, q, asm), rtol=1e-12)
+        if mech.has_inverse_kinematics:
+            w = np.array(pmcalib.load_robot(name).working, dtype=float)
+            np.testing.assert_allclose(mech.inverse_kinematics(p, x, w),
+                                       plain.inverse_kinematics(p, x, w), rtol=1e-12)

@@ -1,4 +1,8 @@
-"""Closed-form kinematics: constraints vanish at FK poses, IK∘FK round trips, NaN rows."""
+"""Kinematics of every mechanism: constraints vanish at FK poses, IK∘FK round trips, NaN rows.
+
+A mechanism's closed forms are tested in every branch; where it has no
+closed-form FK, pmcalib.kinematics' Newton solution from the robot's reference
+configuration (its one assembly mode) is tested instead."""
 
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import pmcalib
+from pmcalib import kinematics
 from pmcalib.selection import singularity_margin
 
 
@@ -23,6 +28,15 @@ def _angle_diff(a, b):
     return np.pi - np.mod(np.pi - (a - b), 2 * np.pi)
 
 
+def _forward_solvers(robot, p):
+    """q -> x in every assembly mode: each closed-form branch, or Newton from the reference."""
+    mech = robot.mechanism
+    if not mech.has_forward_kinematics:
+        return [lambda q: kinematics.forward_kinematics(robot, p, q)]
+    args = [float(a[0]) if len(a) == 1 else a for a in _all_signs(len(mech.assembly_modes))]
+    return [lambda q, asm=asm: mech.forward_kinematics(p, q, asm) for asm in args]
+
+
 @pytest.mark.parametrize("name", MECHANISMS)
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
@@ -32,9 +46,8 @@ def test_constraints_vanish_at_forward_kinematics_in_every_assembly_mode(name, s
     mech = robot.mechanism
     p = perturbed(robot, rng)
     _, q, _, _ = configurations(name, rng)
-    for asm in _all_signs(len(mech.assembly_modes)):
-        arg = float(asm[0]) if len(asm) == 1 else asm
-        x = mech.forward_kinematics(p, q, arg)
+    for fk in _forward_solvers(robot, p):
+        x = fk(q)
         ok = np.isfinite(x).all(axis=1)
         assert ok.any()
         f = mech.constraints(p, q[ok], x[ok])
@@ -61,9 +74,8 @@ def test_inverse_of_forward_returns_the_joints_in_one_working_mode(name, seed):
     p = perturbed(robot, rng)
     lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     q = rng.uniform(lo, hi, size=(400, len(lo)))
-    for asm in _all_signs(len(mech.assembly_modes)):
-        arg = float(asm[0]) if len(asm) == 1 else asm
-        x = mech.forward_kinematics(p, q, arg)
+    for fk in _forward_solvers(robot, p):
+        x = fk(q)
         ok = np.isfinite(x).all(axis=1)
         ok[ok] &= singularity_margin(robot, q[ok], x[ok], p) > 0.05
         qs, xs = q[ok], x[ok]
@@ -93,9 +105,8 @@ def test_forward_of_inverse_returns_the_pose_in_one_assembly_mode(name, seed):
         ok = np.isfinite(q).all(axis=1)
         ok[ok] &= singularity_margin(robot, q[ok], x0[ok], p) > 0.05
         best = np.full(int(ok.sum()), np.inf)
-        for asm in _all_signs(len(mech.assembly_modes)):
-            arg = float(asm[0]) if len(asm) == 1 else asm
-            x = mech.forward_kinematics(p, q[ok], arg)
+        for fk in _forward_solvers(robot, p):
+            x = fk(q[ok])
             err = np.abs(np.nan_to_num(x, nan=np.inf) - x0[ok]).max(axis=1)
             best = np.minimum(best, err)
         assert best.max(initial=0.0) < 1e-7
@@ -111,12 +122,14 @@ def test_unreachable_inputs_give_nan_rows_without_warnings(name):
         warnings.simplefilter("error")
         q = mech.inverse_kinematics(robot.nominal, far, np.array(robot.working, float))
     assert q.shape == (3, len(mech.joints))
-    assert np.isnan(q).all()
+    # out of reach: no joints at all, or (prismatic legs reach anywhere) beyond the limits
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    assert np.all(np.isnan(q).all(axis=1) | ((q < lo) | (q > hi)).any(axis=1))
     # joints that pull the legs apart further than the links reach
     q_far = np.tile(robot.joint_limits[:, 1], (2, 1)) * 50.0
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        x = mech.forward_kinematics(robot.nominal, q_far, robot.assembly_arg)
+        x = kinematics.forward_kinematics(robot, robot.nominal, q_far)
     rows = ~np.isfinite(x).all(axis=1)
     assert np.isnan(x[rows]).all()  # a row is either all NaN or all finite
 
