@@ -1,0 +1,160 @@
+"""Every generated mechanism end to end, and src/ free of any mechanism's names.
+
+Each built-in virtual robot is simulated and calibrated from its nominal
+parameters: noise-free data give the true parameters back, noisy data come
+within a few tenths of a millimetre.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import MECHANISMS
+
+import pmcalib
+from pmcalib import kinematics
+from pmcalib.cli import main
+from pmcalib.selection import reachable, singularity_margin
+
+SRC = Path(pmcalib.__file__).resolve().parent
+ROBOTS = {pmcalib.load_robot(r).mechanism.name: r for r in pmcalib.builtin_robots()}
+
+
+def _poses(robot: pmcalib.Robot, n: int = 200, seed: int = 0) -> np.ndarray:
+    """Joints of n random usable poses in the workspace, away from singularities."""
+    rng = np.random.default_rng(seed)
+    lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
+    x = rng.uniform(lo, hi, size=(10 * n, len(lo)))
+    q, ok = reachable(robot, x)
+    q, x = q[ok], x[ok]
+    good = singularity_margin(robot, q, x) > 0.1
+    assert good.sum() >= n, f"{robot.name}: only {good.sum()} usable random poses"
+    return q[good][:n]
+
+
+def test_every_mechanism_has_a_built_in_robot():
+    assert set(ROBOTS) == set(MECHANISMS)
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+def test_built_in_robot_is_a_few_tenths_off_nominal(name):
+    robot = pmcalib.load_robot(ROBOTS[name])
+    mech = robot.mechanism
+    rad = np.array([mech.units[n] == "rad" for n in mech.params])
+    off = np.abs(robot.true - robot.nominal)
+    assert np.all(off[~rad] <= 1.0) and np.any(off[~rad] >= 0.1)
+    assert np.all(off[rad] <= 0.05)
+    assert robot.noise_std == 0.05
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+def test_noise_free_calibration_recovers_the_truth(name):
+    robot = pmcalib.load_robot(ROBOTS[name])
+    meas = pmcalib.simulate(robot, _poses(robot), noise_std=0.0)
+    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    assert result.converged and result.iterations <= 8
+    np.testing.assert_allclose(result.values, robot.true, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+def test_noisy_calibration_comes_within_a_few_tenths(name):
+    robot = pmcalib.load_robot(ROBOTS[name])
+    mech = robot.mechanism
+    meas = pmcalib.simulate(robot, _poses(robot), seed=2026)
+    result = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses)
+    assert result.converged and result.iterations <= 8
+    err = result.values - robot.true
+    rad = np.array([mech.units[n] == "rad" for n in mech.params])
+    assert np.abs(err[~rad]).max() < 0.3, dict(zip(mech.params, err, strict=True))
+    assert np.abs(err[rad]).max(initial=0.0) < 0.005
+    # and much closer than the nominal values were
+    assert np.abs(err).max() < 0.5 * np.abs(robot.nominal - robot.true).max()
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+def test_drawing_metadata_names_points_and_links(name):
+    robot = pmcalib.load_robot(ROBOTS[name])
+    mech = robot.mechanism
+    q = _poses(robot, n=5)
+    x = kinematics.forward_kinematics(robot, robot.nominal, q)
+    pts = mech.drawing_points(robot.nominal, q, x)
+    assert pts.shape == (5, len(mech.DRAWING_POINTS), 2) and np.isfinite(pts).all()
+    for a, b, style in mech.DRAWING_LINKS:
+        assert a in mech.DRAWING_POINTS and b in mech.DRAWING_POINTS
+        assert style in ("rail", "link", "ground")
+
+
+def test_mechanisms_command_lists_every_mechanism_and_robot(capsys):
+    assert main(["mechanisms"]) == 0
+    out = capsys.readouterr().out
+    for name in MECHANISMS:
+        mech = pmcalib.mechanism(name)
+        assert f"{name}: {mech.title}" in out
+        assert ", ".join(mech.params) in out
+    assert "Newton" in out or all(pmcalib.mechanism(n).has_forward_kinematics
+                                  for n in MECHANISMS)
+    assert main(["mechanisms", "--names-only"]) == 0
+    assert capsys.readouterr().out.split() == list(MECHANISMS)
+
+
+# --- src/ knows no mechanism -------------------------------------------------------
+
+
+def _code_names(tree: ast.AST) -> set[str]:
+    """Identifiers, attribute and argument names, and string literals that are a bare name.
+
+    Docstrings, comments and prose in messages are not code: a string counts only
+    when it is exactly a name (``p["l21"]``), never a word inside a sentence.
+    """
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name):
+            found.add(node.id)
+        elif isinstance(node, ast.Attribute):
+            found.add(node.attr)
+        elif isinstance(node, ast.arg):
+            found.add(node.arg)
+        elif isinstance(node, ast.keyword) and node.arg:
+            found.add(node.arg)
+        elif isinstance(node, ast.FunctionDef | ast.ClassDef | ast.AsyncFunctionDef):
+            found.add(node.name)
+        elif isinstance(node, ast.alias):
+            found.add((node.asname or node.name).split(".")[-1])
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            found.add(node.value.strip())
+    return found
+
+
+def _all_params() -> dict[str, str]:
+    names: dict[str, str] = {}
+    for mech in MECHANISMS:
+        module = importlib.import_module(f"pmcalib.generated.{mech}")
+        for p in module.PARAMS:
+            names.setdefault(p, mech)
+    return names
+
+
+def test_src_contains_no_mechanism_parameter_names():
+    params = _all_params()
+    files = sorted(SRC.rglob("*.py"))
+    assert files
+    offenders = []
+    for path in files:
+        if "generated" in path.relative_to(SRC).parts:
+            continue
+        used = _code_names(ast.parse(path.read_text(encoding="utf-8"), str(path)))
+        for name in sorted(used & set(params)):
+            offenders.append(f"{path.relative_to(SRC)}: {name} (a parameter of {params[name]})")
+    assert not offenders, "mechanism-specific names in src/pmcalib:\n" + "\n".join(offenders)
+
+
+def test_the_name_check_catches_a_parameter_in_code_but_not_in_prose():
+    code = 'def f(p):\n    """Uses l21 in prose."""\n    return p["l21"] + a1\n'
+    used = _code_names(ast.parse(code)) & set(_all_params())
+    assert used == {"l21", "a1"}
+    prose = 'def f(p):\n    """l21 and a1."""\n    raise ValueError("bad l21 here")\n'
+    assert not _code_names(ast.parse(prose)) & set(_all_params())

@@ -1,0 +1,168 @@
+"""Newton's method on the constraints (pmcalib.kinematics) against the closed forms.
+
+Where a mechanism has closed forms, Newton's method from a reference
+configuration must give exactly the closed form's answer in the branch of that
+reference, or report failure: never another branch.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from conftest import MECHANISMS, configurations, perturbed
+
+import pmcalib
+from pmcalib import kinematics
+from pmcalib.kinematics import Configuration, KinematicsError
+
+CLOSED_FK = [n for n in MECHANISMS if pmcalib.mechanism(n).has_forward_kinematics]
+CLOSED_IK = [n for n in MECHANISMS if pmcalib.mechanism(n).has_inverse_kinematics]
+
+
+def _angle_error(mech, names, a, b):
+    d = a - b
+    for j, n in enumerate(names):
+        if n in mech.angles:
+            d[:, j] = np.pi - np.mod(np.pi - d[:, j], 2 * np.pi)
+    return np.abs(d).max(axis=1)
+
+
+@pytest.mark.parametrize("name", CLOSED_FK)
+def test_newton_forward_kinematics_matches_the_closed_form_in_the_robots_mode(name):
+    robot = pmcalib.load_robot(name)
+    mech = robot.mechanism
+    rng = np.random.default_rng(4)
+    p, q, x, asm = configurations(name, rng, n=200)
+    sol = kinematics.solve_forward(robot, p, q, method="newton")
+    assert sol.method == "newton"
+    assert sol.ok.mean() > 0.9, sol.failures()
+    np.testing.assert_allclose(sol.values[sol.ok], x[sol.ok], atol=1e-9)
+    # every other assembly mode: same joints, but Newton stays in the robot's branch
+    for signs in itertools.product((1.0, -1.0), repeat=len(mech.assembly_modes)):
+        other = float(signs[0]) if len(signs) == 1 else np.array(signs)
+        if np.array_equal(np.atleast_1d(other), np.atleast_1d(asm)):
+            continue
+        x_other = mech.forward_kinematics(p, q, other)
+        far = np.abs(x_other - x).max(axis=1) > 1e-3
+        assert not np.any(np.abs(sol.values[sol.ok & far] - x_other[sol.ok & far]).max(axis=1)
+                          < 1e-6), "Newton returned another assembly mode"
+
+
+@pytest.mark.parametrize("name", CLOSED_IK)
+def test_newton_inverse_kinematics_matches_the_closed_form_in_the_robots_mode(name):
+    robot = pmcalib.load_robot(name)
+    mech = robot.mechanism
+    p, q, x, _ = configurations(name, np.random.default_rng(5), n=200)
+    sol = kinematics.solve_inverse(robot, p, x, method="newton")
+    assert sol.ok.mean() > 0.9, sol.failures()
+    err = _angle_error(mech, mech.joints, sol.values[sol.ok], q[sol.ok])
+    assert err.max() < 1e-9
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+def test_newton_forward_kinematics_closes_the_loop_for_every_mechanism(name):
+    """Vectorised over N rows, from the robot's reference; constraints vanish."""
+    robot = pmcalib.load_robot(name)
+    mech = robot.mechanism
+    rng = np.random.default_rng(6)
+    p = perturbed(robot, rng)
+    _, q, x, _ = configurations(name, rng, n=100)
+    sol = kinematics.solve_forward(robot, p, q, method="newton")
+    assert sol.values.shape == (len(q), len(mech.pose))
+    assert sol.ok.sum() > 50
+    f = mech.constraints(p, q[sol.ok], sol.values[sol.ok])
+    assert np.abs(f).max() < 1e-7
+    assert np.isnan(sol.values[~sol.ok]).all()
+
+
+def test_rpr3_forward_of_inverse_is_the_pose_over_the_whole_workspace():
+    robot = pmcalib.load_robot("rpr3")
+    axes = [np.linspace(lo, hi, 7) for lo, hi in robot.workspace]
+    x = np.array(list(itertools.product(*axes)))
+    for p in (robot.nominal, robot.true):
+        q = kinematics.inverse_kinematics(robot, p, x)
+        sol = kinematics.solve_forward(robot, p, q)
+        assert sol.ok.all(), sol.message()
+        np.testing.assert_allclose(sol.values, x, atol=1e-9)
+
+
+def test_rpr3_reference_pose_comes_from_the_robot_file():
+    robot = pmcalib.load_robot("rpr3")
+    ref = kinematics.reference_configuration(robot)
+    np.testing.assert_array_equal(ref.pose, robot.reference_pose)
+    np.testing.assert_allclose(robot.mechanism.constraints(robot.nominal, ref.joints[None],
+                                                           ref.pose[None]), 0, atol=1e-9)
+
+
+def test_the_reference_defines_the_assembly_mode():
+    """From a reference in the other assembly mode Newton finds the other closed form."""
+    robot = pmcalib.load_robot("fivebar")
+    mech = robot.mechanism
+    p, q, _, asm = configurations("fivebar", np.random.default_rng(8), n=50)
+    x_ref = robot.workspace.mean(axis=1)
+    q_ref = mech.inverse_kinematics(p, x_ref[None], np.array(robot.working, float))
+    flipped = mech.forward_kinematics(p, q_ref, -asm)[0]
+    sol = kinematics.solve_forward(mech, p, q, reference=Configuration(q_ref[0], flipped),
+                                   method="newton")
+    expected = mech.forward_kinematics(p, q, -asm)
+    ok = sol.ok & np.isfinite(expected).all(axis=1)
+    assert ok.sum() > 10
+    np.testing.assert_allclose(sol.values[ok], expected[ok], atol=1e-9)
+
+
+def test_a_path_through_a_singularity_is_reported_not_a_wrong_branch():
+    """prrr: joints on the far side of a type-II singularity from the reference."""
+    robot = pmcalib.default_robot()
+    mech = robot.mechanism
+    p = robot.nominal
+    rng = np.random.default_rng(9)
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    q = rng.uniform(lo, hi, size=(600, 2))
+    sol = kinematics.solve_forward(robot, p, q, method="newton")
+    mine = mech.forward_kinematics(p, q, robot.assembly_arg)
+    ok = sol.ok
+    assert ok.any() and (~ok).any()
+    # solved rows agree with the robot's assembly mode ...
+    np.testing.assert_allclose(sol.values[ok], mine[ok], atol=1e-8)
+    # ... and joints at which the loop does not close fail
+    assert not ok[~np.isfinite(mine).all(axis=1)].any()
+    assert kinematics.STATUS_TEXT[kinematics.BRANCH_CHANGE] in sol.failures()
+    assert "not solved" in sol.message()
+
+
+def test_non_finite_rows_are_reported_as_invalid():
+    robot = pmcalib.load_robot("rpr3")
+    ref = kinematics.reference_configuration(robot)
+    q = np.tile(ref.joints, (3, 1))
+    q[1, 0] = np.nan
+    sol = kinematics.solve_forward(robot, robot.nominal, q)
+    assert list(sol.status) == [kinematics.OK, kinematics.INVALID_INPUT, kinematics.OK]
+
+
+def test_newton_without_a_reference_is_refused():
+    mech = pmcalib.mechanism("rpr3")
+    with pytest.raises(KinematicsError, match="reference configuration is needed"):
+        kinematics.forward_kinematics(mech, np.zeros(15), np.zeros((1, 3)))
+    with pytest.raises(KinematicsError, match="no closed-form forward_kinematics"):
+        kinematics.forward_kinematics(mech, np.zeros(15), np.zeros((1, 3)), method="closed")
+
+
+def test_robot_file_without_reference_pose_is_refused(tmp_path):
+    text = (pmcalib.robot.resources.files("pmcalib") / "robots" / "rpr3.toml").read_text()
+    lines = [ln for ln in text.splitlines() if not ln.startswith("reference_pose")]
+    path = tmp_path / "bad.toml"
+    path.write_text("\n".join(lines))
+    with pytest.raises(pmcalib.InputError, match="missing 'reference_pose'.*x, y, phi"):
+        pmcalib.load_robot(path)
+    path.write_text(text.replace("reference_pose = { x = 0.0,", "reference_pose = { q = 0.0,"))
+    with pytest.raises(pmcalib.InputError, match="names 'q'"):
+        pmcalib.load_robot(path)
+
+
+def test_angle_noise_is_scaled_with_the_length_noise():
+    robot = pmcalib.load_robot("rpr3")
+    np.testing.assert_allclose(robot.pose_noise_std(), [0.05, 0.05, 0.0005])
+    np.testing.assert_allclose(robot.pose_noise_std(0.1), [0.1, 0.1, 0.001])
+    np.testing.assert_array_equal(robot.pose_noise_std(0.0), 0.0)
