@@ -54,11 +54,13 @@ MAX_STEP = {"mm": 5.0, "rad": 0.05}
 #: Newton stops when every |Δu| <= XTOL · (1 + |u|).
 XTOL = 1e-11
 MAX_NEWTON = 20
+#: Newton iterations allowed at each continuation step (the prediction is close).
+MAX_CORRECTOR = 8
 #: Inverse condition number (rows and columns equilibrated) below which ∂f/∂u is singular.
 SINGULAR_TOLERANCE = 1e-9
 #: Each retry of failing rows uses this many times more continuation steps.
 REFINE = 4
-RETRIES = 2
+RETRIES = 1
 
 
 class KinematicsError(PmcalibError):
@@ -314,8 +316,9 @@ def _solve(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]
     ok = np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
     out = np.full(b.shape, np.nan)
     if ok.any():
-        _, rcond = _health(a[ok])
-        good = rcond > SINGULAR_TOLERANCE
+        # |det| of the equilibrated matrix: 1 when orthogonal, 0 when singular (cheaper
+        # than the singular values, which each continuation step checks once)
+        good = np.abs(np.linalg.det(_equilibrated(a[ok]))) > SINGULAR_TOLERANCE
         idx = np.flatnonzero(ok)[good]
         if len(idx):
             out[idx] = np.linalg.solve(a[idx], b[idx][..., None])[..., 0]
@@ -323,15 +326,20 @@ def _solve(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]
     return out, ok
 
 
-def _newton(mech: Mechanism, p, known: str, k, u0, system: _System | None = None):
-    """Newton on u at fixed k for every row; returns (u, converged, singular)."""
+def _newton(mech: Mechanism, p, known: str, k, u0, system: _System | None = None,
+            max_iter: int = MAX_NEWTON):
+    """Newton on u at fixed k for every row; returns (u, converged, singular).
+
+    A row stops as not converged once its step grows twice in a row."""
     sys_ = system if system is not None else _System(mech, p, known)
     u = np.array(u0, dtype=np.float64)
     n = len(u)
     converged = np.zeros(n, dtype=bool)
     singular = np.zeros(n, dtype=bool)
     active = np.isfinite(u).all(axis=1) & np.isfinite(k).all(axis=1)
-    for _ in range(MAX_NEWTON):
+    last = np.full(n, np.inf)
+    growing = np.zeros(n, dtype=np.int64)
+    for _ in range(max_iter):
         idx = np.flatnonzero(active)
         if len(idx) == 0:
             break
@@ -344,6 +352,10 @@ def _newton(mech: Mechanism, p, known: str, k, u0, system: _System | None = None
         done = (np.abs(du) <= XTOL * (1.0 + np.abs(u[idx]))).all(axis=1)
         converged[idx[done]] = True
         active[idx[done]] = False
+        size = np.abs(du).max(axis=1)
+        growing[idx] = np.where(size > last[idx], growing[idx] + 1, 0)
+        last[idx] = size
+        active[idx[growing[idx] >= 2]] = False
     return u, converged, singular
 
 
@@ -401,7 +413,7 @@ def _track(system: _System, k0, u0, sign0, k1, count):
         k_next = np.where(count[idx, None] == s, k1[idx], ki + dk[idx])
         u_pred = ui + np.where(ok[:, None], du, 0.0)
         u_new, conv, sing = _newton(system.mech, system.p, system.known, k_next, u_pred,
-                                    system)
+                                    system, MAX_CORRECTOR)
         fail = ~conv
         code[idx[fail & sing]] = SINGULAR
         code[idx[fail & ~sing]] = NO_CONVERGENCE
