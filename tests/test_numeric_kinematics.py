@@ -166,3 +166,23 @@ def test_angle_noise_is_scaled_with_the_length_noise():
     np.testing.assert_allclose(robot.pose_noise_std(), [0.05, 0.05, 0.0005])
     np.testing.assert_allclose(robot.pose_noise_std(0.1), [0.1, 0.1, 0.001])
     np.testing.assert_array_equal(robot.pose_noise_std(0.0), 0.0)
+
+
+def test_a_singular_reference_is_refused():
+    """prrr: X on the line through O1 and O2 is a type-II singularity."""
+    robot = pmcalib.default_robot()
+    mech = robot.mechanism
+    p = robot.nominal
+    q = np.array([[60.0, 0.3]])
+    pts = dict(zip(mech.DRAWING_POINTS, mech.drawing_points(p, q, np.zeros((1, 2)))[0],
+                   strict=True))
+    o1, o2 = pts["O1"], pts["O2"]
+    u = (o2 - o1) / np.linalg.norm(o2 - o1)
+    l21 = p[mech.params.index("l21")]
+    x = o1 - l21 * u  # l21 from O1, on the line O1O2, on the side away from O2
+    l22 = np.linalg.norm(x - o2)
+    p = p.copy()
+    p[mech.params.index("l22")] = l22
+    with pytest.raises(KinematicsError, match="singular"):
+        kinematics.forward_kinematics(mech, p, q, reference=Configuration(q[0], x),
+                                      method="newton")

@@ -56,7 +56,8 @@ XTOL = 1e-11
 MAX_NEWTON = 20
 #: Newton iterations allowed at each continuation step (the prediction is close).
 MAX_CORRECTOR = 8
-#: Inverse condition number (rows and columns equilibrated) below which ∂f/∂u is singular.
+#: ∂f/∂u, rows and columns equilibrated, counts as singular when its inverse condition
+#: number (checked once per continuation step) or, inside Newton, |det| is below this.
 SINGULAR_TOLERANCE = 1e-9
 #: Each retry of failing rows uses this many times more continuation steps.
 REFINE = 4
@@ -368,11 +369,14 @@ def _continue(mech: Mechanism, p, known: str, k_target, ref: Configuration,
     steps = {**MAX_STEP, **(max_step or {})}
     limit = np.array([steps.get(mech.units[n], 1.0) for n in k_names])
     # the reference itself, made exact for these parameters
-    u_ref, conv, _ = _newton(mech, p, known, k0[None], u0[None], system)
-    if not conv[0]:
+    u_ref, conv, singular = _newton(mech, p, known, k0[None], u0[None], system)
+    if not conv[0] and not singular[0]:
         raise KinematicsError(f"the reference configuration does not close the loop of "
                               f"{mech.name} for these parameters")
-    sign_ref, _ = _health(system.ju(k0[None], u_ref))
+    sign_ref, rcond_ref = _health(system.ju(k0[None], u_ref))
+    if singular[0] or rcond_ref[0] <= SINGULAR_TOLERANCE:
+        raise KinematicsError(f"the reference configuration of {mech.name} is singular: it "
+                              "cannot define a branch; choose one away from singularities")
 
     n = len(k_target)
     values = np.full((n, len(system.unknown_names)), np.nan)
