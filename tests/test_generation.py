@@ -46,12 +46,15 @@ def test_generated_headers_have_banner_and_no_versions():
 
 
 def test_generated_modules_import_without_sympy():
-    code = ("import sys, pmcalib, pmcalib.generated.prrr as m; "
+    code = ("import sys, importlib, pmcalib, pmcalib.kinematics; "
+            "ms = [importlib.import_module('pmcalib.generated.' + n) "
+            "for n in pmcalib.available()]; "
             "assert 'sympy' not in sys.modules and 'matplotlib' not in sys.modules, "
-            "[k for k in sys.modules if k.startswith(('sympy', 'matplotlib'))]; print(m.PARAMS)")
+            "[k for k in sys.modules if k.startswith(('sympy', 'matplotlib'))]; "
+            "print([m.PARAMS[0] for m in ms])")
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                          text=True)
-    assert "l21" in out.stdout
+    assert "l21" in out.stdout and "A1x" in out.stdout
 
 
 def _prrr():
