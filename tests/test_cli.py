@@ -239,3 +239,16 @@ def test_run_failure_leaves_no_output(tmp_path, capsys):
     code = main(["run", "--robot", str(robot), "--out", str(out)])
     assert code in (1, 2)
     assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.parametrize("name", [n for n in pmcalib.builtin_robots() if n != "prrr"])
+def test_run_every_builtin_robot(tmp_path, name):
+    """Every built-in virtual robot runs end to end and validates below the noise level."""
+    out = tmp_path / name
+    assert main(["run", "--robot", name, "--out", str(out)]) == 0
+    doc = json.loads((out / "result.json").read_text())
+    robot = pmcalib.load_robot(name)
+    assert doc["converged"]
+    assert doc["validation"]["after"]["rms"] < robot.noise_std
+    assert doc["validation"]["after"]["rms"] < doc["validation"]["before"]["rms"] / 5
+    assert (out / "fig1_points.png").read_bytes().startswith(PNG)

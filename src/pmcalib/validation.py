@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import InputError
+from pmcalib.kinematics import forward_kinematics, inverse_kinematics
 from pmcalib.robot import Robot
 from pmcalib.selection import grid, usable
 
@@ -86,14 +87,12 @@ def validate_virtual(robot: Robot, calibrated: npt.ArrayLike,
     if robot.true is None:
         raise InputError(f"{robot.source}: not a virtual robot (no [true] section); validate "
                          "against held-out measurements instead")
-    mech = robot.mechanism
     x = np.asarray(poses, dtype=np.float64)
     mm = _length_columns(robot)
-    working = np.array(robot.working, dtype=np.float64)
 
     def error(p):
-        q = mech.inverse_kinematics(p, x, working)
-        reached = mech.forward_kinematics(robot.true, q, robot.assembly_arg)
+        q = inverse_kinematics(robot, p, x)
+        reached = forward_kinematics(robot, robot.true, q)
         return np.linalg.norm((reached - x)[:, mm], axis=1)
 
     before, after = error(robot.nominal), error(np.asarray(calibrated, dtype=np.float64))
@@ -106,13 +105,12 @@ def validate_virtual(robot: Robot, calibrated: npt.ArrayLike,
 def validate_measured(robot: Robot, calibrated: npt.ArrayLike, joints: npt.ArrayLike,
                       poses: npt.ArrayLike) -> Validation:
     """Errors of the poses predicted from held-out joint readings against the measured ones."""
-    mech = robot.mechanism
     q = np.asarray(joints, dtype=np.float64)
     x = np.asarray(poses, dtype=np.float64)
     mm = _length_columns(robot)
 
     def error(p):
-        predicted = mech.forward_kinematics(p, q, robot.assembly_arg)
+        predicted = forward_kinematics(robot, p, q)
         return np.linalg.norm((predicted - x)[:, mm], axis=1)
 
     before, after = error(robot.nominal), error(np.asarray(calibrated, dtype=np.float64))
