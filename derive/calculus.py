@@ -418,3 +418,131 @@ def verify(mech: Mechanism, tolerance: float = 1e-12) -> list[Verification]:
         n, trips = numeric[label]
         result.append(Verification(label, tuple(shown), tuple(left), n, trips, tolerance))
     return result
+
+
+# --- Readable forms -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Difference:
+    """A difference such as ``x - O1x`` that a constraint squares, kept as one symbol.
+
+    ``symbol`` prints as ``(x - O1x)``; ``latex`` is its LaTeX; ``expr`` is what it stands for.
+    """
+
+    symbol: sp.Symbol
+    expr: sp.Expr
+    latex: str
+
+
+def differences(constraint: sp.Expr, latex_names: dict[sp.Symbol, str]) -> list[Difference]:
+    """The differences squared in ``constraint`` (``(x - O1x)**2`` gives ``x - O1x``)."""
+    bases = sorted({p.base for p in sp.preorder_traversal(constraint)
+                    if isinstance(p, sp.Pow) and p.exp == 2 and isinstance(p.base, sp.Add)},
+                   key=sp.default_sort_key)
+    found = []
+    for b in bases:
+        terms = sorted(sp.Add.make_args(b), key=lambda t: (t.could_extract_minus_sign(),
+                                                            sp.default_sort_key(t)))
+        text, tex = "", ""
+        for i, t in enumerate(terms):
+            neg = t.could_extract_minus_sign()
+            mag = -t if neg else t
+            sign = (" - " if neg else " + ") if i else ("-" if neg else "")
+            text += sign + sp.sstr(mag)
+            tex += sign + sp.latex(mag, symbol_names=latex_names)
+        found.append(Difference(sp.Symbol(f"({text})", real=True), b, rf"\left({tex}\right)"))
+    return found
+
+
+def readable(expr: sp.Expr, diffs: Sequence[Difference]) -> sp.Expr:
+    """``expr`` rewritten in the differences a constraint squares, where that is shorter.
+
+    ``2*d1*(O1y*cos(g) + x*sin(g) - O1x*sin(g) - y*cos(g))`` becomes
+    ``2*d1*((x - O1x)*sin(g) - (y - O1y)*cos(g))``.  One symbol of each
+    difference (an intermediate where possible) is solved for, so the result
+    is exactly ``expr`` once each difference symbol is replaced by what it
+    stands for; the rewriting is kept only if it is no longer than ``expr``.
+    """
+    if expr.is_Number or not diffs:
+        return expr
+    solve: dict[sp.Symbol, sp.Expr] = {}
+    back: dict[sp.Symbol, sp.Expr] = {}
+    for d in diffs:
+        choices = sorted((s for s in d.expr.free_symbols if s not in solve
+                          and d.expr.coeff(s) in (1, -1)),
+                         key=lambda s: (not s.name[:1].isupper(), s.name))
+        if not choices:
+            continue
+        s = choices[0]
+        c = d.expr.coeff(s)
+        solve[s] = (d.symbol - (d.expr - c * s)) / c
+        back[d.symbol] = d.expr
+    if not solve:
+        return expr
+    new = sp.factor_terms(sp.expand(expr.xreplace(solve)))
+    if sp.expand(new.xreplace(back) - expr) != 0:  # pragma: no cover - a safety net
+        return expr
+    return new if sp.count_ops(new) <= sp.count_ops(expr) else expr
+
+
+# --- Structural identifiability ---------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Unseparable:
+    """Parameters that enter the constraints only through fewer derived constants.
+
+    Under a data pattern (some joints never move), the intermediates in
+    ``constants`` take one value for every pose; the parameters ``params``
+    reach the constraints only through them, so the moves ``directions`` (each
+    a parameter → rate mapping, symbolic) change no residual.
+    """
+
+    constants: tuple[sp.Symbol, ...]
+    params: tuple[Quantity, ...]
+    directions: tuple[dict[sp.Symbol, sp.Expr], ...]
+
+
+def unseparable(mech: Mechanism, fixed: Sequence[Quantity]) -> Unseparable | None:
+    """The parameter moves invisible to the constraints when the ``fixed`` joints never move.
+
+    Pose coordinates and the other joints vary from pose to pose; an
+    intermediate that depends on parameters and fixed joints only is then a
+    constant.  Parameters seen by the constraints only through such constants
+    can move along the null space of ∂(constants)/∂(parameters) unnoticed.
+    Returns None when there is no such move.
+    """
+    params = {q.symbol for q in mech.params}
+    still = params | {q.symbol for q in fixed}
+    constants, others = [], []
+    for s in mech.intermediates:
+        full = expand_steps(s.expr, mech.intermediates)
+        if full.free_symbols <= still and full.free_symbols & params:
+            constants.append((s, full))
+        else:
+            others.append(s)
+    if not constants:
+        return None
+    direct = set()
+    for c in mech.constraints:
+        direct |= expand_steps(c.expr, others).free_symbols
+    hidden = [q for q in mech.params
+              if q.symbol not in direct and any(q.symbol in f.free_symbols
+                                                for _, f in constants)]
+    if not hidden:
+        return None
+    # columns last parameter first, so that the free variables of the null space (each
+    # set to 1 in turn) are the earliest parameters (lengths, angles) and the later ones
+    # (base points) absorb them
+    order = hidden[::-1]
+    jac = sp.Matrix([[sp.diff(f, q.symbol) for q in order] for _, f in constants])
+    null = jac.nullspace(simplify=True)
+    if not null:
+        return None
+    directions = tuple(
+        {q.symbol: e for q, e in ((q, sp.simplify(v[order.index(q)])) for q in hidden) if e != 0}
+        for v in reversed(null)
+    )
+    used = [s.symbol for s, f in constants if any(q.symbol in f.free_symbols for q in hidden)]
+    return Unseparable(tuple(used), tuple(hidden), directions)

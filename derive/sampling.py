@@ -1,0 +1,171 @@
+"""Random valid configurations of a mechanism, straight from its derivation.
+
+A configuration is a parameter vector, joints and a pose at which every
+loop-closure constraint vanishes, away from type-II singularities.  The
+document (structural identifiability, the figure) and ``pmcalib audit``
+(counterexamples) use these; nothing here knows any particular mechanism.
+
+Parameters are drawn near their references (``Quantity.reference`` ±
+``spread``), joints in their ``sample_range``; the pose comes from the closed
+forward kinematics where there is one, otherwise from damped Newton steps on
+the constraints started at random poses.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+import sympy as sp
+
+from derive.calculus import GenerationError, expand_steps
+from derive.model import Mechanism
+
+Array = npt.NDArray[np.float64]
+
+
+def _columns(fn, args: Sequence[Array], n: int, shape: tuple[int, ...]) -> Array:
+    """Call a lambdified function of arrays and broadcast every entry to ``n`` rows."""
+    raw = fn(*args)
+    out = np.empty((n, *shape))
+    for index in itertools.product(*(range(k) for k in shape)):
+        value = raw
+        for i in index:
+            value = value[i]
+        out[(slice(None), *index)] = np.broadcast_to(np.asarray(value, dtype=np.float64), n)
+    return out
+
+
+class Sampler:
+    """Numerical versions of one mechanism's constraints, Jacobians and kinematics."""
+
+    def __init__(self, mech: Mechanism) -> None:
+        self.mech = mech
+        self.params = [q.symbol for q in mech.params]
+        self.joints = [q.symbol for q in mech.joints]
+        self.pose = [q.symbol for q in mech.pose]
+        args = self.params + self.joints + self.pose
+        f = [expand_steps(c.expr, mech.intermediates) for c in mech.constraints]
+        self.m = len(f)
+        self._f = sp.lambdify(args, f, modules="numpy")
+        self._jx = sp.lambdify(args, [[sp.diff(e, s) for s in self.pose] for e in f],
+                               modules="numpy")
+        self._jp = sp.lambdify(args, [[sp.diff(e, s) for s in self.params] for e in f],
+                               modules="numpy")
+        self._fk = None
+        form = mech.forward_kinematics
+        if form is not None:
+            outs = [expand_steps(form.outputs[s], form.steps) for s in self.pose]
+            modes = [m.symbol for m in form.modes]
+            self._fk = sp.lambdify(self.params + self.joints + modes, outs, modules="numpy")
+            self._fk_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
+
+    # --- evaluation (rows are configurations) ---------------------------------------
+
+    def _args(self, p: Array, q: Array, x: Array) -> list[Array]:
+        n = len(q)
+        p = np.broadcast_to(p, (n, len(self.params)))
+        return [p[:, i] for i in range(p.shape[1])] + [q[:, i] for i in range(q.shape[1])] + [
+            x[:, i] for i in range(x.shape[1])]
+
+    def constraints(self, p: Array, q: Array, x: Array) -> Array:
+        return _columns(self._f, self._args(p, q, x), len(q), (self.m,))
+
+    def jacobian_pose(self, p: Array, q: Array, x: Array) -> Array:
+        return _columns(self._jx, self._args(p, q, x), len(q), (self.m, len(self.pose)))
+
+    def jacobian_params(self, p: Array, q: Array, x: Array) -> Array:
+        return _columns(self._jp, self._args(p, q, x), len(q), (self.m, len(self.params)))
+
+    # --- drawing configurations -----------------------------------------------------
+
+    def random_params(self, rng: np.random.Generator) -> Array:
+        """Parameters near their references (reference ± spread)."""
+        return np.array([q.reference + q.spread * rng.uniform(-1, 1)
+                         for q in self.mech.params])
+
+    def random_joints(self, rng: np.random.Generator, n: int,
+                      fixed: dict[int, float] | None = None) -> Array:
+        cols = []
+        for i, j in enumerate(self.mech.joints):
+            if fixed and i in fixed:
+                cols.append(np.full(n, fixed[i]))
+                continue
+            if j.sample_range is None:
+                raise GenerationError(f"{self.mech.name}: joint {j.name} has no sample_range")
+            cols.append(rng.uniform(*j.sample_range, size=n))
+        return np.stack(cols, axis=1)
+
+    def _solve_pose(self, p: Array, q: Array, rng: np.random.Generator) -> Array:
+        """Poses closing the loop for joints ``q``: closed FK, else Newton from random starts."""
+        n = len(q)
+        if self._fk is not None:
+            candidates = []
+            for modes in self._fk_modes:
+                args = self._args(p, q, np.zeros((n, 0)))[: len(self.params) + len(self.joints)]
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    candidates.append(_columns(self._fk, [*args, *modes], n,
+                                               (len(self.pose),)))
+            x = np.stack(candidates, axis=1)  # (n, modes, pose)
+            pick = rng.integers(0, x.shape[1], size=n)
+            return x[np.arange(n), pick]
+        scale = max([abs(v.reference) for v in self.mech.params if v.unit == "mm"] + [1.0])
+        x = np.stack([rng.uniform(-np.pi, np.pi, n) if v.unit == "rad"
+                      else rng.uniform(-scale, scale, n) for v in self.mech.pose], axis=1)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            for _ in range(60):
+                f = self.constraints(p, q, x)
+                jx = self.jacobian_pose(p, q, x)
+                dx = np.full_like(x, np.nan)
+                ok = np.isfinite(f).all(axis=1) & np.isfinite(jx).all(axis=(1, 2))
+                if ok.any():
+                    dx[ok] = -(np.linalg.pinv(jx[ok]) @ f[ok][..., None])[..., 0]
+                x = x + np.clip(dx, -0.2 * scale, 0.2 * scale)
+        return x
+
+    def refine(self, p: Array, q: Array, x: Array, steps: int = 8) -> Array:
+        """Newton steps on the pose so that the constraints vanish for ``q`` (e.g. rounded)."""
+        x = np.array(x, dtype=np.float64)
+        for _ in range(steps):
+            f = self.constraints(p, q, x)
+            jx = self.jacobian_pose(p, q, x)
+            x = x - (np.linalg.pinv(jx) @ f[..., None])[..., 0]
+        return x
+
+    def poses(self, p: Array, n: int, rng: np.random.Generator, *,
+              fixed: dict[int, float] | None = None, margin: float = 0.05,
+              tolerance: float = 1e-9) -> tuple[Array, Array]:
+        """``n`` (joints, poses) closing the loop for parameters ``p``, away from singularities.
+
+        ``fixed`` holds joints (by index) at one value, to model data in which
+        that joint never moves.  ``margin`` is the smallest allowed inverse
+        condition number of the row-normalised ∂f/∂pose.
+        """
+        qs, xs = [], []
+        have = 0
+        for _ in range(50):
+            q = self.random_joints(rng, 8 * n, fixed)
+            x = self._solve_pose(p, q, rng)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ok = np.isfinite(x).all(axis=1)
+                f = self.constraints(p, q, x)
+                ok &= np.isfinite(f).all(axis=1)
+                ok &= (np.abs(np.where(ok[:, None], f, np.inf)) < tolerance * (
+                    1 + np.abs(x).max(axis=1, keepdims=True) ** 2)).all(axis=1)
+            if ok.any():
+                jx = self.jacobian_pose(p, q[ok], x[ok])
+                jx = jx / np.linalg.norm(jx, axis=2, keepdims=True)
+                s = np.linalg.svd(jx, compute_uv=False)
+                good = np.zeros(len(q), dtype=bool)
+                good[np.flatnonzero(ok)] = s[:, -1] / s[:, 0] > margin
+                qs.append(q[good])
+                xs.append(x[good])
+                have += int(good.sum())
+            if have >= n:
+                break
+        if have < n:
+            raise GenerationError(f"{self.mech.name}: could not find {n} valid random "
+                                  "configurations; check the joints' sample ranges")
+        return np.concatenate(qs)[:n], np.concatenate(xs)[:n]
