@@ -274,22 +274,33 @@ class Derivation:
         self.configurations: list[tuple[str, dict, bool]] = []
         letters = iter("ABCDEFGHIJKLMNOPQRSTUVWXYZ")
         ordered = [q.symbol for q in mech.inputs]
+        # the loop is closed to 30 digits: Newton steps on the pose in exact arithmetic
+        pose = [q.symbol for q in mech.pose]
+        f = sp.Matrix([calculus.expand_steps(c.expr, mech.intermediates)
+                       for c in mech.constraints])
+        jx = f.jacobian(pose)
         for _ in range(VALID // 2):
             p = np.round(sampler.random_params(rng), 3)
             q, x = sampler.poses(p, 2, rng)
             q = np.round(q, 3)
-            x = np.round(sampler.refine(p, q, x), 6)
+            x = sampler.refine(p, q, x)
             for qi, xi in zip(q, x, strict=True):
-                values = [*p, *qi, *xi]
-                self.configurations.append((next(letters), dict(zip(ordered, values,
-                                                                    strict=True)), True))
+                fixed = {s: sp.Float(repr(float(v)), 30) for s, v in
+                         zip(ordered, [*p, *qi], strict=False)}
+                xs = sp.Matrix([sp.Float(float(v), 30) for v in xi])
+                for _ in range(3):
+                    at = {**fixed, **dict(zip(pose, xs, strict=True))}
+                    xs = xs - jx.xreplace(at).evalf(30).solve(f.xreplace(at).evalf(30))
+                    xs = xs.evalf(30)
+                values = {**fixed, **dict(zip(pose, xs, strict=True))}
+                self.configurations.append((next(letters), values, True))
         for _ in range(ARBITRARY):
             p = np.round(sampler.random_params(rng), 3)
             q = np.round(sampler.random_joints(rng, 1)[0], 3)
             x = np.round(rng.uniform(-100, 100, len(mech.pose)), 3)
-            values = [*p, *q, *x]
-            self.configurations.append((next(letters), dict(zip(ordered, values, strict=True)),
-                                        False))
+            values = {s: sp.Float(repr(float(v)), 30) for s, v in
+                      zip(ordered, [*p, *q, *x], strict=True)}
+            self.configurations.append((next(letters), values, False))
         self._sp = sp
 
     @property
@@ -341,9 +352,8 @@ class Derivation:
 
     def value(self, expr: Any, values: dict) -> complex:
         sp = self._sp
-        subs = {k: sp.Float(v, 30) for k, v in values.items()}
         try:
-            v = sp.N(expr.xreplace(subs), 30)
+            v = sp.N(expr.xreplace(values), 30)
             return complex(v)
         except (TypeError, ValueError, ZeroDivisionError):
             return complex(math.nan, 0)
