@@ -22,7 +22,7 @@ from pathlib import Path
 import jinja2
 import sympy as sp
 
-from derive import calculus, codegen
+from derive import calculus, codegen, document, figure
 from derive.calculus import GenerationError
 from derive.model import ClosedForm, Mechanism
 
@@ -256,9 +256,8 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         if form is not None and label in by_label
     ]
     return {
+        **document.context(mech, tex, partials, sparsity),
         "closed_forms": closed_forms,
-        "derivations": {g: [_derivation_row(mech, tex, row) for row in partials[g]]
-                        for g in groups},
         "mech": mech,
         "tex": tex,
         "functions": functions,
@@ -269,35 +268,6 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         "verifications": verifications,
         "angles": [q.name for q in mech.inputs if q.unit == "rad"],
     }
-
-
-def _derivation_row(mech: Mechanism, tex: Latex, row: list[calculus.Partial]) -> dict:
-    """The LaTeX lines of each nonzero partial of one constraint, and its zero entries."""
-    names = {c.name: c.latex for c in mech.constraints}
-    nonzero, zero = [], []
-    for pt in row:
-        var = pt.variable.latex
-        if pt.is_zero:
-            zero.append(var)
-            continue
-        f = names[pt.constraint]
-        lhs = rf"\frac{{\partial {f}}}{{\partial {var}}}"
-        lines = []
-        if pt.chain:
-            symbolic = [rf"\frac{{\partial {f}}}{{\partial {tex(o)}}}"
-                        rf"\frac{{\partial {tex(o)}}}{{\partial {var}}}" for o, _, _ in pt.chain]
-            values = [tex.factor(outer) if inner == 1 else
-                      rf"{tex.factor(outer)}\,{tex.factor(inner)}" for _, outer, inner in pt.chain]
-            if pt.direct != 0:
-                symbolic.insert(0, rf"\left.{lhs}\right|_{{\text{{direct}}}}")
-                values.insert(0, tex.factor(pt.direct))
-            lines.append(f"{lhs} &= " + " + ".join(symbolic))
-            lines.append("&= " + " + ".join(values))
-            lines.append(f"&= {tex(pt.result)}")
-        else:
-            lines.append(f"{lhs} &= {tex(pt.result)}")
-        nonzero.append(lines)
-    return {"nonzero": nonzero, "zero": zero}
 
 
 def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[Path]:
@@ -315,6 +285,8 @@ def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[
             path = out / f"{mech.name}{suffix}"
             path.write_text(text, encoding="utf-8", newline="\n")
             written.append(path)
+        if ctx["figure"] is not None:
+            written.append(figure.write(mech, ctx["tex"], out / ctx["figure"]))
         names.append(mech.name)
     init = env.get_template("__init__.py.jinja").render(names=names, input_hash=digest)
     (out / "__init__.py").write_text(init, encoding="utf-8", newline="\n")
@@ -327,11 +299,16 @@ def check(target: Path) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         fresh = render(discover(), Path(tmp))
         fresh_names = {p.name for p in fresh}
-        committed = {p.name for p in target.glob("*") if p.suffix in (".py", ".md")}
+        committed = {p.name for p in target.glob("*") if p.suffix in (".py", ".md", ".png")}
         problems = 0
         for name in sorted(fresh_names | committed):
             new = Path(tmp) / name
             old = target / name
+            if name.endswith(".png"):  # figures: byte for byte
+                if not (old.exists() and new.exists() and old.read_bytes() == new.read_bytes()):
+                    problems += 1
+                    print(f"{target.name}/{name}: figure differs from the regenerated one")
+                continue
             a = old.read_text(encoding="utf-8").splitlines(keepends=True) if old.exists() else []
             b = new.read_text(encoding="utf-8").splitlines(keepends=True) if new.exists() else []
             if a != b:

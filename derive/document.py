@@ -1,0 +1,297 @@
+"""The teaching parts of the derivation document, for any mechanism.
+
+:func:`context` adds to the template context of ``mechanism.md.jinja``:
+
+* ``points``: the vector loop grouped into points (``O1 = (O1x, O1y)``);
+* ``lessons``: per constraint, how it follows from the loop (a distance
+  between two points is recognised and explained), and its expanded form;
+* ``derivations``: every partial derivative through the chain rule, written in
+  the differences the constraint squares (``-2 (x - O1x)``) where that reads
+  better;
+* ``blocks``: the independent groups of constraints and parameters (why the
+  identification Jacobian is sparse);
+* ``identifiability``: the generic rank of the identification Jacobian at
+  random configurations, for all joints moving and for each joint held still,
+  with the parameter moves the data cannot see, in words.
+
+Each formula is emitted with its SymPy text in an HTML comment
+(``<!-- check: jacobian_params[0, 3] = ... -->``, ``<!-- define: O1x = ... -->``)
+so that a test can evaluate the document against the generated code.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+
+import numpy as np
+import sympy as sp
+
+from derive import calculus
+from derive.model import Mechanism, Quantity
+from derive.sampling import Sampler
+
+RANK_TOLERANCE = 1e-8  # singular values below this (relative) count as zero
+IDENTIFIABILITY_SEED = 20211209
+PARAMETER_SETS = 3  # random parameter sets per data pattern
+POSES = 30  # random poses per parameter set
+
+
+def check(target: str, expr: sp.Expr) -> str:
+    """The HTML comment a test reads: ``target = expr`` in SymPy's notation."""
+    return f"<!-- check: {target} = {sp.sstr(expr)} -->"
+
+
+def define(symbol: sp.Symbol, expr: sp.Expr) -> str:
+    return f"<!-- define: {symbol.name} = {sp.sstr(expr)} -->"
+
+
+def point_latex(name: str) -> str:
+    """``O1`` -> ``O_{1}``, ``X`` -> ``X``."""
+    m = re.fullmatch(r"([A-Za-z]+)(\d*)", name)
+    if m is None or not m.group(2):
+        return name
+    return f"{m.group(1)}_{{{m.group(2)}}}"
+
+
+def points(mech: Mechanism, tex) -> list[dict]:
+    """Intermediates grouped into points: consecutive steps ``<name>x``, ``<name>y``."""
+    steps = list(mech.intermediates)
+    out, i = [], 0
+    while i < len(steps):
+        s = steps[i]
+        group = [s]
+        head = s.symbol.name[:-1]
+        if s.symbol.name.endswith("x"):
+            j = i + 1
+            for axis in "yz":
+                if j < len(steps) and steps[j].symbol.name == head + axis:
+                    group.append(steps[j])
+                    j += 1
+        if len(group) == 1:
+            head = s.symbol.name
+        comment = re.sub(r"\s*\((x|y|z)\)$", "", group[0].comment)
+        out.append({
+            "name": head,
+            "latex": point_latex(head) if len(group) > 1 else s.latex,
+            "vector": len(group) > 1,
+            "coordinates": [g.latex for g in group],
+            "entries": [tex(g.expr) for g in group],
+            "comment": comment,
+            "defines": [define(g.symbol, g.expr) for g in group],
+        })
+        i += len(group)
+    return out
+
+
+def _point_name(mech: Mechanism, coords: Sequence[sp.Expr]) -> str | None:
+    if mech.drawing is not None:
+        for name, xy in mech.drawing.points.items():
+            if tuple(xy) == tuple(coords):
+                return name
+    return None
+
+
+def distance_form(mech: Mechanism, expr: sp.Expr):
+    """``(a, b, L)`` if ``expr`` is ``|a - b|² - L²`` for points a, b; else None."""
+    squares, rest = [], []
+    for t in sp.Add.make_args(expr):
+        if isinstance(t, sp.Pow) and t.exp == 2 and isinstance(t.base, sp.Add):
+            squares.append(t.base)
+        else:
+            rest.append(t)
+    if len(rest) != 1 or len(squares) < 2:
+        return None
+    square = -rest[0]
+    if not (isinstance(square, sp.Pow) and square.exp == 2):
+        return None
+    length = square.base
+    a, b = [], []
+    for base in squares:
+        terms = sp.Add.make_args(base)
+        pos = [t for t in terms if not t.could_extract_minus_sign()]
+        neg = [-t for t in terms if t.could_extract_minus_sign()]
+        if len(pos) != 1 or len(neg) != 1:
+            return None
+        a.append(pos[0])
+        b.append(neg[0])
+    return tuple(a), tuple(b), length
+
+
+def lessons(mech: Mechanism, tex) -> list[dict]:
+    """Per constraint: what it says about the loop, and the constraint written out."""
+    out = []
+    for i, c in enumerate(mech.constraints):
+        form = distance_form(mech, c.expr)
+        item = {"constraint": c, "distance": None,
+                "expanded": tex(calculus.expand_steps(c.expr, mech.intermediates)),
+                "check": check(f"constraints[{i}]", c.expr)}
+        if form is not None:
+            a, b, length = form
+
+            def label(coords):
+                name = _point_name(mech, coords)
+                inner = ", ".join(tex(v) for v in coords)
+                return (rf"{point_latex(name)} = ({inner})" if name else f"({inner})",
+                        point_latex(name) if name else f"({inner})")
+
+            (a_full, a_short), (b_full, b_short) = label(a), label(b)
+            item["distance"] = {
+                "a": a_full, "b": b_full, "a_short": a_short, "b_short": b_short,
+                "length": tex(length), "dimension": len(a),
+                "components": [f"{tex(ai)} - {tex(bi)}" for ai, bi in zip(a, b, strict=True)],
+            }
+        out.append(item)
+    return out
+
+
+def derivations(mech: Mechanism, tex, partials: dict[str, list[list[calculus.Partial]]],
+                ) -> dict[str, list[dict]]:
+    """The LaTeX lines of each partial derivative, and its check comment, per group."""
+    names = {c.name: c.latex for c in mech.constraints}
+    diffs = {c.name: calculus.differences(c.expr, tex.names) for c in mech.constraints}
+    for ds in diffs.values():
+        for d in ds:
+            tex.names[d.symbol] = d.latex
+    result = {}
+    for group, rows in partials.items():
+        out = []
+        for i, row in enumerate(rows):
+            nonzero, zero, zero_checks = [], [], []
+            for j, pt in enumerate(row):
+                var = pt.variable.latex
+                target = f"jacobian_{group}[{i}, {j}]"
+                if pt.is_zero:
+                    zero.append(var)
+                    zero_checks.append(check(target, sp.Integer(0)))
+                    continue
+                ds = diffs[pt.constraint]
+                f = names[pt.constraint]
+                lhs = rf"\frac{{\partial {f}}}{{\partial {var}}}"
+                final = calculus.readable(pt.result, ds)
+                lines = []
+                if pt.chain:
+                    symbolic = [rf"\frac{{\partial {f}}}{{\partial {tex(o)}}}"
+                                rf"\frac{{\partial {tex(o)}}}{{\partial {var}}}"
+                                for o, _, _ in pt.chain]
+                    values = []
+                    for _, outer, inner in pt.chain:
+                        o = tex.factor(calculus.readable(outer, ds))
+                        values.append(o if inner == 1 else rf"{o} \cdot {tex.factor(inner)}")
+                    if pt.direct != 0:
+                        symbolic.insert(0, rf"\left.{lhs}\right|_{{\text{{direct}}}}")
+                        values.insert(0, tex.factor(calculus.readable(pt.direct, ds)))
+                    lines.append(f"{lhs} &= " + " + ".join(symbolic))
+                    if len(pt.chain) > 1 or pt.direct != 0 or pt.chain[0][2] != 1:
+                        lines.append("&= " + " + ".join(values))
+                    lines.append(f"&= {tex(final)}")
+                else:
+                    lines.append(f"{lhs} &= {tex(final)}")
+                nonzero.append({"lines": lines, "check": check(target, final)})
+            out.append({"nonzero": nonzero, "zero": zero, "zero_checks": zero_checks})
+        result[group] = out
+    return result
+
+
+def blocks(mech: Mechanism, sparsity: list[list[int]]) -> list[dict]:
+    """Connected groups of constraints sharing parameters (each one least-squares problem)."""
+    groups: list[tuple[set[int], set[int]]] = []
+    for i, cols in enumerate(sparsity):
+        merged = ({i}, set(cols))
+        keep = []
+        for cons, params in groups:
+            if params & merged[1]:
+                merged = (merged[0] | cons, merged[1] | params)
+            else:
+                keep.append((cons, params))
+        groups = keep + [merged]
+    groups.sort(key=lambda g: min(g[0]))
+    return [{"constraints": [mech.constraints[i].latex for i in sorted(cons)],
+             "params": [mech.params[j].latex for j in sorted(params)]}
+            for cons, params in groups]
+
+
+# --- Structural identifiability ----------------------------------------------------------
+
+
+def _rank(sampler: Sampler, rng: np.random.Generator, fixed: dict[int, float] | None,
+          p: np.ndarray):
+    q, x = sampler.poses(p, POSES, rng, fixed=fixed)
+    jac = sampler.jacobian_params(p, q, x).reshape(-1, len(p))
+    norms = np.linalg.norm(jac, axis=0)
+    scaled = jac / np.where(norms > 0, norms, 1.0)
+    s = np.linalg.svd(scaled, compute_uv=False)
+    return int((s > RANK_TOLERANCE * s[0]).sum()), jac, q
+
+
+def identifiability(mech: Mechanism, tex) -> list[dict]:
+    """Generic rank of the identification Jacobian per data pattern, and what it cannot see."""
+    sampler = Sampler(mech)
+    rng = np.random.default_rng(IDENTIFIABILITY_SEED)
+    n = len(mech.params)
+    patterns: list[tuple[str, tuple[Quantity, ...]]] = [("every joint moves", ())]
+    patterns += [(f"${j.latex}$ never moves ({j.description})", (j,)) for j in mech.joints]
+    out = []
+    for label, fixed_joints in patterns:
+        ranks, residual = [], 0.0
+        lost = calculus.unseparable(mech, fixed_joints) if fixed_joints else None
+        if lost is None and not fixed_joints:
+            lost = calculus.unseparable(mech, ())
+        for _ in range(PARAMETER_SETS):
+            p = sampler.random_params(rng)
+            for attempt in range(20):  # a held joint may leave too few reachable poses
+                fixed = {mech.joints.index(j): float(rng.uniform(*j.sample_range))
+                         for j in fixed_joints}
+                try:
+                    rank, jac, q = _rank(sampler, rng, fixed, p)
+                    break
+                except calculus.GenerationError:
+                    if attempt == 19:
+                        raise
+            ranks.append(rank)
+            if lost is not None:
+                # the symbolic moves, at this configuration, must change no residual
+                values = {s.symbol: v for s, v in zip(mech.params, p, strict=True)}
+                values.update({mech.joints[i].symbol: v for i, v in fixed.items()})
+                for direction in lost.directions:
+                    vec = np.array([float(direction.get(s.symbol, 0).subs(values))
+                                    if direction.get(s.symbol, 0) != 0 else 0.0
+                                    for s in mech.params])
+                    change = np.linalg.norm(jac @ vec) / (np.linalg.norm(jac) *
+                                                          np.linalg.norm(vec))
+                    residual = max(residual, change)
+        rank = max(ranks)
+        item = {"label": label, "rank": rank, "n": n, "sets": PARAMETER_SETS, "poses": POSES,
+                "explained": False, "constants": [], "params": [], "directions": [],
+                "unexplained": []}
+        if rank < n:
+            if lost is not None and len(lost.directions) == n - rank and residual < 1e-9:
+                item["explained"] = True
+                item["constants"] = [tex(s) for s in lost.constants]
+                item["params"] = [q.latex for q in lost.params]
+                for direction in lost.directions:
+                    names = [q for q in lost.params if q.symbol in direction]
+                    item["directions"].append({
+                        "deltas": [rf"\delta {q.latex}" for q in names],
+                        "rates": [tex(direction[q.symbol]) for q in names],
+                    })
+            else:
+                item["unexplained"] = n - rank
+        out.append(item)
+    return out
+
+
+def context(mech: Mechanism, tex, partials, sparsity: list[list[int]]) -> dict:
+    """Everything the document template needs beyond the code's context."""
+    return {
+        "points": points(mech, tex),
+        "lessons": lessons(mech, tex),
+        "derivations": derivations(mech, tex, partials),
+        "blocks": blocks(mech, sparsity),
+        "identifiability": identifiability(mech, tex),
+        "figure": f"{mech.name}.png" if mech.drawing is not None else None,
+        "example_difference": next((d.latex for c in mech.constraints
+                                    for d in calculus.differences(c.expr, tex.names)), None),
+        "define": define,
+        "check": check,
+    }

@@ -1,0 +1,185 @@
+"""The mechanism figure of the derivation document, every symbol labelled.
+
+Drawn from the mechanism's ``Drawing`` (points and links) at one valid
+configuration, with matplotlib's Agg backend and without pyplot, so that the
+PNG is byte-for-byte the same on every run: fixed size and resolution, the
+fonts matplotlib ships, and no metadata that changes (``Software`` is
+dropped).  Labels are found generically:
+
+* a point whose coordinates are parameters is labelled with them
+  (``P_1 = (P_{1x}, P_{1y})``), the pose point with the pose coordinates;
+* a link whose vector is ``k·(cos φ, sin φ)`` is labelled with its length ``k``
+  and the angle ``φ`` is drawn at its start, one arc per term (``γ2``, then
+  ``θ2``), from a dashed horizontal;
+* a link two points of a distance constraint ``|a − b|² − L²`` is labelled L.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+import sympy as sp
+
+from derive.calculus import expand_steps
+from derive.document import distance_form, point_latex
+from derive.model import Mechanism
+from derive.sampling import Sampler
+
+SEED = 7
+ANGLE_SHOW = 2.0  # illustrative angles: reference + ANGLE_SHOW * spread, so each is visible
+
+
+def _configuration(mech: Mechanism) -> dict[sp.Symbol, float]:
+    """Reference parameters (angles moved so they show), the best-conditioned of a few poses."""
+    sampler = Sampler(mech)
+    p = np.array([q.reference + (ANGLE_SHOW * q.spread if q.unit == "rad" else 0.0)
+                  for q in mech.params])
+    rng = np.random.default_rng(SEED)
+    q, x = sampler.poses(p, 40, rng, margin=0.2)
+    # prefer poses where the joints sit well inside their sample ranges
+    lo = np.array([j.sample_range[0] for j in mech.joints])
+    hi = np.array([j.sample_range[1] for j in mech.joints])
+    centred = np.abs((q - lo) / (hi - lo) - 0.5).max(axis=1)
+    jx = sampler.jacobian_pose(p, q, x)
+    jx = jx / np.linalg.norm(jx, axis=2, keepdims=True)
+    s = np.linalg.svd(jx, compute_uv=False)
+    best = int(np.argmax(s[:, -1] / s[:, 0] - centred))
+    values = dict(zip((v.symbol for v in mech.params), p, strict=True))
+    values.update(zip((v.symbol for v in mech.joints), q[best], strict=True))
+    values.update(zip((v.symbol for v in mech.pose), x[best], strict=True))
+    return values
+
+
+def _polar(dx: sp.Expr, dy: sp.Expr):
+    """``(k, φ)`` when ``(dx, dy) == k·(cos φ, sin φ)``, else None."""
+    for f in sp.Mul.make_args(dx):
+        if isinstance(f, sp.cos):
+            phi = f.args[0]
+            k = sp.simplify(dx / f)
+            if sp.simplify(dy - k * sp.sin(phi)) == 0 and not k.has(sp.cos, sp.sin):
+                return k, phi
+    return None
+
+
+def draw(mech: Mechanism, tex) -> bytes:
+    """The PNG bytes of the labelled mechanism."""
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Arc
+
+    drawing = mech.drawing
+    values = _configuration(mech)
+    steps = mech.intermediates
+
+    def num(e: sp.Expr) -> float:
+        return float(expand_steps(sp.sympify(e), steps).xreplace(values))
+
+    pts = {n: np.array([num(px), num(py)]) for n, (px, py) in drawing.points.items()}
+    span = np.ptp(np.array(list(pts.values())), axis=0).max()
+    lengths = {}
+    for c in mech.constraints:
+        form = distance_form(mech, c.expr)
+        if form is not None:
+            a, b, length = form
+            names = [n for n, xy in drawing.points.items() if tuple(xy) in (a, b)]
+            if len(names) == 2:
+                lengths[frozenset(names)] = length
+    params = {q.symbol for q in mech.params}
+    pose = tuple(q.symbol for q in mech.pose)
+
+    with matplotlib.rc_context({"font.family": "DejaVu Sans", "mathtext.fontset": "dejavusans",
+                                "font.size": 11, "svg.hashsalt": "pmcalib"}):
+        fig = Figure(figsize=(7.0, 6.0), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        ax.set_aspect("equal")
+        ax.axis("off")
+        style = {"rail": dict(color="0.45", lw=6, solid_capstyle="butt", alpha=0.5),
+                 "link": dict(color="tab:blue", lw=3),
+                 "ground": dict(color="0.3", lw=2, ls=":")}
+        occupied: dict[str, list[float]] = {n: [] for n in pts}
+        for a, b, kind in drawing.links:
+            pa, pb = pts[a], pts[b]
+            if kind == "rail":
+                u = (pb - pa) / max(np.linalg.norm(pb - pa), 1e-9)
+                ext = np.array([pa - 0.15 * span * u, pb + 0.25 * span * u])
+                ax.plot(ext[:, 0], ext[:, 1], color="0.6", lw=1, ls="--")
+            ax.plot([pa[0], pb[0]], [pa[1], pb[1]], **style.get(kind, style["link"]))
+            occupied[a].append(math.atan2(*(pb - pa)[::-1]))
+            occupied[b].append(math.atan2(*(pa - pb)[::-1]))
+            ax_, ay_ = drawing.points[a]
+            bx_, by_ = drawing.points[b]
+            dx = expand_steps(sp.sympify(bx_ - ax_), steps)
+            dy = expand_steps(sp.sympify(by_ - ay_), steps)
+            polar = _polar(dx, dy)
+            label = None
+            if polar is not None:
+                k, phi = polar
+                label = tex(k)
+                # the angle, one arc per term, parameters (offsets) first
+                terms = sorted(sp.Add.make_args(phi), key=lambda t: (
+                    not (t.free_symbols <= params), sp.default_sort_key(t)))
+                r = 0.12 * span
+                ax.plot([pa[0], pa[0] + 1.6 * r], [pa[1], pa[1]], color="0.5", lw=0.8, ls="--")
+                start = 0.0
+                for n_arc, t in enumerate(terms):
+                    width = float(t.xreplace(values))
+                    lo_, hi_ = sorted((start, start + width))
+                    occupied[a] += list(np.linspace(lo_, hi_, 12)) + [0.0]
+                    rr = r * (1 + 0.35 * n_arc)
+                    ax.add_patch(Arc(tuple(pa), 2 * rr, 2 * rr, theta1=math.degrees(lo_),
+                                     theta2=math.degrees(hi_), color="tab:red", lw=1.2))
+                    mid = start + width / 2
+                    ax.annotate(f"${tex(t)}$", pa + (rr + 0.05 * span) * np.array(
+                        [math.cos(mid), math.sin(mid)]), color="tab:red", ha="center",
+                        va="center")
+                    start += width
+            elif frozenset((a, b)) in lengths:
+                label = tex(lengths[frozenset((a, b))])
+            if label is not None:
+                mid = (pa + pb) / 2
+                d = pb - pa
+                normal = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-9)
+                ax.annotate(f"${label}$", mid + 0.05 * span * normal, color="tab:blue",
+                            ha="center", va="center", fontsize=12)
+        for name, p in pts.items():
+            xy = tuple(drawing.points[name])
+            text = point_latex(name)
+            if all(s in params for s in xy) or xy == pose:
+                text += " = (" + ", ".join(tex(s) for s in xy) + ")"
+            ax.plot(*p, "o", color="k", ms=6, zorder=5)
+            # the label goes where no link or angle arc leaves the point
+            best = max((k * math.pi / 8 for k in range(16)),
+                       key=lambda t: min([abs((t - o + math.pi) % (2 * math.pi) - math.pi)
+                                          for o in occupied[name]] + [math.pi]))
+            c, s_ = math.cos(best), math.sin(best)
+            ax.annotate(f"${text}$", p, xytext=(14 * c, 14 * s_), textcoords="offset points",
+                        fontsize=12, zorder=6, ha="left" if c > 0.3 else "right" if c < -0.3
+                        else "center", va="bottom" if s_ > 0.3 else "top" if s_ < -0.3
+                        else "center")
+        # the world frame, in the corner of the picture furthest from every point
+        every = np.array(list(pts.values()))
+        lo_c, hi_c = every.min(axis=0) - 0.08 * span, every.max(axis=0) + 0.08 * span
+        corners = [np.array([cx, cy]) for cx in (lo_c[0], hi_c[0] - 0.15 * span)
+                   for cy in (lo_c[1], hi_c[1] - 0.15 * span)]
+        corner = max(corners, key=lambda c: np.linalg.norm(every - c, axis=1).min())
+        for axis, (ux, uy) in (("x", (1, 0)), ("y", (0, 1))):
+            ax.annotate("", corner + 0.12 * span * np.array([ux, uy]), corner,
+                        arrowprops=dict(arrowstyle="->", color="k", lw=1))
+            ax.annotate(f"${axis}$", corner + 0.15 * span * np.array([ux, uy]), ha="center",
+                        va="center")
+        ax.set_title(f"{mech.title}: the symbols of the derivation", fontsize=11)
+        ax.margins(0.12)
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", metadata={"Software": None})
+    return buffer.getvalue()
+
+
+def write(mech: Mechanism, tex, path: Path) -> Path:
+    path.write_bytes(draw(mech, tex))
+    return path

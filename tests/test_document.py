@@ -1,0 +1,139 @@
+"""Every formula in each derivation document matches the generated code, numerically.
+
+The documents are our own generated files: each formula carries its SymPy text
+in an HTML comment (``<!-- check: jacobian_params[0, 3] = ... -->`` beside its
+LaTeX, ``<!-- define: O1x = ... -->`` for the names it uses), which is parsed
+here and evaluated against ``pmcalib.generated.<name>`` at random
+configurations.
+"""
+
+from __future__ import annotations
+
+import importlib
+import itertools
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import sympy as sp
+
+from derive.generate import discover
+from derive.sampling import Sampler
+
+ROOT = Path(__file__).resolve().parents[1]
+MECHANISMS = {m.name: m for m in discover()}
+COMMENT = re.compile(r"<!-- (check|define): (\w+)(\[[\d, ]+\])? = (.*?) -->")
+FUNCTIONS = {"sin", "cos", "tan", "sqrt", "atan2", "acos", "asin", "atan", "exp", "log", "pi"}
+
+
+def _parse(text: str) -> sp.Expr:
+    names = set(re.findall(r"[A-Za-z_]\w*", text)) - FUNCTIONS
+    return sp.parse_expr(text, local_dict={n: sp.Symbol(n) for n in names})
+
+
+def _formulas(name: str) -> list[tuple[str, tuple[int, ...], sp.Expr]]:
+    """(function, index, expression with every defined name substituted), in document order."""
+    text = (ROOT / "generated" / f"{name}.md").read_text(encoding="utf-8")
+    defined: dict[sp.Symbol, sp.Expr] = {}
+    checks = []
+    for kind, target, index, body in COMMENT.findall(text):
+        expr = _parse(body).xreplace(defined)
+        if kind == "define":
+            defined[sp.Symbol(target)] = expr
+        else:
+            idx = tuple(int(i) for i in index.strip("[]").split(","))
+            checks.append((target, idx, expr))
+    return checks
+
+
+def _configurations(name: str, seed: int = 3):
+    mech = MECHANISMS[name]
+    sampler = Sampler(mech)
+    rng = np.random.default_rng(seed)
+    p = sampler.random_params(rng)
+    q, x = sampler.poses(p, 24, rng)
+    return mech, p, q, x
+
+
+def _evaluate(expr: sp.Expr, mech, p, q, x, modes: dict[str, float]) -> np.ndarray:
+    values = {q_.name: p[i] for i, q_ in enumerate(mech.params)}
+    values.update({j.name: q[:, i] for i, j in enumerate(mech.joints)})
+    values.update({v.name: x[:, i] for i, v in enumerate(mech.pose)})
+    values.update(modes)
+    symbols = sorted(expr.free_symbols, key=lambda s: s.name)
+    assert {s.name for s in symbols} <= set(values), symbols
+    fn = sp.lambdify(symbols, expr, modules="numpy")
+    with np.errstate(invalid="ignore"):
+        return np.broadcast_to(np.asarray(fn(*(values[s.name] for s in symbols)), dtype=float),
+                               (len(q),))
+
+
+@pytest.mark.parametrize("name", sorted(MECHANISMS))
+def test_every_formula_matches_the_generated_code(name):
+    module = importlib.import_module(f"pmcalib.generated.{name}")
+    mech, p, q, x = _configurations(name)
+    # identities hold everywhere: move the poses off the constraints, so that these do not vanish
+    x = x + np.random.default_rng(5).normal(0.0, 5.0, x.shape)
+    checks = _formulas(name)
+    seen: dict[str, set] = {}
+    cache = {}
+    for target, idx, expr in checks:
+        seen.setdefault(target, set()).add(idx)
+        if target in ("inverse_kinematics", "forward_kinematics"):
+            continue
+        if target not in cache:
+            cache[target] = getattr(module, target)(p, q, x)
+        code = cache[target][(slice(None), *idx)]
+        doc = _evaluate(expr, mech, p, q, x, {})
+        np.testing.assert_allclose(doc, code, rtol=1e-9, atol=1e-12 * (1 + np.abs(code).max()),
+                                   err_msg=f"{name}.md: {target}{list(idx)}")
+    # every entry of every function is in the document
+    m = len(module.CONSTRAINTS)
+    assert seen["constraints"] == {(i,) for i in range(m)}
+    for group, names in (("params", module.PARAMS), ("pose", module.POSE),
+                         ("joints", module.JOINTS)):
+        assert seen[f"jacobian_{group}"] == set(itertools.product(range(m), range(len(names))))
+
+
+@pytest.mark.parametrize("name", sorted(MECHANISMS))
+def test_closed_forms_in_the_document_match_the_generated_code(name):
+    module = importlib.import_module(f"pmcalib.generated.{name}")
+    mech, p, q, x = _configurations(name, seed=4)
+    checks = [c for c in _formulas(name) if c[0].endswith("_kinematics")]
+    for target, modes_names, given in (("inverse_kinematics", module.WORKING_MODES, x),
+                                       ("forward_kinematics", module.ASSEMBLY_MODES, q)):
+        entries = [c for c in checks if c[0] == target]
+        if not hasattr(module, target):
+            assert not entries
+            continue
+        assert {c[1] for c in entries} == {(i,) for i in range(len(entries))} and entries
+        outputs = module.JOINTS if target.startswith("inverse") else module.POSE
+        for signs in itertools.product((1.0, -1.0), repeat=len(modes_names)):
+            arg = signs[0] if len(signs) == 1 else np.array(signs)
+            code = getattr(module, target)(p, given, arg)
+            for _, (i,), expr in entries:
+                doc = _evaluate(expr, mech, p, q, x, dict(zip(modes_names, signs, strict=True)))
+                ok = np.isfinite(code[:, i])
+                assert ok.sum() >= 1
+                diff = doc[ok] - code[ok, i]
+                if outputs[i] in module.ANGLES:  # wrapped to (-pi, pi]
+                    diff = (diff + np.pi) % (2 * np.pi) - np.pi
+                np.testing.assert_allclose(diff, 0.0, atol=1e-8,
+                                           err_msg=f"{name}.md: {target}[{i}] {signs}")
+
+
+@pytest.mark.parametrize("name", sorted(MECHANISMS))
+def test_document_teaches_each_step_and_has_its_figure(name):
+    text = (ROOT / "generated" / f"{name}.md").read_text(encoding="utf-8")
+    for heading in ("The vector loop", "Loop-closure constraints", "Partial derivatives",
+                    "Calibration by Gauss–Newton", "Why the Jacobian is sparse",
+                    "Structural identifiability"):
+        assert heading in text
+    assert r"\frac{\partial f}{\partial o}" in text  # the chain rule, in general
+    mech = MECHANISMS[name]
+    if mech.drawing is not None:
+        png = ROOT / "generated" / f"{name}.png"
+        assert f"]({name}.png)" in text
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert b"Software" not in png.read_bytes()
