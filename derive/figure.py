@@ -38,7 +38,7 @@ def _configuration(mech: Mechanism) -> dict[sp.Symbol, float]:
     p = np.array([q.reference + (ANGLE_SHOW * q.spread if q.unit == "rad" else 0.0)
                   for q in mech.params])
     rng = np.random.default_rng(SEED)
-    q, x = sampler.poses(p, 40, rng, margin=0.2)
+    q, x = sampler.poses(p, 16, rng, margin=0.15)
     # prefer poses where the joints sit well inside their sample ranges
     lo = np.array([j.sample_range[0] for j in mech.joints])
     hi = np.array([j.sample_range[1] for j in mech.joints])
@@ -149,8 +149,10 @@ def draw(mech: Mechanism, tex) -> bytes:
         for name, p in pts.items():
             xy = tuple(drawing.points[name])
             text = point_latex(name)
-            if all(s in params for s in xy) or xy == pose:
+            if all(s in params for s in xy) or xy == pose[:len(xy)]:
                 text += " = (" + ", ".join(tex(s) for s in xy) + ")"
+                if xy == pose[:len(xy)] and len(pose) > len(xy):  # the orientation, say
+                    text += r",\ " + r",\ ".join(tex(s) for s in pose[len(xy):])
             ax.plot(*p, "o", color="k", ms=6, zorder=5)
             # the label goes where no link or angle arc leaves the point
             best = max((k * math.pi / 8 for k in range(16)),

@@ -123,6 +123,9 @@ class Sampler:
                 if ok.any():
                     dx[ok] = -(np.linalg.pinv(jx[ok]) @ f[ok][..., None])[..., 0]
                 x = x + np.clip(dx, -0.2 * scale, 0.2 * scale)
+                moving = np.abs(dx[np.isfinite(dx)])
+                if not (moving > 1e-11 * scale).any():
+                    break
         return x
 
     def refine(self, p: Array, q: Array, x: Array, steps: int = 8) -> Array:
