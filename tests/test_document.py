@@ -137,3 +137,51 @@ def test_document_teaches_each_step_and_has_its_figure(name):
         assert f"]({name}.png)" in text
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert b"Software" not in png.read_bytes()
+
+
+def _five_bar():
+    """A mechanism with no closed forms, to check that the document code is generic."""
+    from derive.model import Constraint, Drawing, Mechanism, quantity
+    from derive.vectors import Loop, norm2, unit
+
+    def q(name, unit_, latex, ref, spread):
+        return quantity(name, unit_, name, latex, reference=ref, spread=spread)
+
+    la, lb = q("la", "mm", "l_a", 40.0, 2.0), q("lb", "mm", "l_b", 40.0, 2.0)
+    ra, rb = q("ra", "mm", "r_a", 70.0, 2.0), q("rb", "mm", "r_b", 70.0, 2.0)
+    ga, gb = q("ga", "rad", r"\gamma_a", 0.0, 0.1), q("gb", "rad", r"\gamma_b", 0.0, 0.1)
+    Ax, Ay = q("Ax", "mm", "A_x", -30.0, 2.0), q("Ay", "mm", "A_y", 0.0, 2.0)
+    Bx, By = q("Bx", "mm", "B_x", 30.0, 2.0), q("By", "mm", "B_y", 0.0, 2.0)
+    ta = quantity("ta", "rad", "crank a", r"\theta_a", sample_range=(1.2, 2.8))
+    tb = quantity("tb", "rad", "crank b", r"\theta_b", sample_range=(0.3, 1.9))
+    x, y = quantity("x", "mm", "x"), quantity("y", "mm", "y")
+    A = sp.Matrix([Ax.symbol, Ay.symbol])
+    B = sp.Matrix([Bx.symbol, By.symbol])
+    X = sp.Matrix([x.symbol, y.symbol])
+    loop = Loop()
+    Ea = loop.point("Ea", A + la.symbol * unit(ta.symbol + ga.symbol), "elbow a")
+    Eb = loop.point("Eb", B + lb.symbol * unit(tb.symbol + gb.symbol), "elbow b")
+    return Mechanism(
+        name="fivebarmock", title="Five-bar (test)", summary="A test mechanism.",
+        params=(la, lb, ra, rb, ga, gb, Ax, Ay, Bx, By), joints=(ta, tb), pose=(x, y),
+        intermediates=loop.steps,
+        constraints=(Constraint("fa", norm2(X - Ea) - ra.symbol**2, "link a", "f_a"),
+                     Constraint("fb", norm2(X - Eb) - rb.symbol**2, "link b", "f_b")),
+        drawing=Drawing(points={"A": tuple(A), "Ea": tuple(Ea), "B": tuple(B), "Eb": tuple(Eb),
+                                "X": tuple(X)},
+                        links=(("A", "Ea", "link"), ("Ea", "X", "link"), ("B", "Eb", "link"),
+                               ("Eb", "X", "link"))),
+    )
+
+
+def test_document_is_generic_for_a_mechanism_without_closed_forms(tmp_path):
+    from derive.generate import render
+
+    render([_five_bar()], tmp_path)
+    text = (tmp_path / "fivebarmock.md").read_text(encoding="utf-8")
+    assert "Closed-form" not in text and "## 5. Structural identifiability" in text
+    assert "| every joint moves | 10 of 10 |" in text
+    # a crank that never moves: its elbow is a constant, la, ga, Ax, Ay trade against it
+    assert r"| $\theta_a$ never moves (crank a) | 8 of 10 |" in text
+    assert r"(\delta l_a,\ \delta A_x,\ \delta A_y)" in text
+    assert (tmp_path / "fivebarmock.png").read_bytes()[:4] == b"\x89PNG"
