@@ -304,6 +304,16 @@ class Derivation:
         self._sp = sp
 
     @property
+    def examples(self) -> str:
+        """What a claim may be about, with this mechanism's names."""
+        c = self.mech.constraints[0].name
+        parts = [f"a constraint such as {c}"]
+        if self.intermediates:
+            parts.append(f"an intermediate such as {next(iter(self.intermediates))}")
+        parts.append(f"or a derivative such as d{c}/d{self.mech.params[0].name}")
+        return ", ".join(parts)
+
+    @property
     def allowed(self) -> list[str]:
         return sorted(self.symbols) + list(CONSTANTS)
 
@@ -389,8 +399,7 @@ def check_claim(d: Derivation, number: int, raw: str) -> Outcome:
         raise Unreadable("a claim states equalities with a single '='")
     parts = text.split("=")
     if len(parts) < 2:
-        raise Unreadable("a claim has the form NAME = EXPRESSION (NAME: a constraint such "
-                         "as f1, an intermediate such as O1x, or a derivative df1/dP1x)")
+        raise Unreadable(f"a claim has the form NAME = EXPRESSION (NAME: {d.examples})")
     sides = []
     for part, written in zip(parts, raw.split("="), strict=True):
         if not part.strip():
@@ -404,8 +413,7 @@ def check_claim(d: Derivation, number: int, raw: str) -> Outcome:
         sides.append(side)
     targets = [s for s in sides if s.label is not None]
     if not targets:
-        raise Unreadable("no side names what is claimed (a constraint such as f1, an "
-                         "intermediate such as O1x, or a derivative such as df1/dP1x)")
+        raise Unreadable(f"no side names what is claimed ({d.examples})")
     reference = targets[0]
     caret = "^" in raw or "²" in raw
     ref_full = d.full(reference.truth)
@@ -465,8 +473,8 @@ def format_report(path: str, d: Derivation, outcomes: list[Outcome]) -> str:
             lines.append(f"{'':>10}{'':>12}{m}")
         used |= o.configurations
     if used:
-        lines += ["", "configurations (valid ones close every loop-closure constraint, to "
-                  "the rounding shown):"]
+        lines += ["", "configurations (at a valid one every loop-closure constraint vanishes; "
+                  "poses rounded to 10 digits here):"]
         for letter, vals, valid in d.configurations:
             if letter in used:
                 body = ", ".join(f"{k.name} = {float(v):.10g}"
