@@ -473,13 +473,19 @@ def format_report(path: str, d: Derivation, outcomes: list[Outcome]) -> str:
             lines.append(f"{'':>10}{'':>12}{m}")
         used |= o.configurations
     if used:
-        lines += ["", "configurations (at a valid one every loop-closure constraint vanishes; "
+        lines += ["", "configurations (at a valid one every loop-closure constraint vanishes;",
                   "poses rounded to 10 digits here):"]
         for letter, vals, valid in d.configurations:
             if letter in used:
-                body = ", ".join(f"{k.name} = {float(v):.10g}"
-                                 for k, v in vals.items())
-                lines.append(f"  {letter} ({'valid' if valid else 'arbitrary'}): {body}")
+                items = [f"{k.name} = {float(v):.10g}" for k, v in vals.items()]
+                row = f"  {letter} ({'valid' if valid else 'arbitrary'}):"
+                for item in items:  # wrap between items, never inside one
+                    if len(row) + len(item) + 2 > 96:
+                        lines.append(row + ",")
+                        row = "      " + item
+                    else:
+                        row += (" " if row.endswith(":") else ", ") + item
+                lines.append(row)
     counts = {s: sum(o.status == s for o in outcomes) for s in tags}
     lines += ["", f"{len(outcomes)} claims: {counts['correct']} correct, {counts['wrong']} "
               f"wrong, {counts['unreadable']} unreadable"]
