@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pmcalib import audit
 from pmcalib.cli import main
@@ -173,3 +175,20 @@ def test_the_command_line_does_not_import_sympy():
     run = subprocess.run([sys.executable, "-m", "pmcalib", "audit", "--help"],
                          capture_output=True, text=True, check=True)
     assert "FILE" in run.stdout and "--mechanism" in run.stdout
+
+
+@settings(max_examples=150, deadline=None)
+@given(text=st.text(alphabet=st.sampled_from(list("fdxyOl12P^*/+-()=. ,'_[]:ae0")),
+                    max_size=40))
+def test_any_text_is_a_verdict_never_a_crash(text):
+    outcomes = audit.audit_lines(_prrr_derivation(), [text])
+    assert all(o.status in ("correct", "wrong", "unreadable") for o in outcomes)
+
+
+_CACHE: list[audit.Derivation] = []
+
+
+def _prrr_derivation() -> audit.Derivation:
+    if not _CACHE:
+        _CACHE.append(audit.Derivation("prrr"))
+    return _CACHE[0]
