@@ -192,3 +192,19 @@ def _prrr_derivation() -> audit.Derivation:
     if not _CACHE:
         _CACHE.append(audit.Derivation("prrr"))
     return _CACHE[0]
+
+
+def test_audit_works_for_a_mechanism_without_closed_forms():
+    from test_document import _five_bar
+
+    d = audit.Derivation(_five_bar())
+    outcomes = audit.audit_lines(d, [
+        "dfa/dAx = -2*(x - Eax)",
+        "dfa/dla = -2*(x - Eax)^2*cos(ta + ga) - 2*(y - Eay)*sin(ta + ga)",
+        "dfb/dAx = 0",
+        "f1 = 0",
+    ])
+    assert [o.status for o in outcomes] == ["correct", "wrong", "correct", "unreadable"]
+    assert "correct: dfa/dla = -2*((x - Eax)*cos(ga + ta) + (y - Eay)*sin(ga + ta))" in (
+        outcomes[1].messages)
+    assert "did you mean fb, fa" in outcomes[3].messages[0]

@@ -46,6 +46,7 @@ import math
 import re
 import sys
 import unicodedata
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -152,8 +153,11 @@ def parse_side(text: str) -> ast.expr:
     return tree.body
 
 
-def to_sympy(node: ast.expr, symbols: dict[str, Any]) -> Any:
-    """Build the SymPy expression of a checked tree; every name must be in ``symbols``."""
+def to_sympy(node: ast.expr, symbols: dict[str, Any], also: Sequence[str] = ()) -> Any:
+    """Build the SymPy expression of a checked tree; every name must be in ``symbols``.
+
+    ``also`` are further names to suggest for an unknown one (the constraints).
+    """
     import sympy as sp
 
     def build(n: ast.expr) -> Any:
@@ -175,7 +179,7 @@ def to_sympy(node: ast.expr, symbols: dict[str, Any]) -> Any:
                 return sp.pi
             if n.id in FUNCTIONS:
                 raise Unreadable(f"{n.id} is a function: write {n.id}(...)")
-            near = closest(n.id, sorted(symbols))
+            near = closest(n.id, sorted(symbols) + list(also))
             tail = f"; did you mean {', '.join(near)}?" if near else ""
             raise Unreadable(f"unknown name '{n.id}'{tail}")
         if isinstance(n, ast.UnaryOp):
@@ -247,18 +251,23 @@ class Outcome:
 class Derivation:
     """One mechanism's derivation (derive/), with what a claim may name."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: Any) -> None:
+        """``name``: a mechanism of derive/mechanisms, or a ``derive.model.Mechanism``."""
         import numpy as np
         import sympy as sp
 
         from derive import calculus
         from derive.sampling import Sampler
 
-        try:
-            module = importlib.import_module(f"derive.mechanisms.{name}")
-        except ModuleNotFoundError:
-            raise KeyError(name) from None
-        self.mech = mech = module.MECHANISM
+        if isinstance(name, str):
+            try:
+                module = importlib.import_module(f"derive.mechanisms.{name}")
+            except ModuleNotFoundError:
+                raise KeyError(name) from None
+            mech = module.MECHANISM
+        else:
+            mech = name
+        self.mech = mech
         self.calculus = calculus
         self.variables = {q.name: q for q in mech.inputs}
         self.intermediates = {s.symbol.name: s for s in mech.intermediates}
@@ -406,7 +415,7 @@ def check_claim(d: Derivation, number: int, raw: str) -> Outcome:
             raise Unreadable("nothing on one side of '='")
         side = d.target(part)
         if side is None:
-            side = Side(part, expr=to_sympy(parse_side(part), d.symbols))
+            side = Side(part, expr=to_sympy(parse_side(part), d.symbols, list(d.constraints)))
             if side.expr.has(d._sp.zoo, d._sp.nan, d._sp.oo, -d._sp.oo):
                 raise Unreadable(f"'{part.strip()}' is undefined (division by zero)")
         side.text = written.strip()
