@@ -193,6 +193,23 @@ def derivations(mech: Mechanism, tex, partials: dict[str, list[list[calculus.Par
     return result
 
 
+def worked_example(mech: Mechanism, tex) -> str | None:
+    """The outer factor of the chain rule, worked out once: d(u²)/do = 2u·du/do."""
+    inter = {st.symbol for st in mech.intermediates}
+    for c in mech.constraints:
+        for d in calculus.differences(c.expr, tex.names):
+            for o in sorted(d.expr.free_symbols & inter, key=lambda s_: s_.name):
+                inner = d.expr.coeff(o)
+                if inner not in (1, -1):
+                    continue
+                outer = calculus.readable(sp.diff(c.expr, o), calculus.differences(
+                    c.expr, tex.names))
+                return (rf"\frac{{\partial {c.latex}}}{{\partial {tex(o)}}} = 2 {d.latex} \cdot "
+                        rf"\frac{{\partial {d.latex}}}{{\partial {tex(o)}}} = 2 {d.latex} "
+                        rf"\cdot ({tex(inner)}) = {tex(outer)}")
+    return None
+
+
 def blocks(mech: Mechanism, sparsity: list[list[int]]) -> list[dict]:
     """Connected groups of constraints sharing parameters (each one least-squares problem)."""
     groups: list[tuple[set[int], set[int]]] = []
@@ -288,6 +305,7 @@ def context(mech: Mechanism, tex, partials, sparsity: list[list[int]]) -> dict:
         "lessons": lessons(mech, tex),
         "derivations": derivations(mech, tex, partials),
         "blocks": blocks(mech, sparsity),
+        "worked_example": worked_example(mech, tex),
         "identifiability": identifiability(mech, tex),
         "figure": f"{mech.name}.png" if mech.drawing is not None else None,
         "example_difference": next((d.latex for c in mech.constraints
