@@ -54,10 +54,11 @@ def test_correct_claims_in_every_notation(prrr):
         "df1/dx = 2*x - 2*O1x",
         "dO1x/dgamma1 = -d1*sin(gamma1)",
         "df1/dd1 = -2*(x - O1x)*cos(gamma1) - 2*(y - O1y)*sin(gamma1)",
+        "df1/dO1x = -2*(x - O1x)",
         "df1/dP2y = 0 = df2/dl21   # a chain",
         "O2y = P2y + l12*sin(gamma2 + theta2)",
     )
-    assert [o.status for o in outcomes] == ["correct"] * 10, [o.messages for o in outcomes]
+    assert [o.status for o in outcomes] == ["correct"] * 11, [o.messages for o in outcomes]
     assert audit.exit_code(outcomes) == 0
 
 

@@ -8,7 +8,8 @@ FILE holds claims, one per line, in plain math notation; ``#`` starts a comment:
 
 A side is either what is claimed about (a constraint such as ``f1``, an
 intermediate of the vector loop such as ``O1x``, or a derivative written
-``df1/dP1x``, ``d f1 / d P1x`` or ``∂f1/∂P1x``) or an expression.  Expressions
+``df1/dP1x``, ``d f1 / d P1x`` or ``∂f1/∂P1x``, with respect to a parameter,
+joint, pose coordinate or intermediate) or an expression.  Expressions
 may use the mechanism's parameters, joints, pose coordinates and
 intermediates, numbers, ``pi``, ``+ - * / ** ^`` and the functions sin, cos,
 tan, sqrt, atan2, exp and log.  Greek letters are read as their names
@@ -339,8 +340,13 @@ class Derivation:
                 near = closest(of, list(self.constraints) + list(self.intermediates))
                 raise Unreadable(f"d{of}/d{wrt}: '{of}' is not a constraint or intermediate"
                                  + (f"; did you mean {', '.join(near)}?" if near else ""))
+            if wrt in self.intermediates:  # the outer factor of the chain rule
+                own = (self.mech.constraints[self.constraints[of]].expr
+                       if of in self.constraints else self.intermediates[of].expr)
+                return Side(text, f"d{of}/d{wrt}",
+                            self._sp.diff(own, self.intermediates[wrt].symbol))
             if wrt not in self.variables:
-                near = closest(wrt, list(self.variables))
+                near = closest(wrt, list(self.variables) + list(self.intermediates))
                 raise Unreadable(f"d{of}/d{wrt}: '{wrt}' is not a parameter, joint or pose "
                                  "coordinate" + (f"; did you mean {', '.join(near)}?"
                                                  if near else ""))
