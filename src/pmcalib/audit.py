@@ -550,7 +550,7 @@ def _mechanism_name(args: argparse.Namespace, lines: list[str]) -> str:
 def cmd_audit(args: argparse.Namespace) -> int:
     try:
         data = Path(args.file).read_bytes()
-        text = data.decode("utf-8")
+        text = data.decode("utf-8-sig")  # a byte-order mark is not part of a claim
     except (OSError, UnicodeDecodeError) as exc:
         print(f"pmcalib audit: cannot read {args.file}: {exc}", file=sys.stderr)
         return 2
