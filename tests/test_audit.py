@@ -91,6 +91,7 @@ def test_wrong_target_against_target(prrr):
     ("f1 = 9**9**9", "too large"),
     ("f1 = x^100000", "too large"),
     ("f1 = 10.0**400", "too large"),
+    ("f1 = (1e-30)**-64", "too large"),
     ("f1 = 1" + "0" * 40, "digits"),
     ("f1 = 'text'", "not a number"),
     ("f1 = x if y else 1", "if/else"),

@@ -213,9 +213,9 @@ def to_sympy(node: ast.expr, symbols: dict[str, Any], also: Sequence[str] = ()) 
                 if b.is_Number:
                     if abs(b) > MAX_EXPONENT:
                         raise Unreadable(f"exponent {b} is too large (at most {MAX_EXPONENT})")
-                    if a.is_Number and a != 0 and float(abs(b)) * math.log10(
-                            float(abs(a))) > 300:
-                        raise Unreadable("number too large")
+                    if a.is_Number and a != 0 and abs(float(b) * math.log10(
+                            float(abs(a)))) > 300:
+                        raise Unreadable("number too large (or too small)")
                     if a == 0 and b < 0:
                         raise Unreadable("division by zero")
                 return a**b
