@@ -46,7 +46,8 @@ for i in (1, 2, 3):
                            rf"\rho_{{{i},0}}", reference=60.0, spread=4.0)
 
 # --- Joints q and pose (x, y, phi) -------------------------------------------
-rho = {i: quantity(f"rho{i}", "mm", f"actuated length reading of leg {i}", rf"\rho_{i}")
+rho = {i: quantity(f"rho{i}", "mm", f"actuated length reading of leg {i}", rf"\rho_{i}",
+                  sample_range=(20.0, 110.0))
        for i in (1, 2, 3)}
 x = quantity("x", "mm", "platform frame origin P, x", "x", sample_range=(-60.0, 60.0))
 y = quantity("y", "mm", "platform frame origin P, y", "y", sample_range=(-60.0, 60.0))

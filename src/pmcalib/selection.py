@@ -151,9 +151,10 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
     """The seed's method: grid the workspace, keep poses the robot can use.
 
     With ``step`` given, that grid step is used.  Otherwise the step is chosen
-    so that the number of usable poses is the largest not over ``budget``: a
-    coarse estimate from the point density, then a sweep of steps on a 0.01 mm
-    lattice around it.
+    on a 0.01 mm lattice so that the number of usable poses is the largest not
+    over ``budget``: the smallest lattice step within the budget is found by
+    bisection (the count falls with the step), then the next steps up are
+    searched for one that fits more poses (the count is not quite monotonic).
     """
     if step is None and budget is None:
         raise InputError("give a point budget or a grid step")
@@ -172,22 +173,39 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
         return at(float(step))
     extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
     dims = len(robot.mechanism.pose)
-    h = extent / 20.0
-    probe = at(h)
-    if len(probe) == 0:
-        probe = at(h / 4)
-        h = h / 4
-        if len(probe) == 0:
-            raise InputError(f"{robot.source}: no usable pose in the [workspace]: check the "
-                             "workspace bounds, joint limits and modes")
-    estimate = h * (len(probe) / budget) ** (1.0 / dims)
-    best: Selection | None = None
     lattice = 0.01 * max(1.0, extent / 200.0)
-    for h in np.arange(np.floor(0.85 * estimate / lattice),
-                       np.ceil(1.3 * estimate / lattice) + 1) * lattice:
-        if h <= 0:
-            continue
-        s = at(float(np.round(h, 6)))
+    cache: dict[int, Selection] = {}
+
+    def on(k: int) -> Selection:  # the grid at step k·lattice
+        if k not in cache:
+            cache[k] = at(round(k * lattice, 6))
+        return cache[k]
+
+    k = max(1, round(extent / 20.0 / lattice))
+    probe = on(k)
+    while len(probe) == 0 and k > 4:
+        k //= 4
+        probe = on(k)
+    if len(probe) == 0:
+        raise InputError(f"{robot.source}: no usable pose in the [workspace]: check the "
+                         "workspace bounds, joint limits and modes")
+    # the count falls roughly as step^-dims: bracket the budget, then bisect
+    guess = max(1, round(k * (len(probe) / budget) ** (1.0 / dims)))
+    lo, hi = max(1, guess // 2), guess * 2
+    while len(on(lo)) <= budget and lo > 1:
+        lo = max(1, lo // 2)
+    while len(on(hi)) > budget:
+        hi *= 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if len(on(mid)) > budget:
+            lo = mid
+        else:
+            hi = mid
+    # the count is not monotonic in the step: look a little further for more poses
+    best: Selection | None = None
+    for kk in np.unique(np.round(np.linspace(hi, hi * 1.05 + 8, 25)).astype(int)):
+        s = on(int(kk))
         if len(s) <= budget and (best is None or len(s) > len(best)):
             best = s
     if best is None:
