@@ -1,44 +1,108 @@
-"""The thin Gauss-Newton runner on the loop-closure residuals.
+"""Calibration: Gauss-Newton on one of three formulations of the residuals.
 
-    d_{k+1} = d_k + Δd_k,   Δd_k = argmin ‖J(d_k) Δd + f(d_k)‖
+    d_{k+1} = d_k + Δd_k,   Δd_k = argmin ‖J(d_k) Δd + r(d_k)‖
 
-with f the generated constraints of every pose stacked into one vector and J
-their generated parameter Jacobian.  Nothing here knows any mechanism.
+with r the residuals of every pose stacked into one vector and J = ∂r/∂d
+built from the generated Jacobians.  The formulations:
+
+``implicit``
+    r = f(d, q, x), the raw loop-closure residuals (the seed's method).  They
+    weigh poses unequally: f = |X − O|² − l² is the biased Kåsa circle fit.
+``weighted`` (default)
+    r_i = L_i⁻¹ f_i with L_i L_iᵀ = J_x Σ_x J_xᵀ + J_q Σ_q J_qᵀ, the linearised
+    covariance of pose i's constraints under the pose (and joint) noise,
+    recomputed as d changes: the errors-in-variables implicit loop method
+    (Wampler, Hollerbach and Arai 1995).  To first order it is the maximum
+    likelihood estimate, and it needs no forward kinematics.
+``explicit``
+    r_i = x̂_i(d, q_i) − x_i, the position error of the forward kinematics
+    (closed form in the robot's assembly mode, or Newton's method on the
+    constraints from the measured pose), with J = −(∂f/∂x)⁻¹ ∂f/∂d.
+
+A step that does not lower the cost falls back to Levenberg-Marquardt damping
+(recorded in the history).  Robust losses (``huber``, ``cauchy``) reweight
+each pose by its standardised residual norm (iteratively reweighted least
+squares, with a robust scale).  Parameters may be held at their initial
+values (``fix``).  The result carries the covariance of the estimate, the
+standard errors, 95% intervals and the correlation matrix, and what the
+singular values of J say about identifiability.  Nothing here knows any
+mechanism.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
-from pmcalib.errors import DivergedError, InputError
+from pmcalib.errors import CalibrationError, DivergedError, InputError, RankDeficientError
 from pmcalib.linalg import least_squares_step
 from pmcalib.mechanisms import Mechanism, mechanism
+from pmcalib.stats import (
+    Z95,
+    Identifiability,
+    chi2_quantile,
+    correlation,
+    explicit_jacobians,
+    identifiability,
+)
 
 #: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖).
 STEP_TOLERANCE = 1e-10
 MAX_ITERATIONS = 20
+FORMULATIONS = ("implicit", "weighted", "explicit")
+DEFAULT_FORMULATION = "weighted"
+LOSSES = ("linear", "huber", "cauchy")
+#: Tuning constants of the robust losses (95% efficiency at the normal distribution).
+HUBER_K = 1.345
+CAUCHY_C = 2.3849
+#: A pose is an outlier when its standardised residual norm exceeds the
+#: OUTLIER_PROBABILITY quantile of the χ distribution of a clean pose.
+OUTLIER_PROBABILITY = 0.999
+#: Levenberg-Marquardt: the first damping tried, its growth, and the give-up point
+#: (in column-scaled coordinates, where JᵀJ has a unit diagonal).
+LM_START = 1e-4
+LM_GROWTH = 10.0
+LM_MAX = 1e12
 
 
 @dataclass(frozen=True)
 class Iteration:
-    """One Gauss-Newton step: the residual norm ‖f(d_k)‖ before it and ‖Δd_k‖."""
+    """One step: the residual norm ‖r(d_k)‖ before it and ‖Δd_k‖.
+
+    ``method`` is ``"gauss-newton"`` or ``"levenberg-marquardt"`` (a Gauss-Newton
+    step raised the cost, so it was damped by ``damping`` λ); ``scale`` is the
+    robust scale used to weigh the poses (None for the linear loss).
+    """
 
     iteration: int
     residual_norm: float
     step_norm: float
+    method: str = "gauss-newton"
+    damping: float = 0.0
+    scale: float | None = None
 
-    def as_dict(self) -> dict[str, float | int]:
+    def as_dict(self) -> dict[str, float | int | str | None]:
         return {"iteration": self.iteration, "residual_norm": self.residual_norm,
-                "step_norm": self.step_norm}
+                "step_norm": self.step_norm, "method": self.method,
+                "damping": self.damping, "scale": self.scale}
 
 
 @dataclass(frozen=True)
 class CalibrationResult:
-    """Calibrated parameters, the per-iteration history and why the solve stopped."""
+    """Calibrated parameters, how sure they are, the history and why the solve stopped.
+
+    ``covariance`` (P, P) is in PARAMS order with zero rows and columns for
+    parameters held fixed; ``sigma`` is the noise scale it was computed with
+    (given, or estimated from the residuals: the RMS standardised residual for
+    the linear loss, a robust scale otherwise), in mm when ``pose_std`` was not
+    given and in multiples of it when it was.  ``outliers`` are the input rows
+    whose standardised residual norm is beyond what noise explains;
+    ``weights`` the final robust weight of every row.
+    """
 
     mechanism: Mechanism
     initial: npt.NDArray[np.float64]
@@ -49,6 +113,16 @@ class CalibrationResult:
     residual_norm: float
     n_poses: int
     singular_values: npt.NDArray[np.float64] = field(repr=False)
+    formulation: str = DEFAULT_FORMULATION
+    loss: str = "linear"
+    fixed: tuple[str, ...] = ()
+    covariance: npt.NDArray[np.float64] | None = field(default=None, repr=False)
+    sigma: float = math.nan
+    sigma_given: bool = False
+    variance_factor: float = math.nan
+    outliers: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    weights: npt.NDArray[np.float64] | None = field(default=None, repr=False)
+    identifiability: Identifiability | None = field(default=None, repr=False)
 
     @property
     def parameters(self) -> dict[str, float]:
@@ -68,19 +142,57 @@ class CalibrationResult:
         m = self.n_poses * len(self.mechanism.constraint_names)
         return float(self.residual_norm / np.sqrt(m))
 
+    @property
+    def std_errors(self) -> npt.NDArray[np.float64]:
+        """Standard error of every parameter (0 for those held fixed)."""
+        if self.covariance is None:
+            return np.full(len(self.values), np.nan)
+        return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
+
+    @property
+    def intervals(self) -> npt.NDArray[np.float64]:
+        """(P, 2) 95% confidence intervals, value ± 1.96 standard errors."""
+        se = self.std_errors
+        return np.stack([self.values - Z95 * se, self.values + Z95 * se], axis=1)
+
+    @property
+    def correlation(self) -> npt.NDArray[np.float64]:
+        if self.covariance is None:
+            return np.full((len(self.values),) * 2, np.nan)
+        return correlation(self.covariance)
+
     def as_dict(self) -> dict:
-        return {
+        names = self.mechanism.params
+        se = self.std_errors
+        ci = self.intervals
+        out = {
             "mechanism": self.mechanism.name,
+            "formulation": self.formulation,
+            "loss": self.loss,
             "parameters": self.parameters,
             "initial": self.initial_parameters,
+            "fixed": list(self.fixed),
+            "std_errors": dict(zip(names, map(float, se), strict=True)),
+            "intervals_95": {n: [float(a), float(b)] for n, (a, b) in zip(names, ci,
+                                                                          strict=True)},
+            "correlation": {"parameters": list(names),
+                            "matrix": self.correlation.tolist()},
+            "covariance": None if self.covariance is None else self.covariance.tolist(),
+            "sigma": self.sigma,
+            "sigma_given": self.sigma_given,
+            "variance_factor": self.variance_factor,
+            "outliers": [int(i) for i in self.outliers],
             "converged": self.converged,
             "stop_reason": self.stop_reason,
             "iterations": [it.as_dict() for it in self.history],
             "n_poses": self.n_poses,
             "residual_norm": self.residual_norm,
             "residual_rms": self.residual_rms,
-            "units": {n: self.mechanism.units[n] for n in self.mechanism.params},
+            "units": {n: self.mechanism.units[n] for n in names},
         }
+        if self.identifiability is not None:
+            out["identifiability"] = self.identifiability.as_dict()
+        return out
 
 
 def parameter_vector(mech: Mechanism, values: Mapping[str, float] | npt.ArrayLike,
@@ -128,6 +240,183 @@ def check_rows(mech: Mechanism, joints: npt.ArrayLike, poses: npt.ArrayLike,
     return q, x
 
 
+def fixed_mask(mech: Mechanism, fix: Iterable[str] | str | None) -> npt.NDArray[np.bool_]:
+    """Boolean mask of the parameters held at their initial values."""
+    if fix is None:
+        return np.zeros(len(mech.params), bool)
+    names = [n.strip() for n in fix.split(",")] if isinstance(fix, str) else list(fix)
+    mask = np.zeros(len(mech.params), bool)
+    for n in names:
+        if n not in mech.params:
+            raise InputError(f"fix: mechanism {mech.name} has no parameter {n!r} "
+                             f"(parameters: {', '.join(mech.params)})")
+        mask[mech.params.index(n)] = True
+    if mask.all():
+        raise InputError("fix: every parameter is held fixed; nothing is left to calibrate")
+    return mask
+
+
+def _std_vector(value: float | npt.ArrayLike | None, names: tuple[str, ...],
+                what: str) -> npt.NDArray[np.float64] | None:
+    if value is None:
+        return None
+    if isinstance(value, Mapping):
+        for n in value:
+            if n not in names:
+                raise InputError(f"{what}: unknown name {n!r} (expected {', '.join(names)})")
+        vec = np.array([float(value.get(n, 0.0)) for n in names])
+    else:
+        vec = np.broadcast_to(np.asarray(value, dtype=np.float64), (len(names),)).copy() \
+            if np.ndim(value) == 0 else np.asarray(value, dtype=np.float64)
+    if vec.shape != (len(names),) or not np.isfinite(vec).all() or np.any(vec < 0):
+        raise InputError(f"{what}: expected a non-negative value or {len(names)} values for "
+                         f"{', '.join(names)}; got {value!r}")
+    return vec
+
+
+# --- The residuals of each formulation ---------------------------------------------
+
+
+@dataclass(frozen=True)
+class Model:
+    """How to compute the residuals of one formulation on one data set.
+
+    ``evaluate(d)`` returns r (N, k), J (N, k, P) and the relative covariance of
+    each pose's residuals C (N, k, k), or None when r is already whitened
+    (weighted, explicit).  Rows that cannot be evaluated are NaN.
+    """
+
+    mech: Mechanism
+    formulation: str
+    q: npt.NDArray[np.float64]
+    x: npt.NDArray[np.float64]
+    pose_var: npt.NDArray[np.float64]  # (n,) variance of each pose coordinate
+    joint_var: npt.NDArray[np.float64] | None  # (J,) or None
+    assembly: object = None
+
+    def constraint_covariance(self, d: npt.NDArray[np.float64], x: npt.NDArray[np.float64],
+                              ) -> npt.NDArray[np.float64]:
+        jx = self.mech.jacobian_pose(d, self.q, x)
+        cov = np.einsum("nij,j,nkj->nik", jx, self.pose_var, jx)
+        if self.joint_var is not None:
+            jq = self.mech.jacobian_joints(d, self.q, x)
+            cov += np.einsum("nij,j,nkj->nik", jq, self.joint_var, jq)
+        return cov
+
+    def evaluate(self, d: npt.NDArray[np.float64]):
+        m = self.mech
+        if self.formulation == "implicit":
+            f, jac = m.linearize(d, self.q, self.x)
+            return f, jac, self.constraint_covariance(d, self.x)
+        if self.formulation == "weighted":
+            f, jac = m.linearize(d, self.q, self.x)
+            cov = self.constraint_covariance(d, self.x)
+            return _whiten(cov, f, jac)
+        x_hat = self.predict(d)
+        gp, gq = explicit_jacobians(m, d, self.q, x_hat)
+        cov = np.broadcast_to(np.diag(self.pose_var), gp.shape[:2] + (gp.shape[1],)).copy()
+        if self.joint_var is not None:
+            cov += np.einsum("nij,j,nkj->nik", gq, self.joint_var, gq)
+        return _whiten(cov, x_hat - self.x, gp)
+
+    def predict(self, d: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Poses x̂(d, q) of the forward kinematics (NaN rows where it fails)."""
+        m = self.mech
+        if self.assembly is not None and m.has_forward_kinematics:
+            return m.forward_kinematics(d, self.q, self.assembly)
+        return newton_forward_kinematics(m, d, self.q, self.x)
+
+
+def _whiten(cov, r, jac):
+    """L⁻¹ r and L⁻¹ J for L Lᵀ = cov, per pose; NaN rows where cov is not positive."""
+    n, k = r.shape
+    out_r = np.full_like(r, np.nan)
+    out_j = np.full_like(jac, np.nan)
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(cov).all(axis=(1, 2)) & np.isfinite(r).all(axis=1) \
+            & np.isfinite(jac).all(axis=(1, 2))
+        if good.any():
+            w = np.linalg.eigvalsh(cov[good])
+            ok = w[:, 0] > 1e-14 * np.maximum(w[:, -1], np.finfo(float).tiny)
+            idx = np.flatnonzero(good)[ok]
+            good[:] = False
+            good[idx] = True
+    if good.any():
+        chol = np.linalg.cholesky(cov[good])
+        rhs = np.concatenate([r[good][:, :, None], jac[good]], axis=2)
+        sol = np.linalg.solve(chol, rhs)
+        out_r[good] = sol[:, :, 0]
+        out_j[good] = sol[:, :, 1:]
+    return out_r, out_j, None
+
+
+def newton_forward_kinematics(mech: Mechanism, d: npt.ArrayLike, q: npt.ArrayLike,
+                              x0: npt.ArrayLike, iterations: int = 30,
+                              tolerance: float = 1e-12) -> npt.NDArray[np.float64]:
+    """Poses solving f(d, q, x) = 0 by Newton's method from ``x0`` (NaN rows if not)."""
+    x = np.array(x0, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    active = np.ones(len(x), bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for _ in range(iterations):
+            if not active.any():
+                break
+            f = mech.constraints(d, q[active], x[active])
+            jx = mech.jacobian_pose(d, q[active], x[active])
+            try:
+                dx = np.linalg.solve(jx, f[:, :, None])[:, :, 0]
+            except np.linalg.LinAlgError:
+                dx = np.linalg.lstsq(jx.reshape(-1, jx.shape[-1]), f.reshape(-1),
+                                     rcond=None)[0][None] * np.nan
+            x[active] -= dx
+            size = np.linalg.norm(dx, axis=1)
+            done = size <= tolerance * (1.0 + np.linalg.norm(x[active], axis=1))
+            idx = np.flatnonzero(active)
+            active[idx[done | ~np.isfinite(size)]] = False
+        f = mech.constraints(d, q, x)
+        scale = np.abs(mech.jacobian_pose(d, q, x)).max(axis=(1, 2))
+        bad = ~(np.abs(f).max(axis=1) <= 1e-8 * (1.0 + scale * (1.0 + np.abs(x).max(axis=1))))
+    x[bad] = np.nan
+    return x
+
+
+# --- Robust losses -----------------------------------------------------------------
+
+
+def _rho(u: npt.NDArray[np.float64], loss: str) -> npt.NDArray[np.float64]:
+    if loss == "huber":
+        return np.where(u <= HUBER_K, 0.5 * u**2, HUBER_K * u - 0.5 * HUBER_K**2)
+    if loss == "cauchy":
+        return 0.5 * CAUCHY_C**2 * np.log1p((u / CAUCHY_C) ** 2)
+    return 0.5 * u**2
+
+
+def _weight(u: npt.NDArray[np.float64], loss: str) -> npt.NDArray[np.float64]:
+    if loss == "huber":
+        return np.minimum(1.0, HUBER_K / np.maximum(u, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (u / CAUCHY_C) ** 2)
+    return np.ones_like(u)
+
+
+def robust_scale(norms: npt.NDArray[np.float64], k: int) -> float:
+    """σ from the per-pose standardised residual norms: their median over the
+    median of the χ distribution with k degrees of freedom (a clean pose)."""
+    return float(np.median(norms) / math.sqrt(chi2_quantile(0.5, k)))
+
+
+def _pose_norms(r, cov):
+    """Standardised residual norm of every pose: √(rᵢᵀ Cᵢ⁻¹ rᵢ), or ‖rᵢ‖ if whitened."""
+    if cov is None:
+        return np.sqrt(np.einsum("ni,ni->n", r, r))
+    with np.errstate(invalid="ignore"):
+        sol = np.linalg.solve(cov, r[:, :, None])[:, :, 0]
+    return np.sqrt(np.einsum("ni,ni->n", r, sol))
+
+
+# --- The solver --------------------------------------------------------------------
+
+
 def calibrate(
     mech: str | Mechanism,
     initial: Mapping[str, float] | npt.ArrayLike,
@@ -136,8 +425,15 @@ def calibrate(
     *,
     max_iterations: int = MAX_ITERATIONS,
     step_tolerance: float = STEP_TOLERANCE,
+    formulation: str = DEFAULT_FORMULATION,
+    loss: str = "linear",
+    loss_scale: float | None = None,
+    fix: Iterable[str] | str | None = None,
+    pose_std: float | npt.ArrayLike | None = None,
+    joint_std: npt.ArrayLike | Mapping[str, float] | None = None,
+    assembly: object = None,
 ) -> CalibrationResult:
-    """Gauss-Newton from ``initial`` on the loop-closure residuals of every pose.
+    """Calibrate from ``initial`` by Gauss-Newton (Levenberg-Marquardt when a step fails).
 
     Parameters
     ----------
@@ -145,49 +441,192 @@ def calibrate(
     initial : starting values, array in PARAMS order or mapping by name
     joints : (N, len(JOINTS)) joint readings
     poses : (N, len(POSE)) measured poses
+    formulation : ``"implicit"``, ``"weighted"`` (default) or ``"explicit"``
+    loss : ``"linear"`` (least squares), ``"huber"`` or ``"cauchy"``
+    loss_scale : the scale of the robust loss, in the units of the
+        standardised residuals (mm, or multiples of ``pose_std`` when given);
+        default: estimated robustly from the residuals at every iteration
+    fix : parameter names held at their initial values (list or "a,b")
+    pose_std : standard deviation of each pose coordinate (scalar or per
+        coordinate).  Given, it is the noise the covariance is computed with;
+        not given, the poses weigh alike and σ is estimated from the residuals.
+    joint_std : standard deviation of each joint reading (per joint, array or
+        mapping); it needs ``pose_std`` to weigh the two against each other
+    assembly : the robot's assembly mode, for the closed-form forward
+        kinematics of the explicit formulation; without it, the forward
+        kinematics is solved by Newton's method from each measured pose
 
     Raises
     ------
     InputError : malformed input
     RankDeficientError : the data cannot tell some parameters apart (names them)
-    DivergedError : a step made the residual grow or gave non-finite values
+    DivergedError : no step, however damped, lowers the cost, or the residuals
+        cannot be evaluated at the initial values
     """
     m = mechanism(mech)
     d = parameter_vector(m, initial)
+    d0 = d.copy()
     q, x = check_rows(m, joints, poses)
     if max_iterations < 1:
         raise InputError(f"max_iterations must be at least 1, got {max_iterations}")
-    names = m.params
-    f, jac = m.linearize(d, q, x)
-    r = f.reshape(-1)
-    norm = float(np.linalg.norm(r))
+    if formulation not in FORMULATIONS:
+        raise InputError(f"unknown formulation {formulation!r}; choose one of "
+                         f"{', '.join(FORMULATIONS)}")
+    if loss not in LOSSES:
+        raise InputError(f"unknown loss {loss!r}; choose one of {', '.join(LOSSES)}")
+    if loss_scale is not None and not (np.isfinite(loss_scale) and loss_scale > 0):
+        raise InputError(f"loss_scale must be positive, got {loss_scale}")
+    fixed = fixed_mask(m, fix)
+    free = ~fixed
+    sx = _std_vector(pose_std, m.pose, "pose_std")
+    sq = _std_vector(joint_std, m.joints, "joint_std")
+    if sq is not None and sx is None:
+        raise InputError("joint_std needs pose_std too, to weigh joint noise against pose "
+                         "noise")
+    if sx is not None and np.any(sx <= 0) and (sq is None or not np.any(sq > 0)):
+        raise InputError("pose_std must be positive when there is no joint noise")
+    if formulation == "explicit" and len(m.constraint_names) != len(m.pose):
+        raise InputError(f"the explicit formulation needs as many constraints as pose "
+                         f"coordinates; mechanism {m.name} has {len(m.constraint_names)} "
+                         f"and {len(m.pose)}")
+    model = Model(m, formulation, q, x, np.ones(len(m.pose)) if sx is None else sx**2,
+                  None if sq is None or not np.any(sq > 0) else sq**2, assembly)
+    names = tuple(n for n, keep in zip(m.params, free, strict=True) if keep)
+    k = len(m.pose) if formulation == "explicit" else len(m.constraint_names)
+
+    r, jac, cov = model.evaluate(d)
+    bad = ~np.isfinite(r).all(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
+    if bad.any():
+        rows = ", ".join(str(int(i)) for i in np.flatnonzero(bad)[:10])
+        raise DivergedError(
+            f"the {formulation} residuals cannot be evaluated at the initial values for "
+            f"{int(bad.sum())} pose row(s) ({rows}): the forward kinematics fails there or "
+            "the pose is at a singularity; start from values closer to the robot's "
+            "geometry, or use the weighted formulation")
+
+    def scale_of(r_, cov_):
+        if loss == "linear":
+            return None
+        if loss_scale is not None:
+            return float(loss_scale)
+        return max(robust_scale(_pose_norms(r_, cov_), k), np.finfo(float).tiny)
+
+    def weights_of(r_, cov_, s_):
+        if s_ is None:
+            return np.ones(len(r_))
+        return _weight(_pose_norms(r_, cov_) / s_, loss)
+
     history: list[Iteration] = []
     converged = False
     reason = f"reached the maximum of {max_iterations} iterations"
     singular = np.array([])
-    for k in range(max_iterations):
-        step = least_squares_step(jac.reshape(len(r), -1), r, names)
+    damping_hint = 0.0
+    for it in range(max_iterations):
+        s = scale_of(r, cov)
+        w = weights_of(r, cov, s)
+        sw = np.sqrt(w)[:, None]
+        rw = (r * sw).reshape(-1)
+        jw = (jac * sw[:, :, None])[:, :, free].reshape(len(rw), -1)
+        cost = float(rw @ rw)
+        norm = float(np.linalg.norm(r))
+        try:
+            step = least_squares_step(jw, rw, names)
+        except RankDeficientError as exc:
+            raise _with_fix_hint(exc) from None
         singular = step.singular_values
-        d_new = d + step.delta
-        f_new, jac_new = m.linearize(d_new, q, x)
-        r_new = f_new.reshape(-1)
-        norm_new = float(np.linalg.norm(r_new))
-        step_norm = float(np.linalg.norm(step.delta))
-        history.append(Iteration(k, norm, step_norm))
-        if not np.isfinite(norm_new) or not np.isfinite(d_new).all():
-            raise DivergedError(f"iteration {k}: the step gave non-finite residuals; start "
-                                "from values closer to the robot's geometry")
-        small = step_norm <= step_tolerance * (step_tolerance + float(np.linalg.norm(d)))
-        if norm_new > norm * (1 + 1e-9) + 1e-12 and not small:
-            raise DivergedError(
-                f"iteration {k}: the residual grew from {norm:.6g} to {norm_new:.6g}; the "
-                "initial values may be too far from the robot's geometry, or the "
-                "measurements do not fit this mechanism and its modes"
-            )
-        d, r, jac, norm = d_new, r_new, jac_new, norm_new
+        dnorm = float(np.linalg.norm(d))
+        method, lam = "gauss-newton", 0.0
+        delta = step.delta
+        while True:
+            d_new = d.copy()
+            d_new[free] += delta
+            step_norm = float(np.linalg.norm(delta))
+            small = step_norm <= step_tolerance * (step_tolerance + dnorm)
+            r_new, jac_new, cov_new = model.evaluate(d_new)
+            rw_new = (r_new * sw).reshape(-1)
+            cost_new = float(rw_new @ rw_new) if np.isfinite(rw_new).all() else math.inf
+            if np.isfinite(jac_new).all() and (cost_new <= cost * (1 + 1e-12) + 1e-300
+                                                or (small and np.isfinite(cost_new))):
+                break
+            lam = max(LM_START, damping_hint / LM_GROWTH) if lam == 0.0 else lam * LM_GROWTH
+            if lam > LM_MAX:
+                raise DivergedError(
+                    f"iteration {it}: no step lowers the cost from {cost:.6g}, even damped "
+                    f"to λ = {LM_MAX:g}; the initial values may be too far from the robot's "
+                    "geometry, or the measurements do not fit this mechanism and its modes")
+            method = "levenberg-marquardt"
+            delta = _damped_step(step, jw, rw, lam)
+        damping_hint = lam
+        history.append(Iteration(it, norm, step_norm, method, lam, s))
+        d, r, jac, cov = d_new, r_new, jac_new, cov_new
         if small:
             converged = True
             reason = f"step below tolerance ({step_norm:.2g} <= {step_tolerance:g}·‖d‖)"
             break
-    return CalibrationResult(m, parameter_vector(m, initial), d, tuple(history), converged,
-                             reason, norm, len(q), singular)
+    return _finish(m, formulation, loss, d0, d, tuple(history), converged, reason, r, jac,
+                   cov, free, names, k, len(q), singular, sx is not None, loss_scale,
+                   scale_of)
+
+
+def _damped_step(step, jw, rw, lam):
+    """Levenberg-Marquardt step (JsᵀJs + λI) z = −Jsᵀ r in column-scaled coordinates."""
+    js = jw / step.scale
+    a = js.T @ js + lam * np.eye(js.shape[1])
+    z = np.linalg.solve(a, -(js.T @ rw))
+    return z / step.scale
+
+
+def _with_fix_hint(exc: RankDeficientError) -> RankDeficientError:
+    combo = exc.combination
+    if not combo:
+        return exc
+    first = next(iter(combo))
+    hint = (f"; to calibrate the rest, hold {first} at its initial value with --fix {first} "
+            f"(fix=[{first!r}] in Python)")
+    return RankDeficientError(f"{exc}{hint}", combo)
+
+
+def _finish(m, formulation, loss, d0, d, history, converged, reason, r, jac, cov, free,
+            names, k, n_poses, singular, sigma_given, loss_scale, scale_of):
+    """The covariance of the estimate, outliers and identifiability at the solution."""
+    s = scale_of(r, cov)
+    norms = _pose_norms(r, cov)
+    w = np.ones(len(r)) if s is None else _weight(norms / s, loss)
+    jf = jac[:, :, free]
+    n_free = int(free.sum())
+    dof = max(r.size - n_free, 1)
+    ident = identifiability(jf * np.sqrt(w)[:, None, None], names)
+    if loss == "linear":
+        variance = float(np.sum(norms**2) / dof)
+    elif loss_scale is not None:
+        variance = float(loss_scale) ** 2
+    else:
+        variance = s**2
+    sigma2 = 1.0 if sigma_given else variance
+    # sandwich: B⁻¹ (Jᵀ W C W J) B⁻¹ σ², B = Jᵀ W J; C = I for whitened residuals
+    jw = jf * w[:, None, None]
+    bread_inv = _inverse_via_svd(ident)
+    if cov is None:
+        meat = np.einsum("nip,niq->pq", jw, jw)
+    else:
+        meat = np.einsum("nip,nij,njq->pq", jw, cov, jw)
+    c_free = bread_inv @ meat @ bread_inv * sigma2
+    covariance = np.zeros((len(d), len(d)))
+    covariance[np.ix_(free, free)] = 0.5 * (c_free + c_free.T)
+    sigma = math.sqrt(sigma2) if not sigma_given else 1.0
+    cutoff = math.sqrt(chi2_quantile(OUTLIER_PROBABILITY, k))
+    ref = s if s is not None else math.sqrt(variance)
+    outliers = np.flatnonzero(norms > cutoff * ref).astype(np.int64)
+    fixed = tuple(n for n, f in zip(m.params, free, strict=True) if not f)
+    return CalibrationResult(
+        m, d0, d, history, converged, reason, float(np.linalg.norm(r)), n_poses, singular,
+        formulation, loss, fixed, covariance, sigma if sigma_given else math.sqrt(variance),
+        sigma_given, variance, outliers, w, ident)
+
+
+def _inverse_via_svd(ident: Identifiability) -> npt.NDArray[np.float64]:
+    """(JᵀWJ)⁻¹ from the column-scaled SVD of √W J."""
+    if ident.rank < len(ident.names):
+        raise CalibrationError("the identification Jacobian lost rank at the solution")
+    v = ident.vt.T / ident.singular_values
+    return (v @ v.T) / np.outer(ident.scale, ident.scale)

@@ -68,7 +68,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("pmcalib.study",)
 
 
 def build_parser() -> argparse.ArgumentParser:

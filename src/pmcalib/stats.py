@@ -1,0 +1,260 @@
+"""How far to trust a calibration: identifiability, uncertainty and bounds.
+
+Everything here is computed from a mechanism's generated Jacobians:
+
+* the column-scaled singular value decomposition of an identification
+  Jacobian J (M, P): singular values, raw and scaled condition numbers,
+  numerical rank and the observability indices O1–O5, all from the singular
+  values of J itself (never from the eigenvalues of JᵀJ, which square the
+  condition number);
+* the explicit (pose-space) Jacobians from the implicit function theorem,
+  ∂x̂/∂p = −(∂f/∂x)⁻¹ ∂f/∂p and ∂x̂/∂q = −(∂f/∂x)⁻¹ ∂f/∂q;
+* the Cramér–Rao bound of the parameters from the explicit model, with the
+  pose noise and, to first order, the joint noise;
+* the predicted end-effector position standard error anywhere in the
+  workspace from a parameter covariance.
+
+Nothing here knows any mechanism.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.errors import InputError
+from pmcalib.linalg import RANK_TOLERANCE
+from pmcalib.mechanisms import Mechanism, mechanism
+
+#: Two-sided 95% quantile of the standard normal distribution.
+Z95 = 1.959963984540054
+
+Array = npt.NDArray[np.float64]
+
+
+# --- Chi-square distribution of per-pose residual norms ---------------------------
+
+
+def chi2_sf(x: float, k: int) -> float:
+    """P(X > x) for X ~ χ² with an integer number ``k`` >= 1 of degrees of freedom."""
+    if x <= 0:
+        return 1.0
+    if k % 2 == 0:
+        term, total = 1.0, 1.0
+        for j in range(1, k // 2):
+            term *= (x / 2) / j
+            total += term
+        return math.exp(-x / 2) * total
+    total = math.erfc(math.sqrt(x / 2))
+    term = math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
+    for j in range(1, (k + 1) // 2):
+        total += term
+        term *= x / (2 * j + 1)
+    return total
+
+
+def chi2_quantile(prob: float, k: int) -> float:
+    """x with P(X <= x) = ``prob`` for X ~ χ²_k (bisection; k small)."""
+    lo, hi = 0.0, max(10.0, 10.0 * k)
+    while chi2_sf(hi, k) > 1 - prob:
+        hi *= 2
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_sf(mid, k) > 1 - prob:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+# --- Identifiability ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Identifiability:
+    """What the singular values of an identification Jacobian J (M, P) say.
+
+    ``singular_values`` are those of J with every column scaled to unit length
+    (units drop out); ``singular_values_raw`` those of J as it is (mixed units,
+    shown for comparison). The observability indices are computed on the
+    column-scaled J (L = P parameters, M rows):
+
+    * O1 = (σ1 σ2 … σL)^(1/L) / √M  (Borm and Menq)
+    * O2 = σL / σ1  (inverse condition number, Driels and Pathre)
+    * O3 = σL  (minimum singular value, Nahvi and Hollerbach)
+    * O4 = σL² / σ1  (noise amplification index, Nahvi and Hollerbach)
+    * O5 = 1 / Σ 1/σi  (Sun and Hollerbach)
+    """
+
+    names: tuple[str, ...]
+    rows: int
+    scale: Array
+    singular_values: Array
+    singular_values_raw: Array
+    vt: Array
+    rank: int
+
+    @property
+    def condition(self) -> float:
+        """Condition number of the column-scaled J (inf when rank deficient)."""
+        s = self.singular_values
+        return float(s[0] / s[-1]) if s[-1] > 0 else math.inf
+
+    @property
+    def condition_raw(self) -> float:
+        s = self.singular_values_raw
+        return float(s[0] / s[-1]) if s[-1] > 0 else math.inf
+
+    @property
+    def observability(self) -> dict[str, float]:
+        s = self.singular_values
+        n = len(s)
+        with np.errstate(divide="ignore"):
+            o1 = float(np.exp(np.mean(np.log(s))) / math.sqrt(self.rows)) if s[-1] > 0 else 0.0
+            o5 = float(1.0 / np.sum(1.0 / s)) if s[-1] > 0 else 0.0
+        return {"O1": o1, "O2": float(s[-1] / s[0]), "O3": float(s[-1]),
+                "O4": float(s[-1] ** 2 / s[0]), "O5": o5} if n else {}
+
+    def null_directions(self) -> list[dict[str, float]]:
+        """Parameter combinations the data cannot see, one per missing rank."""
+        from pmcalib.linalg import describe_combination
+
+        return [describe_combination(self.names, v, self.scale)
+                for v in self.vt[self.rank:]]
+
+    def as_dict(self) -> dict:
+        return {
+            "parameters": list(self.names),
+            "rows": self.rows,
+            "singular_values_scaled": self.singular_values.tolist(),
+            "singular_values_raw": self.singular_values_raw.tolist(),
+            "condition_scaled": self.condition,
+            "condition_raw": self.condition_raw,
+            "rank": self.rank,
+            "observability": self.observability,
+        }
+
+
+def identifiability(jac: npt.ArrayLike, names: Sequence[str],
+                    rank_tolerance: float = RANK_TOLERANCE) -> Identifiability:
+    """Column-scaled SVD of an identification Jacobian J (M, P) or (N, m, P)."""
+    j = np.asarray(jac, dtype=np.float64)
+    j = j.reshape(-1, j.shape[-1])
+    if j.shape[1] != len(names):
+        raise InputError(f"jacobian has {j.shape[1]} columns but {len(names)} names")
+    scale = np.sqrt(np.einsum("ij,ij->j", j, j))
+    safe = np.where(scale > 0, scale, 1.0)
+    _, s, vt = np.linalg.svd(j / safe, full_matrices=False)
+    raw = np.linalg.svd(j, compute_uv=False)
+    rank = int(np.sum(s > rank_tolerance * s[0])) if s[0] > 0 else 0
+    return Identifiability(tuple(names), len(j), scale, s, raw, vt, rank)
+
+
+# --- Explicit model ----------------------------------------------------------------
+
+
+def explicit_jacobians(mech: str | Mechanism, p: npt.ArrayLike, q: npt.ArrayLike,
+                       x: npt.ArrayLike) -> tuple[Array, Array]:
+    """(N, n, P) ∂x̂/∂params and (N, n, J) ∂x̂/∂joints at poses on the constraints.
+
+    From f(p, q, x̂(p, q)) = 0: ∂x̂/∂p = −(∂f/∂x)⁻¹ ∂f/∂p, and likewise for
+    the joints. Needs as many constraints as pose coordinates.
+    """
+    m = mechanism(mech)
+    if len(m.constraint_names) != len(m.pose):
+        raise InputError(f"mechanism {m.name} has {len(m.constraint_names)} constraints "
+                         f"for {len(m.pose)} pose coordinates; the explicit model needs "
+                         "as many of each")
+    jx = m.jacobian_pose(p, q, x)
+    jp = m.jacobian_params(p, q, x)
+    jq = m.jacobian_joints(p, q, x)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        try:
+            g = np.linalg.solve(jx, np.concatenate([jp, jq], axis=2))
+        except np.linalg.LinAlgError:
+            g = np.full(jp.shape[:2] + (jp.shape[2] + jq.shape[2],), np.nan)
+            ok = np.abs(np.linalg.det(jx)) > 0
+            g[ok] = np.linalg.solve(jx[ok], np.concatenate([jp, jq], axis=2)[ok])
+    g = -g
+    return g[:, :, : jp.shape[2]], g[:, :, jp.shape[2]:]
+
+
+def pose_covariance(mech: str | Mechanism, p: npt.ArrayLike, q: npt.ArrayLike,
+                    x: npt.ArrayLike, pose_std: float | npt.ArrayLike,
+                    joint_std: npt.ArrayLike | None = None) -> Array:
+    """(N, n, n) covariance of each measured pose about its prediction x̂(p, q):
+
+    Σ_x + (∂x̂/∂q) Σ_q (∂x̂/∂q)ᵀ, the pose noise plus the joint noise carried
+    through the forward kinematics to first order.
+    """
+    m = mechanism(mech)
+    sx = np.broadcast_to(np.asarray(pose_std, dtype=np.float64), (len(m.pose),))
+    cov = np.broadcast_to(np.diag(sx**2), (len(np.asarray(q)), len(sx), len(sx))).copy()
+    if joint_std is not None and np.any(np.asarray(joint_std) > 0):
+        sq = np.broadcast_to(np.asarray(joint_std, dtype=np.float64), (len(m.joints),))
+        _, gq = explicit_jacobians(m, p, q, x)
+        cov += np.einsum("nij,j,nkj->nik", gq, sq**2, gq)
+    return cov
+
+
+def cramer_rao(mech: str | Mechanism, p: npt.ArrayLike, q: npt.ArrayLike,
+               x: npt.ArrayLike, pose_std: float | npt.ArrayLike,
+               joint_std: npt.ArrayLike | None = None,
+               free: npt.ArrayLike | None = None) -> Array:
+    """(P, P) Cramér–Rao bound of the parameters from the explicit model.
+
+    ``p`` are the true parameters, ``q`` the true joints and ``x`` the true
+    poses (on the constraints). With pose noise only this is the exact bound
+    for Gaussian noise, (Σ Gᵢᵀ Σ_x⁻¹ Gᵢ)⁻¹ with Gᵢ = ∂x̂/∂p; with joint noise it
+    is the first-order bound with Σ_x replaced by the pose covariance of
+    pose_covariance(). ``free`` (a boolean mask) keeps parameters held fixed
+    out of the bound; their rows and columns are 0.
+    """
+    m = mechanism(mech)
+    gp, _ = explicit_jacobians(m, p, q, x)
+    cov = pose_covariance(m, p, q, x, pose_std, joint_std)
+    keep = np.ones(len(m.params), bool) if free is None else np.asarray(free, bool)
+    g = gp[:, :, keep]
+    info = np.einsum("nij,nik,nkl->jl", g, np.linalg.inv(cov), g)
+    out = np.zeros((len(m.params), len(m.params)))
+    out[np.ix_(keep, keep)] = symmetric_inverse(info)
+    return out
+
+
+def symmetric_inverse(info: npt.ArrayLike) -> Array:
+    """Inverse of a symmetric positive definite matrix, scaled for accuracy."""
+    a = np.asarray(info, dtype=np.float64)
+    d = np.sqrt(np.diag(a))
+    d = np.where(d > 0, d, 1.0)
+    inv = np.linalg.inv(a / np.outer(d, d))
+    inv = 0.5 * (inv + inv.T)
+    return inv / np.outer(d, d)
+
+
+def position_std(mech: str | Mechanism, p: npt.ArrayLike, covariance: npt.ArrayLike,
+                 q: npt.ArrayLike, x: npt.ArrayLike) -> Array:
+    """(N,) predicted end-effector position standard error at each pose.
+
+    The parameter covariance C (P, P) maps to the covariance of the predicted
+    pose, Gᵢ C Gᵢᵀ with Gᵢ = ∂x̂/∂p; the value returned is the root of its
+    trace (the RMS position error, in the pose's units). Poses are (q, x)
+    pairs on the constraints, e.g. a workspace grid with its inverse kinematics.
+    """
+    gp, _ = explicit_jacobians(mech, p, q, x)
+    c = np.asarray(covariance, dtype=np.float64)
+    return np.sqrt(np.einsum("nij,jk,nik->n", gp, c, gp))
+
+
+def correlation(covariance: npt.ArrayLike) -> Array:
+    """Correlation matrix of a covariance; rows of parameters with no variance are 0."""
+    c = np.asarray(covariance, dtype=np.float64)
+    s = np.sqrt(np.clip(np.diag(c), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = c / np.outer(s, s)
+    r[~np.isfinite(r)] = 0.0
+    np.fill_diagonal(r, np.where(s > 0, 1.0, 0.0))
+    return r

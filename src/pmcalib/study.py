@@ -1,0 +1,301 @@
+"""Monte Carlo study: how good are the estimates, and can their error bars be trusted?
+
+Repeat simulate → calibrate on a virtual robot with fresh noise, and report
+per parameter the bias, the RMSE, the Cramér–Rao standard deviation (from the
+explicit model at the true parameters; with joint noise, the first-order
+bound that includes it), their ratio, and how often the reported 95% interval
+contained the truth.  ``pmcalib study`` runs it from the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, LOSSES, calibrate
+from pmcalib.errors import CalibrationError, InputError
+from pmcalib.robot import Robot, default_robot, load_robot
+from pmcalib.selection import grid, reachable
+from pmcalib.simulation import simulate
+from pmcalib.stats import Z95, cramer_rao
+
+#: Grid step (mm) giving about 250 reachable poses on the default robot (248), as in the seed.
+DEFAULT_STEP = 6.5
+
+Array = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StudyResult:
+    """Per-parameter statistics of ``trials`` calibrations (PARAMS order)."""
+
+    robot: Robot
+    formulation: str
+    loss: str
+    trials: int
+    failed: int
+    n_poses: int
+    noise_std: float
+    joint_noise_std: Array | None
+    estimates: Array = field(repr=False)  # (trials, P)
+    std_errors: Array = field(repr=False)  # (trials, P) as each calibration reported them
+    crb_std: Array = field(repr=False)  # (P,)
+
+    @property
+    def errors(self) -> Array:
+        return self.estimates - self.robot.true
+
+    @property
+    def bias(self) -> Array:
+        return self.errors.mean(axis=0)
+
+    @property
+    def rmse(self) -> Array:
+        return np.sqrt(np.mean(self.errors**2, axis=0))
+
+    @property
+    def ratio(self) -> Array:
+        """RMSE over the Cramér–Rao standard deviation (1 is the best possible)."""
+        return self.rmse / self.crb_std
+
+    @property
+    def coverage(self) -> Array:
+        """Share of trials whose reported 95% interval contained the true value."""
+        return np.mean(np.abs(self.errors) <= Z95 * self.std_errors, axis=0)
+
+    def as_dict(self) -> dict:
+        names = self.robot.mechanism.params
+        per = {n: {"bias": float(b), "rmse": float(r), "crb_std": float(c),
+                   "ratio": float(q), "coverage_95": float(v),
+                   "mean_reported_std": float(s)}
+               for n, b, r, c, q, v, s in zip(names, self.bias, self.rmse, self.crb_std,
+                                              self.ratio, self.coverage,
+                                              self.std_errors.mean(axis=0), strict=True)}
+        return {"robot": self.robot.name, "mechanism": self.robot.mechanism.name,
+                "formulation": self.formulation, "loss": self.loss, "trials": self.trials,
+                "failed": self.failed, "n_poses": self.n_poses, "noise_std": self.noise_std,
+                "joint_noise_std": None if self.joint_noise_std is None else dict(
+                    zip(self.robot.mechanism.joints, map(float, self.joint_noise_std),
+                        strict=True)),
+                "mean_ratio": float(np.mean(self.ratio)), "max_ratio": float(
+                    np.max(self.ratio)), "parameters": per}
+
+    def table(self) -> str:
+        mech = self.robot.mechanism
+        head = (f"{'parameter':<10} {'unit':<4} {'bias':>11} {'RMSE':>11} {'CRB std':>11} "
+                f"{'ratio':>6} {'cover95':>7}")
+        lines = [head, "-" * len(head)]
+        for i, n in enumerate(mech.params):
+            lines.append(f"{n:<10} {mech.units[n]:<4} {self.bias[i]:>+11.3e} "
+                         f"{self.rmse[i]:>11.3e} {self.crb_std[i]:>11.3e} "
+                         f"{self.ratio[i]:>6.3f} {self.coverage[i]:>7.1%}")
+        lines.append(f"mean ratio {np.mean(self.ratio):.3f}, max {np.max(self.ratio):.3f}; "
+                     f"coverage {np.min(self.coverage):.1%}–{np.max(self.coverage):.1%}")
+        return "\n".join(lines)
+
+
+def study_poses(robot: Robot, step: float = DEFAULT_STEP) -> Array:
+    """Joints of the seed's calibration poses: the workspace grid, reachable by IK."""
+    q, ok = reachable(robot, grid(robot, step))
+    return q[ok]
+
+
+def run_study(
+    robot: Robot,
+    *,
+    trials: int = 100,
+    formulation: str = DEFAULT_FORMULATION,
+    loss: str = "linear",
+    joints: npt.ArrayLike | None = None,
+    step: float = DEFAULT_STEP,
+    noise_std: float | None = None,
+    joint_noise_std: npt.ArrayLike | None = None,
+    known_noise: bool = True,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> StudyResult:
+    """Simulate and calibrate ``trials`` times with fresh noise.
+
+    Poses are ``joints`` or the workspace grid at ``step``; noise is
+    ``noise_std`` (default: the robot's) on every pose coordinate and
+    ``joint_noise_std`` (per joint; default: the robot's, if any) on the joint
+    readings.  With ``known_noise`` the calibration is told the noise (the
+    weighted and explicit formulations need it to weigh joint noise); without,
+    it estimates σ from the residuals.
+    """
+    if robot.true is None:
+        raise InputError(f"{robot.source}: a study needs a virtual robot (a [true] section)")
+    if trials < 2:
+        raise InputError(f"a study needs at least 2 trials, got {trials}")
+    mech = robot.mechanism
+    q = study_poses(robot, step) if joints is None else np.asarray(joints, dtype=np.float64)
+    sigma = robot.noise_std if noise_std is None else float(noise_std)
+    if not sigma > 0:
+        raise InputError("a study needs pose noise: noise_std must be positive")
+    sq = robot.joint_noise_std if joint_noise_std is None else np.asarray(joint_noise_std,
+                                                                         dtype=np.float64)
+    if sq is not None and not np.any(sq > 0):
+        sq = None
+    clean = simulate(robot, q, noise_std=0.0, joint_noise_std=np.zeros(len(mech.joints)))
+    q_true, x_true = clean.joints, clean.poses
+    crb = np.sqrt(np.diag(cramer_rao(mech, robot.true, q_true, x_true, sigma, sq)))
+    rng = np.random.default_rng(seed)
+    estimates, errors_reported = [], []
+    failed = 0
+    for t in range(trials):
+        meas = simulate(robot, q_true, noise_std=sigma,
+                        joint_noise_std=np.zeros(len(mech.joints)) if sq is None else sq,
+                        rng=rng)
+        try:
+            result = calibrate(mech, robot.nominal, meas.joints, meas.poses,
+                               formulation=formulation, loss=loss,
+                               pose_std=sigma if known_noise else None,
+                               joint_std=sq if known_noise else None,
+                               assembly=robot.assembly_arg)
+        except CalibrationError:
+            failed += 1
+        else:
+            estimates.append(result.values)
+            errors_reported.append(result.std_errors)
+        if progress is not None:
+            progress(t + 1, trials)
+    if len(estimates) < 2:
+        raise CalibrationError(f"{failed} of {trials} calibrations failed")
+    return StudyResult(robot, formulation, loss, trials, failed, len(q_true), sigma, sq,
+                       np.array(estimates), np.array(errors_reported), crb)
+
+
+def figure(results: Sequence[StudyResult], path: str | Path) -> Path:
+    """RMSE over the Cramér–Rao bound and 95% coverage per parameter, one bar per study."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = results[0].robot.mechanism.params
+    pos = np.arange(len(names))
+    width = 0.8 / len(results)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for i, res in enumerate(results):
+        label = f"{res.formulation}" + (f", {res.loss}" if res.loss != "linear" else "")
+        ax1.bar(pos + (i - (len(results) - 1) / 2) * width, res.ratio, width, label=label)
+        ax2.bar(pos + (i - (len(results) - 1) / 2) * width, 100 * res.coverage, width)
+    ax1.axhline(1.0, color="k", lw=0.8)
+    ax1.set_ylabel("RMSE / Cramér–Rao std")
+    ax1.legend(fontsize=8)
+    ax2.axhspan(92, 98, color="0.9", zorder=0)
+    ax2.axhline(95, color="k", lw=0.8)
+    ax2.set_ylim(80, 100)
+    ax2.set_ylabel("95% interval coverage (%)")
+    ax2.set_xticks(pos, names)
+    res = results[0]
+    fig.suptitle(f"{res.robot.name}: {res.trials} trials, {res.n_poses} poses, "
+                 f"σ = {res.noise_std:g} mm")
+    fig.tight_layout()
+    out = Path(path)
+    _atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=120))
+    plt.close(fig)
+    return out
+
+
+def _atomic_write(path: Path, write: Callable, binary: bool = True) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+# --- Command line --------------------------------------------------------------------
+
+
+def _progress_printer(label: str) -> Callable[[int, int], None]:
+    def show(done: int, total: int) -> None:
+        if done == total or done % max(1, total // 20) == 0:
+            end = "\n" if done == total else ""
+            print(f"\r{label}: {done}/{total} trials", end=end, file=sys.stderr, flush=True)
+    return show
+
+
+def _joint_noise(text: str | None, robot: Robot) -> Array | None:
+    if text is None:
+        return None
+    names = robot.mechanism.joints
+    out = np.zeros(len(names))
+    for part in text.split(","):
+        name, _, value = part.partition("=")
+        name = name.strip()
+        if name not in names:
+            raise InputError(f"--joint-noise: unknown joint {name!r} (joints: {', '.join(names)})")
+        try:
+            out[names.index(name)] = float(value)
+        except ValueError:
+            raise InputError(f"--joint-noise: {part!r} is not NAME=STD") from None
+    return out
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    robot = load_robot(args.robot) if args.robot else default_robot()
+    formulations = args.formulation.split(",")
+    for f in formulations:
+        if f not in FORMULATIONS:
+            raise InputError(f"--formulation: unknown {f!r}; choose from {', '.join(FORMULATIONS)}")
+    results = []
+    for f in formulations:
+        res = run_study(robot, trials=args.trials, formulation=f, loss=args.loss,
+                        step=args.step, noise_std=args.noise_std,
+                        joint_noise_std=_joint_noise(args.joint_noise, robot),
+                        known_noise=not args.estimate_noise, seed=args.seed,
+                        progress=_progress_printer(f"study {f}"))
+        results.append(res)
+        print(f"\n{f} formulation, loss {args.loss}: {res.trials - res.failed} of "
+              f"{res.trials} trials calibrated, {res.n_poses} poses, σ = {res.noise_std:g}")
+        print(res.table())
+    if args.out:
+        out = Path(args.out)
+        data = json.dumps([r.as_dict() for r in results], indent=2) + "\n"
+        _atomic_write(out / "study.json", lambda fh: fh.write(data), binary=False)
+        figure(results, out / "study.png")
+        print(f"\nwrote {out / 'study.json'} and {out / 'study.png'}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``pmcalib study`` to the command line."""
+    p = subparsers.add_parser(
+        "study", help="Monte Carlo study of the estimator against the Cramér–Rao bound",
+        description="Repeat simulate → calibrate on a virtual robot with fresh noise; report "
+                    "per parameter bias, RMSE, the Cramér–Rao std, their ratio and the 95% "
+                    "interval coverage.")
+    p.add_argument("--robot", help="robot TOML file (default: the embedded PR-RR robot)")
+    p.add_argument("--trials", type=int, default=100, help="number of trials (default 100)")
+    p.add_argument("--formulation", default=DEFAULT_FORMULATION,
+                   help=f"one or more of {', '.join(FORMULATIONS)}, comma separated "
+                        f"(default {DEFAULT_FORMULATION})")
+    p.add_argument("--loss", default="linear", choices=LOSSES)
+    p.add_argument("--step", type=float, default=DEFAULT_STEP,
+                   help=f"grid step in mm (default {DEFAULT_STEP:g}, about 250 poses)")
+    p.add_argument("--noise-std", type=float, help="pose noise in mm (default: the robot's)")
+    p.add_argument("--joint-noise", metavar="NAME=STD[,NAME=STD]",
+                   help="joint noise, e.g. d1=0.05,theta2=0.001 (default: the robot's)")
+    p.add_argument("--estimate-noise", action="store_true",
+                   help="do not tell the calibration the noise; estimate σ from residuals")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="folder for study.json and study.png")
+    p.set_defaults(func=cmd_study)
+
+
+
