@@ -73,12 +73,15 @@ def test_rank_deficient_data_name_the_inseparable_parameters():
 
 
 def test_a_diverging_solve_is_reported():
+    """Levenberg-Marquardt rescues most bad starts (tests/test_estimators.py); a start
+    from which the forward kinematics cannot reach the poses still fails, in words."""
     robot, q = _default_poses()
     meas = pmcalib.simulate(robot, q, noise_std=0.0)
     wild = robot.by_name(robot.nominal)
     wild["P1y"] = 500.0  # the rail's base point half a metre off
-    with pytest.raises(pmcalib.DivergedError, match="residual grew"):
-        pmcalib.calibrate(robot.mechanism, wild, meas.joints, meas.poses, max_iterations=50)
+    with pytest.raises(pmcalib.DivergedError, match="closer to the robot's geometry"):
+        pmcalib.calibrate(robot.mechanism, wild, meas.joints, meas.poses, max_iterations=50,
+                          formulation="explicit", assembly=robot.assembly_arg)
 
 
 @pytest.mark.parametrize(

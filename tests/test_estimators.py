@@ -1,0 +1,178 @@
+"""Formulations, Levenberg-Marquardt fallback, robust losses, fixed parameters, covariance."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import pmcalib
+from pmcalib.calibration import FORMULATIONS
+from pmcalib.study import run_study, study_poses
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return pmcalib.default_robot()
+
+
+@pytest.fixture(scope="module")
+def poses(robot):
+    return study_poses(robot)  # about 250 grid poses, as in the seed
+
+
+@pytest.mark.parametrize("formulation", FORMULATIONS)
+@pytest.mark.parametrize("with_assembly", [True, False])
+def test_every_formulation_recovers_the_truth_from_noise_free_data(robot, poses, formulation,
+                                                                   with_assembly):
+    meas = pmcalib.simulate(robot, poses, noise_std=0.0)
+    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
+                               formulation=formulation,
+                               assembly=robot.assembly_arg if with_assembly else None)
+    assert result.converged and result.formulation == formulation
+    np.testing.assert_allclose(result.values, robot.true, rtol=1e-9, atol=1e-9)
+
+
+def test_default_formulation_is_weighted():
+    assert pmcalib.calibration.DEFAULT_FORMULATION == "weighted"
+
+
+def test_weighted_is_efficient_and_implicit_is_not(robot, poses):
+    """Few trials, loose bounds: the 500-trial figures are in the README."""
+    w = run_study(robot, trials=40, formulation="weighted", joints=poses, seed=1)
+    i = run_study(robot, trials=40, formulation="implicit", joints=poses, seed=1)
+    assert w.failed == 0 and i.failed == 0
+    assert 0.75 < np.mean(w.ratio) < 1.2 and np.max(w.ratio) < 1.4
+    assert np.mean(i.ratio) > np.mean(w.ratio) + 0.08  # same noise in both (paired)
+    assert np.all(w.coverage >= 0.8)
+
+
+def test_weighted_with_joint_noise_reaches_the_first_order_bound(robot, poses):
+    res = run_study(robot, trials=40, formulation="weighted", joints=poses, seed=2,
+                    joint_noise_std=[0.05, 0.001])
+    assert 0.75 < np.mean(res.ratio) < 1.2
+    assert np.all(res.coverage >= 0.8)
+
+
+def test_a_failed_gauss_newton_step_falls_back_to_levenberg_marquardt(robot, poses):
+    meas = pmcalib.simulate(robot, poses, noise_std=0.0)
+    start = robot.by_name(robot.nominal)
+    start["P1y"] = 0.0  # the rail's base point 90 mm off: the first full step overshoots
+    result = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses,
+                               max_iterations=50)
+    methods = [it.method for it in result.history]
+    assert "levenberg-marquardt" in methods
+    lm = result.history[methods.index("levenberg-marquardt")]
+    assert lm.damping > 0 and lm.as_dict()["method"] == "levenberg-marquardt"
+    assert result.history[-1].method == "gauss-newton"
+    np.testing.assert_allclose(result.values, robot.true, atol=1e-9)
+    norms = [it.residual_norm for it in result.history]
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(norms, norms[1:], strict=False))
+
+
+def test_explicit_from_far_off_values_diverges(robot, poses):
+    meas = pmcalib.simulate(robot, poses, noise_std=0.0)
+    wild = robot.by_name(robot.nominal)
+    wild["P1y"] = 500.0  # the forward kinematics cannot reach most poses from here
+    with pytest.raises(pmcalib.DivergedError, match="cannot be evaluated"):
+        pmcalib.calibrate(robot.mechanism, wild, meas.joints, meas.poses,
+                          formulation="explicit", assembly=robot.assembly_arg)
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_losses_shrug_off_gross_errors(robot, poses, loss):
+    rng = np.random.default_rng(7)
+    meas = pmcalib.simulate(robot, poses, noise_std=0.05, seed=3)
+    clean = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    bad = rng.choice(len(meas), size=len(meas) // 20, replace=False)  # 5% of the poses
+    x = meas.poses.copy()
+    x[bad] += rng.normal(0, 1, size=(len(bad), 2)) * 5.0 + np.sign(rng.normal(size=(len(bad), 2))) * 3.0
+    plain = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, x)
+    robust = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, x, loss=loss)
+    se = clean.std_errors
+    assert np.max(np.abs(robust.values - clean.values) / se) < 3.0
+    assert np.max(np.abs(plain.values - clean.values) / se) > 5.0
+    assert set(bad.tolist()) <= set(robust.outliers.tolist())
+    assert len(robust.outliers) <= len(bad) + 3
+    assert np.all(robust.weights[bad] < 0.5)
+    assert robust.history[0].scale is not None
+    # the robust scale sees the clean noise, not the outliers
+    assert 0.03 < robust.sigma < 0.08
+    assert json.loads(json.dumps(robust.as_dict()))["outliers"] == robust.outliers.tolist()
+
+
+def test_a_clean_fit_flags_few_outliers(robot, poses):
+    meas = pmcalib.simulate(robot, poses, noise_std=0.05, seed=4)
+    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
+                               loss="huber")
+    assert len(result.outliers) <= 2
+
+
+def test_fixed_parameters_let_the_rest_calibrate(robot):
+    """With the slider never moving, gamma1 cannot be told from P1x, P1y; fixing it helps."""
+    q = study_poses(robot, 5.0).copy()
+    q[:, 0] = 60.0
+    meas = pmcalib.simulate(robot, q, noise_std=0.0)
+    start = robot.true.copy()
+    start[[0, 1, 2, 4, 7, 8]] = robot.nominal[[0, 1, 2, 4, 7, 8]]
+    with pytest.raises(pmcalib.RankDeficientError) as info:
+        pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses)
+    assert "--fix" in str(info.value)
+    result = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses, fix=["gamma1"])
+    assert result.converged and result.fixed == ("gamma1",)
+    np.testing.assert_allclose(result.values, robot.true, atol=1e-8)
+    assert result.std_errors[3] == 0.0
+    assert result.as_dict()["fixed"] == ["gamma1"]
+    again = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses, fix="gamma1")
+    np.testing.assert_array_equal(again.values, result.values)
+
+
+def test_covariance_std_errors_intervals_and_correlation(robot, poses):
+    meas = pmcalib.simulate(robot, poses, noise_std=0.05, seed=5)
+    est = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    given = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
+                              pose_std=0.05)
+    assert not est.sigma_given and given.sigma_given
+    assert 0.04 < est.sigma < 0.06
+    assert 0.8 < given.variance_factor < 1.2  # the residuals agree with the noise given
+    np.testing.assert_allclose(est.values, given.values, rtol=1e-9)
+    np.testing.assert_allclose(est.std_errors, given.std_errors, rtol=0.15)
+    c = est.covariance
+    np.testing.assert_allclose(c, c.T)
+    assert np.all(np.linalg.eigvalsh(c) > 0)
+    np.testing.assert_allclose(np.diag(est.correlation), 1.0)
+    assert np.all(np.abs(est.correlation) <= 1 + 1e-12)
+    np.testing.assert_allclose(est.intervals[:, 1] - est.intervals[:, 0],
+                               2 * 1.959964 * est.std_errors, rtol=1e-6)
+    d = json.loads(json.dumps(est.as_dict()))
+    assert set(d["std_errors"]) == set(robot.mechanism.params)
+    assert d["intervals_95"]["l21"][0] < d["parameters"]["l21"] < d["intervals_95"]["l21"][1]
+    assert d["identifiability"]["rank"] == 9
+    assert d["formulation"] == "weighted" and d["loss"] == "linear"
+
+
+def test_implicit_covariance_accounts_for_unequal_poses(robot, poses):
+    """The implicit residuals are not equally noisy; the sandwich covariance knows it."""
+    meas = pmcalib.simulate(robot, poses, noise_std=0.0)
+    imp = pmcalib.calibrate(robot.mechanism, robot.true, meas.joints, meas.poses,
+                            formulation="implicit", pose_std=0.05)
+    wei = pmcalib.calibrate(robot.mechanism, robot.true, meas.joints, meas.poses,
+                            pose_std=0.05)
+    assert np.all(imp.std_errors >= wei.std_errors * (1 - 1e-6))
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [({"formulation": "magic"}, "unknown formulation"),
+     ({"loss": "l1"}, "unknown loss"),
+     ({"fix": ["l99"]}, "no parameter 'l99'"),
+     ({"fix": list(pmcalib.mechanism("prrr").params)}, "nothing is left"),
+     ({"joint_std": [0.1, 0.001]}, "needs pose_std"),
+     ({"pose_std": -1.0}, "non-negative"),
+     ({"loss": "huber", "loss_scale": 0.0}, "loss_scale")],
+)
+def test_bad_options_are_named(robot, poses, options, message):
+    meas = pmcalib.simulate(robot, poses[:40], noise_std=0.0)
+    with pytest.raises(pmcalib.InputError, match=message):
+        pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses, **options)
