@@ -1,0 +1,101 @@
+"""D-optimal calibration poses by exchange, against brute force and the seed's grid."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+import pmcalib
+from pmcalib import design
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return pmcalib.default_robot()
+
+
+@pytest.fixture(scope="module")
+def coarse(robot):
+    """Usable poses of a 2.5 mm grid: fast enough for tests."""
+    return design.candidates(robot, step=2.5)
+
+
+def _logdet(blocks, idx):
+    sign, value = np.linalg.slogdet(np.einsum("nip,niq->pq", blocks[idx], blocks[idx]))
+    return value if sign > 0 else -np.inf
+
+
+def test_gain_is_the_determinant_ratio():
+    rng = np.random.default_rng(0)
+    blocks = rng.normal(size=(6, 2, 4))
+    info = np.einsum("nip,niq->pq", blocks, blocks)
+    g = design._gain(blocks, np.linalg.inv(info))
+    for i in range(6):
+        new = info + blocks[i].T @ blocks[i]
+        assert g[i] == pytest.approx(np.linalg.det(new) / np.linalg.det(info), rel=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_exchange_finds_the_best_subset_of_a_small_problem(seed):
+    rng = np.random.default_rng(seed)
+    blocks = rng.normal(size=(12, 2, 4)) * rng.uniform(0.2, 2.0, size=(12, 1, 1))
+    best = max(_logdet(blocks, list(c)) for c in itertools.combinations(range(12), 4))
+    idx = design.d_optimal(blocks, 4)
+    assert len(set(idx.tolist())) == 4
+    assert _logdet(blocks, idx) >= best - np.log(1.05)  # within 5% of the optimum
+
+
+def test_replicates_allowed_give_at_least_as_much_information():
+    rng = np.random.default_rng(9)
+    blocks = rng.normal(size=(30, 2, 5))
+    a = design.d_optimal(blocks, 10)
+    b = design.d_optimal(blocks, 10, distinct=False)
+    assert len(b) == 10 and _logdet(blocks, b) >= _logdet(blocks, a) - 1e-9
+
+
+def test_bad_budgets_are_named():
+    blocks = np.ones((5, 2, 4))
+    with pytest.raises(pmcalib.InputError, match="budget must be between"):
+        design.d_optimal(blocks, 6)
+    with pytest.raises(pmcalib.InputError, match="fewer than the 4 parameters"):
+        design.d_optimal(blocks, 1)
+
+
+def test_candidates_are_usable(robot, coarse):
+    mech = robot.mechanism
+    assert len(coarse) > 1000 and np.all(coarse.margin > design.MIN_MARGIN)
+    x = mech.forward_kinematics(robot.nominal, coarse.joints, robot.assembly_arg)
+    np.testing.assert_allclose(x, coarse.poses, atol=1e-8)
+
+
+def test_uniform_is_the_finest_grid_within_budget(robot):
+    q, x, step = design.uniform(robot, 20)
+    assert 15 <= len(q) <= 20
+    q2, _, _ = design.uniform(robot, 250)
+    assert 240 <= len(q2) <= 250
+
+
+@pytest.mark.parametrize("budget", [20, 250])
+def test_d_optimal_poses_beat_the_grid_over_the_workspace(robot, coarse, budget):
+    """Predicted worst-case position standard error over the workspace, same budget."""
+    qu, xu, _ = design.uniform(robot, budget)
+    blocks = design.information_blocks(robot, coarse.joints, coarse.poses)
+    idx = design.d_optimal(blocks, budget, distinct=budget <= 20)
+    uni = design.predict(robot, qu, xu, coarse, pose_std=0.05)
+    opt = design.predict(robot, coarse.joints[idx], coarse.poses[idx], coarse, pose_std=0.05)
+    assert uni.worst_position_std / opt.worst_position_std >= 3.0
+    assert _logdet(blocks, idx) > _logdet(
+        design.information_blocks(robot, qu, xu), np.arange(len(qu)))
+    # Kiefer-Wolfowitz: no design can push the worst case below σ √(P/K)
+    assert opt.worst_position_std >= 0.05 * np.sqrt(9 / budget) * (1 - 1e-6)
+
+
+def test_select_returns_the_budget(robot):
+    q, x = design.select(robot, 12, "d-optimal", step=5.0)
+    assert q.shape == (12, 2) and x.shape == (12, 2)
+    q, x = design.select(robot, 30, "uniform")
+    assert len(q) <= 30
+    with pytest.raises(pmcalib.InputError, match="unknown strategy"):
+        design.select(robot, 12, "random")
