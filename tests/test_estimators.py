@@ -87,7 +87,8 @@ def test_robust_losses_shrug_off_gross_errors(robot, poses, loss):
     clean = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
     bad = rng.choice(len(meas), size=len(meas) // 20, replace=False)  # 5% of the poses
     x = meas.poses.copy()
-    x[bad] += rng.normal(0, 1, size=(len(bad), 2)) * 5.0 + np.sign(rng.normal(size=(len(bad), 2))) * 3.0
+    gross = rng.normal(0, 5.0, size=(len(bad), 2))  # several millimetres
+    x[bad] += gross + 3.0 * np.sign(gross)
     plain = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, x)
     robust = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, x, loss=loss)
     se = clean.std_errors

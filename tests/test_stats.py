@@ -1,4 +1,4 @@
-"""Identifiability, explicit Jacobians, the Cramér–Rao bound and position error over the workspace."""
+"""Identifiability, explicit Jacobians, the Cramér–Rao bound, position error over the workspace."""
 
 from __future__ import annotations
 

@@ -1,0 +1,71 @@
+"""The Monte Carlo study and ``pmcalib study``."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+import pmcalib
+from pmcalib.cli import main
+from pmcalib.study import run_study, study_poses
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return pmcalib.default_robot()
+
+
+def test_study_statistics(robot):
+    calls = []
+    res = run_study(robot, trials=10, joints=study_poses(robot, 10.0), seed=3,
+                    progress=lambda done, total: calls.append((done, total)))
+    assert calls[-1] == (10, 10) and len(calls) == 10
+    assert res.estimates.shape == (10, 9) and res.failed == 0
+    np.testing.assert_allclose(res.rmse**2, res.bias**2 + np.var(res.errors, axis=0))
+    np.testing.assert_allclose(res.ratio, res.rmse / res.crb_std)
+    assert np.all((0 <= res.coverage) & (res.coverage <= 1))
+    d = json.loads(json.dumps(res.as_dict()))
+    assert set(d["parameters"]["l21"]) >= {"bias", "rmse", "crb_std", "ratio", "coverage_95"}
+    assert "ratio" in res.table()
+
+
+def test_same_seed_same_study(robot):
+    q = study_poses(robot, 12.0)
+    a = run_study(robot, trials=3, joints=q, seed=1)
+    b = run_study(robot, trials=3, joints=q, seed=1)
+    np.testing.assert_array_equal(a.estimates, b.estimates)
+
+
+def test_a_study_needs_a_virtual_robot_and_trials(robot, tmp_path):
+    with pytest.raises(pmcalib.InputError, match="at least 2 trials"):
+        run_study(robot, trials=1)
+    text = pmcalib.robot.resources.files("pmcalib").joinpath("robots", "prrr.toml").read_text()
+    real = re.sub(r"\[true\][^\[]*", "", text)  # no hidden parameters: a real robot
+    path = tmp_path / "real.toml"
+    path.write_text(real)
+    with pytest.raises(pmcalib.InputError, match="virtual robot"):
+        run_study(pmcalib.load_robot(path), trials=3)
+
+
+def test_study_command_writes_json_and_figure(tmp_path, capsys):
+    code = main(["study", "--trials", "4", "--step", "12", "--formulation",
+                 "weighted,implicit", "--joint-noise", "d1=0.05,theta2=0.001",
+                 "--out", str(tmp_path)])
+    assert code == 0
+    out, err = capsys.readouterr()
+    assert "weighted formulation" in out and "implicit formulation" in out
+    assert "4/4 trials" in err
+    data = json.loads((tmp_path / "study.json").read_text())
+    assert [d["formulation"] for d in data] == ["weighted", "implicit"]
+    assert data[0]["joint_noise_std"] == {"d1": 0.05, "theta2": 0.001}
+    assert (tmp_path / "study.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_study_command_names_bad_options(capsys):
+    assert main(["study", "--trials", "3", "--formulation", "magic"]) == 2
+    assert "unknown 'magic'" in capsys.readouterr().err
+    assert main(["study", "--trials", "3", "--joint-noise", "d9=1"]) == 2
+    assert "unknown joint 'd9'" in capsys.readouterr().err
