@@ -99,3 +99,16 @@ def test_select_returns_the_budget(robot):
     assert len(q) <= 30
     with pytest.raises(pmcalib.InputError, match="unknown strategy"):
         design.select(robot, 12, "random")
+
+
+def test_position_map_covers_the_usable_workspace(robot, tmp_path):
+    from pmcalib.stats import cramer_rao
+
+    q, x, _ = design.uniform(robot, 60)
+    cov = cramer_rao(robot.mechanism, robot.nominal, q, x, 0.05)
+    poses, sd = design.position_map(robot, cov, step=5.0)
+    usable = np.isfinite(sd)
+    assert usable.sum() > 100 and np.all(sd[usable] > 0)
+    assert np.nanmax(sd) < 1.0  # kept away from singularities, where it is unbounded
+    design.figure_position_map(robot, cov, tmp_path / "map.png", poses=x, step=5.0)
+    assert (tmp_path / "map.png").read_bytes()[:4] == b"\x89PNG"

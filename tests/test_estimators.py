@@ -177,3 +177,21 @@ def test_bad_options_are_named(robot, poses, options, message):
     meas = pmcalib.simulate(robot, poses[:40], noise_std=0.0)
     with pytest.raises(pmcalib.InputError, match=message):
         pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses, **options)
+
+
+def test_write_robot_puts_the_calibrated_values_in_nominal(robot, poses, tmp_path):
+    from pmcalib.calibration import write_robot
+
+    meas = pmcalib.simulate(robot, poses, seed=6)
+    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
+                               fix=["gamma2"])
+    path = tmp_path / "calibrated.toml"
+    write_robot(robot, result, path)
+    again = pmcalib.load_robot(path)
+    np.testing.assert_array_equal(again.nominal, result.values)
+    np.testing.assert_array_equal(again.true, robot.true)
+    assert again.working == robot.working and again.assembly == robot.assembly
+    np.testing.assert_array_equal(again.joint_limits, robot.joint_limits)
+    assert "held fixed" in path.read_text()
+    with pytest.raises(pmcalib.InputError, match="will not write"):
+        write_robot(again, result, path)

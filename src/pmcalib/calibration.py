@@ -630,3 +630,80 @@ def _inverse_via_svd(ident: Identifiability) -> npt.NDArray[np.float64]:
         raise CalibrationError("the identification Jacobian lost rank at the solution")
     v = ident.vt.T / ident.singular_values
     return (v @ v.T) / np.outer(ident.scale, ident.scale)
+
+
+# --- Applying the result -------------------------------------------------------------
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(float(value)) if isinstance(value, float) else str(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise InputError(f"cannot write {value!r} to a robot file")
+
+
+def calibrated_robot_toml(robot, result: CalibrationResult) -> str:
+    """A robot file whose ``[nominal]`` values are the calibrated ones.
+
+    Every other section of the robot's file is kept as it was; a comment
+    block records where the values came from and their standard errors.
+    """
+    mech = result.mechanism
+    if robot.mechanism.name != mech.name:
+        raise InputError(f"the result is for mechanism {mech.name}, the robot is "
+                         f"{robot.mechanism.name}")
+    data = dict(robot.raw)
+    lines = [f"# Calibrated by pmcalib from {robot.source}: {result.n_poses} poses, "
+             f"{result.formulation} formulation, {result.loss} loss"
+             + (f", fixed {', '.join(result.fixed)}" if result.fixed else "") + ".",
+             "# [nominal] holds the calibrated values (standard errors in the comments)."]
+    for key, value in data.items():
+        if not isinstance(value, dict) and key != "nominal":
+            lines.append(f"{key} = {_toml_value(value)}")
+    se = result.std_errors
+    lines += ["", "[nominal]"]
+    for name, v, s in zip(mech.params, result.values, se, strict=True):
+        note = "held fixed" if name in result.fixed else f"± {s:.3g} {mech.units[name]}"
+        lines.append(f"{name} = {float(v)!r}  # {note}")
+    for key, value in data.items():
+        if key == "nominal" or not isinstance(value, dict):
+            continue
+        lines += ["", f"[{key}]"]
+        nested = []
+        for k, v in value.items():
+            if isinstance(v, dict):
+                nested.append((k, v))
+            else:
+                lines.append(f"{k} = {_toml_value(v)}")
+        for k, v in nested:
+            lines += ["", f"[{key}.{k}]"] + [f"{a} = {_toml_value(b)}" for a, b in v.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_robot(robot, result: CalibrationResult, path) -> None:
+    """Write calibrated_robot_toml() to ``path`` atomically, never over the input file."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    out = Path(path)
+    src = Path(robot.source)
+    if not robot.source.startswith("<") and src.exists() and out.exists() \
+            and out.resolve() == src.resolve():
+        raise InputError(f"{out}: will not write the calibrated robot over the robot file it "
+                         "came from; choose another name")
+    text = calibrated_robot_toml(robot, result)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, out)
+    except BaseException:
+        os.unlink(tmp)
+        raise

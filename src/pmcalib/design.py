@@ -233,3 +233,58 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
                                 pose_std=sx, joint_std=joint_std, fix=fix)
     idx = d_optimal(blocks, budget, distinct=distinct)
     return cand.joints[idx], cand.poses[idx]
+
+
+def position_map(robot: Robot, covariance: npt.ArrayLike, step: float | None = None,
+                 params: npt.ArrayLike | None = None,
+                 margin: float = MIN_MARGIN) -> tuple[Array, Array]:
+    """Predicted end-effector position standard error over the workspace.
+
+    Returns the workspace grid poses (M, n) and the standard error at each
+    (NaN where the pose is not usable: unreachable, or within ``margin`` of a
+    singularity, where it grows without bound), from the parameter covariance
+    of a calibration (CalibrationResult.covariance).
+    """
+    if step is None:
+        span = float(np.min(robot.workspace[:, 1] - robot.workspace[:, 0]))
+        step = 0.01 * span
+    p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
+    x = grid(robot, step)
+    q, ok = reachable(robot, x, p)
+    if ok.any():
+        ok[ok] = singularity_margin(robot, q[ok], x[ok], p) > margin
+    out = np.full(len(x), np.nan)
+    if ok.any():
+        out[ok] = position_std(robot.mechanism, p, covariance, q[ok], x[ok])
+    return x, out
+
+
+def figure_position_map(robot: Robot, covariance: npt.ArrayLike, path,
+                        poses: npt.ArrayLike | None = None, step: float | None = None,
+                        title: str | None = None):
+    """Draw position_map() as a colour map (matplotlib Agg), with the calibration poses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if len(robot.mechanism.pose) != 2:
+        raise InputError("the position map is drawn for planar mechanisms only")
+    x, sd = position_map(robot, covariance, step)
+    xs, ys = np.unique(x[:, 0]), np.unique(x[:, 1])
+    img = sd.reshape(len(xs), len(ys)).T
+    fig, ax = plt.subplots(figsize=(6, 5))
+    mesh = ax.pcolormesh(xs, ys, img, shading="nearest", cmap="viridis")
+    unit = robot.mechanism.units.get(robot.mechanism.pose[0], "")
+    fig.colorbar(mesh, ax=ax, label=f"position standard error ({unit})")
+    if poses is not None:
+        pts = np.asarray(poses)
+        ax.plot(pts[:, 0], pts[:, 1], "w.", ms=3, label="calibration poses")
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel(robot.mechanism.pose[0])
+    ax.set_ylabel(robot.mechanism.pose[1])
+    ax.set_aspect("equal")
+    ax.set_title(title or "predicted end-effector position standard error")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
