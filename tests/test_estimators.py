@@ -195,3 +195,20 @@ def test_write_robot_puts_the_calibrated_values_in_nominal(robot, poses, tmp_pat
     assert "held fixed" in path.read_text()
     with pytest.raises(pmcalib.InputError, match="will not write"):
         write_robot(again, result, path)
+
+
+def test_when_no_damped_step_helps_the_solve_stops_with_diverged(robot, poses, monkeypatch):
+    from pmcalib import calibration
+
+    meas = pmcalib.simulate(robot, poses[:40], noise_std=0.0)
+    evaluate = calibration.Model.evaluate
+    calls = []
+
+    def undefined_after_the_start(self, d):  # e.g. forward kinematics failing everywhere
+        r, jac, cov = evaluate(self, d)
+        calls.append(1)
+        return (r if len(calls) == 1 else r * np.nan), jac, cov
+
+    monkeypatch.setattr(calibration.Model, "evaluate", undefined_after_the_start)
+    with pytest.raises(pmcalib.DivergedError, match="no step lowers the cost"):
+        pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
