@@ -51,7 +51,7 @@ from pmcalib.stats import (
 )
 
 #: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖).
-STEP_TOLERANCE = 1e-10
+STEP_TOLERANCE = 1e-8
 MAX_ITERATIONS = 20
 FORMULATIONS = ("implicit", "weighted", "explicit")
 DEFAULT_FORMULATION = "weighted"
