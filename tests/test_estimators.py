@@ -59,14 +59,20 @@ def test_a_failed_gauss_newton_step_falls_back_to_levenberg_marquardt(robot, pos
     meas = pmcalib.simulate(robot, poses, noise_std=0.0)
     start = robot.by_name(robot.nominal)
     start["P1y"] = 0.0  # the rail's base point 90 mm off: the first full step overshoots
+    # implicit: a fixed cost, so its norm falls at every accepted step (the weighted
+    # formulation judges each step with that iteration's weights, which then move)
     result = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses,
-                               max_iterations=50)
+                               max_iterations=50, formulation="implicit")
     methods = [it.method for it in result.history]
     assert "levenberg-marquardt" in methods
     lm = result.history[methods.index("levenberg-marquardt")]
     assert lm.damping > 0 and lm.as_dict()["method"] == "levenberg-marquardt"
     assert result.history[-1].method == "gauss-newton"
     np.testing.assert_allclose(result.values, robot.true, atol=1e-9)
+    weighted = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses,
+                                 max_iterations=50)
+    assert "levenberg-marquardt" in [it.method for it in weighted.history]
+    np.testing.assert_allclose(weighted.values, robot.true, atol=1e-9)
     norms = [it.residual_norm for it in result.history]
     assert all(b <= a * (1 + 1e-9) for a, b in zip(norms, norms[1:], strict=False))
 
@@ -204,8 +210,8 @@ def test_when_no_damped_step_helps_the_solve_stops_with_diverged(robot, poses, m
     evaluate = calibration.Model.evaluate
     calls = []
 
-    def undefined_after_the_start(self, d):  # e.g. forward kinematics failing everywhere
-        r, jac, cov = evaluate(self, d)
+    def undefined_after_the_start(self, d, d_weights=None):  # e.g. FK failing everywhere
+        r, jac, cov = evaluate(self, d, d_weights)
         calls.append(1)
         return (r if len(calls) == 1 else r * np.nan), jac, cov
 

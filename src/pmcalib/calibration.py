@@ -303,19 +303,25 @@ class Model:
             cov += np.einsum("nij,j,nkj->nik", jq, self.joint_var, jq)
         return cov
 
-    def evaluate(self, d: npt.NDArray[np.float64]):
+    def evaluate(self, d: npt.NDArray[np.float64],
+                 d_weights: npt.NDArray[np.float64] | None = None):
+        """r, J and C at ``d``; the whitening weights are those at ``d_weights``
+        (default ``d``), so that a step can be judged with the weights frozen."""
         m = self.mech
+        dw = d if d_weights is None else d_weights
         if self.formulation == "implicit":
             f, jac = m.linearize(d, self.q, self.x)
-            return f, jac, self.constraint_covariance(d, self.x)
+            return f, jac, self.constraint_covariance(dw, self.x)
         if self.formulation == "weighted":
             f, jac = m.linearize(d, self.q, self.x)
-            cov = self.constraint_covariance(d, self.x)
+            cov = self.constraint_covariance(dw, self.x)
             return _whiten(cov, f, jac)
         x_hat = self.predict(d)
         gp, gq = explicit_jacobians(m, d, self.q, x_hat)
         cov = np.broadcast_to(np.diag(self.pose_var), gp.shape[:2] + (gp.shape[1],)).copy()
         if self.joint_var is not None:
+            if d_weights is not None:
+                _, gq = explicit_jacobians(m, dw, self.q, self.predict(dw))
             cov += np.einsum("nij,j,nkj->nik", gq, self.joint_var, gq)
         return _whiten(cov, x_hat - self.x, gp)
 
@@ -542,11 +548,14 @@ def calibrate(
             d_new[free] += delta
             step_norm = float(np.linalg.norm(delta))
             small = step_norm <= step_tolerance * (step_tolerance + dnorm)
-            r_new, jac_new, cov_new = model.evaluate(d_new)
-            rw_new = (r_new * sw).reshape(-1)
+            # judge the step with this iteration's weights frozen: the step is a
+            # descent direction for that cost, not for one whose weights move too
+            r_try, jac_try, _ = model.evaluate(d_new, d)
+            rw_new = (r_try * sw).reshape(-1)
             cost_new = float(rw_new @ rw_new) if np.isfinite(rw_new).all() else math.inf
-            if np.isfinite(jac_new).all() and (cost_new <= cost * (1 + 1e-12) + 1e-300
+            if np.isfinite(jac_try).all() and (cost_new <= cost * (1 + 1e-12) + 1e-300
                                                 or (small and np.isfinite(cost_new))):
+                r_new, jac_new, cov_new = model.evaluate(d_new)
                 break
             lam = max(LM_START, damping_hint / LM_GROWTH) if lam == 0.0 else lam * LM_GROWTH
             if lam > LM_MAX:

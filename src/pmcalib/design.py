@@ -259,10 +259,15 @@ def position_map(robot: Robot, covariance: npt.ArrayLike, step: float | None = N
     return x, out
 
 
-def figure_position_map(robot: Robot, covariance: npt.ArrayLike, path,
+def figure_position_map(robot: Robot, covariance: npt.ArrayLike, path=None,
                         poses: npt.ArrayLike | None = None, step: float | None = None,
-                        title: str | None = None):
-    """Draw position_map() as a colour map (matplotlib Agg), with the calibration poses."""
+                        title: str | None = None) -> bytes:
+    """Draw position_map() as a colour map (matplotlib Agg), with the calibration poses.
+
+    Returns the PNG; with ``path`` it is also written there (atomically).
+    """
+    import io as _io
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -279,12 +284,20 @@ def figure_position_map(robot: Robot, covariance: npt.ArrayLike, path,
     fig.colorbar(mesh, ax=ax, label=f"position standard error ({unit})")
     if poses is not None:
         pts = np.asarray(poses)
-        ax.plot(pts[:, 0], pts[:, 1], "w.", ms=3, label="calibration poses")
+        ax.plot(pts[:, 0], pts[:, 1], "o", ms=2.5, mfc="white", mec="black", mew=0.3,
+                label="calibration poses")
         ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel(robot.mechanism.pose[0])
     ax.set_ylabel(robot.mechanism.pose[1])
     ax.set_aspect("equal")
     ax.set_title(title or "predicted end-effector position standard error")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)
+    data = buf.getvalue()
+    if path is not None:
+        from pmcalib.io import atomic_write
+
+        atomic_write(path, data)
+    return data

@@ -76,6 +76,8 @@ def final_std_errors(result: CalibrationResult, joints, poses) -> dict[str, floa
     own = getattr(result, "std_errors", None)
     if isinstance(own, dict):
         return own
+    if getattr(result, "covariance", None) is not None:
+        return dict(zip(result.mechanism.params, map(float, own), strict=True))
     mech = result.mechanism
     f, jac = mech.linearize(result.values, joints, poses)
     return report.std_errors_from_jacobian(jac.reshape(f.size, -1), f.reshape(-1), mech.params)
@@ -84,6 +86,7 @@ def final_std_errors(result: CalibrationResult, joints, poses) -> dict[str, floa
 def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
         step: float | None = None, margin: float = DEFAULT_MARGIN, seed: int = 0,
         noise_std: float | None = None, max_iterations: int = 20,
+        formulation: str | None = None, loss: str = "linear", fix=None,
         log=print) -> RunOutcome:
     """The whole experiment on a virtual robot; writes everything into ``out`` at the end."""
     folder = io.OutputFolder(out)
@@ -96,21 +99,27 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     if len(meas.dropped):
         log(meas.dropped_message("calibration pose"))
         note += "; " + meas.dropped_message("calibration pose")
+    options = {} if formulation is None else {"formulation": formulation}
     result = calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
-                       max_iterations=max_iterations)
+                       max_iterations=max_iterations, loss=loss, fix=fix,
+                       assembly=robot.assembly_arg, **options)
     std = final_std_errors(result, meas.joints, meas.poses)
     val = validate_virtual(robot, result.values, validation_poses(robot, sel.step))
 
     norms = [it.residual_norm for it in result.history] + [result.residual_norm]
     steps = [it.step_norm for it in result.history]
     pngs = {"points": "fig1_points.png", "convergence": "fig2_convergence.png",
-            "error_map": "fig3_error_map.png"}
+            "error_map": "fig3_error_map.png", "position_std": "fig4_position_std.png"}
     region, _, _ = usable(robot, grid(robot, sel.step / 3), margin)
     folder.add(pngs["points"], figures.points_figure(robot, sel.joints, sel.poses, sel.step,
                                                      region))
     folder.add(pngs["convergence"], figures.convergence_figure(norms, steps))
     folder.add(pngs["error_map"], figures.error_map_figure(robot, val.poses, val.before,
                                                            val.after))
+    from pmcalib.design import figure_position_map
+
+    folder.add(pngs["position_std"], figure_position_map(robot, result.covariance,
+                                                         poses=meas.poses))
     folder.add("points.csv", points_csv(robot, sel))
     folder.add("measurements.csv", measurements_csv(robot, meas, note))
     doc = result_document(
@@ -128,6 +137,7 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
                            if len(meas.dropped) else "; all reachable."))
     folder.add("report.md", report.report_markdown(
         robot, result, std_errors=std, selection={"text": selection_text(sel)},
-        measurement={"text": measurement_text}, validation=val, figures=pngs))
+        measurement={"text": measurement_text}, validation=val, figures=pngs,
+        uncertainty=report.uncertainty_markdown(robot, result)))
     files = folder.commit()
     return RunOutcome(robot, sel, meas, result, val, std, files)

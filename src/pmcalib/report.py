@@ -68,14 +68,98 @@ def markdown_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(out)
 
 
+def _method(it) -> str:
+    method = getattr(it, "method", "gauss-newton")
+    if method == "levenberg-marquardt":
+        return f"LM λ={it.damping:.0e}"
+    return "GN"
+
+
 def convergence_rows(result: CalibrationResult) -> list[list[str]]:
-    rows = [[str(it.iteration), f"{it.residual_norm:.4e}", f"{it.step_norm:.4e}"]
-            for it in result.history]
-    rows.append(["final", f"{result.residual_norm:.4e}", ""])
+    rows = [[str(it.iteration), f"{it.residual_norm:.4e}", f"{it.step_norm:.4e}",
+             _method(it)] for it in result.history]
+    rows.append(["final", f"{result.residual_norm:.4e}", "", ""])
     return rows
 
 
-CONVERGENCE_HEADER = ["iteration k", "‖f(d_k)‖", "‖Δd_k‖"]
+CONVERGENCE_HEADER = ["iteration k", "‖r(d_k)‖", "‖Δd_k‖", "step"]
+
+
+def residual_text(result: CalibrationResult) -> str:
+    """What ‖r‖ in the convergence table is, for the result's formulation."""
+    formulation = getattr(result, "formulation", "implicit")
+    what = {
+        "implicit": "the stacked raw loop-closure residuals f (mm²)",
+        "weighted": "the loop-closure residuals of every pose whitened by their linearised "
+                    "covariance (the weighted formulation; mm-equivalent, or multiples of "
+                    "the given pose noise)",
+        "explicit": "the position errors between forward kinematics and measurement "
+                    "(the explicit formulation; mm, or multiples of the given pose noise)",
+    }[formulation]
+    return (f"‖r‖ is the Euclidean norm of {what}, ‖Δd‖ that of the parameter update "
+            "(mixed units); *step* is GN for a Gauss-Newton step, LM with its damping λ when "
+            "a Gauss-Newton step would have raised the cost.")
+
+
+def uncertainty_markdown(robot: Robot, result: CalibrationResult) -> str:
+    """The report's section on how far to trust the numbers."""
+    mech = robot.mechanism
+    lines = ["## Uncertainty and identifiability", ""]
+    noise = (f"the given pose noise (variance factor {result.variance_factor:.3g}, "
+             "≈ 1 when the noise given is right)" if result.sigma_given else
+             f"σ = {result.sigma:.3g} estimated from the residuals")
+    lines.append(f"Formulation **{result.formulation}**, loss **{result.loss}**; the "
+                 f"covariance of the estimate uses {noise}."
+                 + (f" Held fixed at their initial values: {', '.join(result.fixed)}."
+                    if result.fixed else ""))
+    lines.append("")
+    se, ci = result.std_errors, result.intervals
+    header = ["parameter", "unit", "calibrated", "std. error", "95% interval"]
+    if robot.true is not None:
+        header.append("contains true")
+    rows = []
+    for i, n in enumerate(mech.params):
+        row = [n, mech.units[n], fmt(robot, n, result.values[i])]
+        if n in result.fixed:
+            row += ["fixed", "—"]
+        else:
+            row += [f"{se[i]:.2g}", f"[{fmt(robot, n, ci[i, 0])}, {fmt(robot, n, ci[i, 1])}]"]
+        if robot.true is not None:
+            row.append("—" if n in result.fixed else
+                       ("yes" if ci[i, 0] <= robot.true[i] <= ci[i, 1] else "**no**"))
+        rows.append(row)
+    lines.append(markdown_table(header, rows))
+    corr = result.correlation
+    pairs = [(abs(corr[i, j]), mech.params[i], mech.params[j], corr[i, j])
+             for i in range(len(corr)) for j in range(i + 1, len(corr))]
+    strong = sorted((p for p in pairs if p[0] >= 0.9), reverse=True)
+    lines.append("")
+    if strong:
+        lines.append("Strongly correlated estimates (|r| ≥ 0.9): " + ", ".join(
+            f"{a}–{b} {r:+.3f}" for _, a, b, r in strong[:8]) + ".")
+    else:
+        lines.append("No two estimates are correlated beyond |r| = 0.9 (full matrix in "
+                     "result.json).")
+    ident = result.identifiability
+    if ident is not None:
+        o = ident.observability
+        lines.append("")
+        lines.append(
+            f"Identification Jacobian ({ident.rows} rows × {len(ident.names)} parameters): "
+            f"numerical rank {ident.rank}, condition number {ident.condition:.3g} with "
+            f"columns scaled to unit length ({ident.condition_raw:.3g} raw); observability "
+            "indices " + ", ".join(f"{k} = {v:.3g}" for k, v in o.items())
+            + " (from the singular values of the column-scaled J).")
+    if len(result.outliers):
+        shown = ", ".join(str(int(i)) for i in result.outliers[:30])
+        more = " …" if len(result.outliers) > 30 else ""
+        lines.append("")
+        lines.append(f"**Outliers**: {len(result.outliers)} pose(s) with residuals beyond "
+                     f"what the noise explains (measurement rows {shown}{more}, counted "
+                     "from 0)" + (f"; the {result.loss} loss weighed them down."
+                                  if result.loss != "linear" else
+                                  "; consider --loss huber or cauchy."))
+    return "\n".join(lines)
 
 
 def validation_rows(validation: Validation) -> list[list[str]]:
@@ -90,7 +174,7 @@ VALIDATION_HEADER = ["position error [mm]", "nominal", "calibrated"]
 
 def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict | None,
                     selection: dict, measurement: dict, validation: Validation | None,
-                    figures: dict[str, str]) -> str:
+                    figures: dict[str, str], uncertainty: str | None = None) -> str:
     """report.md: the outcome of a run, readable on its own."""
     mech = robot.mechanism
     lines = [f"# Calibration report: {robot.name}", ""]
@@ -117,6 +201,12 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
     if std_errors is not None:
         lines.append("*std. error*: one standard deviation of the estimate, from the "
                      "residuals and the identification Jacobian at the solution.")
+    if uncertainty:
+        lines += ["", uncertainty]
+        if "position_std" in figures:
+            lines += ["", "Predicted end-effector position standard error over the usable "
+                      "workspace, from the covariance of the estimate:", "",
+                      f"![position standard error]({figures['position_std']})"]
     lines += ["", "## Calibration points", ""]
     lines.append(selection["text"])
     lines.append("")
@@ -126,8 +216,7 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
     lines += ["", "## Convergence", ""]
     lines.append(markdown_table(CONVERGENCE_HEADER, convergence_rows(result)))
     lines.append("")
-    lines.append("‖f‖ is the Euclidean norm of the stacked loop-closure residuals "
-                 "(mm²), ‖Δd‖ that of the parameter update (mixed units).")
+    lines.append(residual_text(result))
     if "convergence" in figures:
         lines += ["", f"![convergence]({figures['convergence']})"]
     if validation is not None:
