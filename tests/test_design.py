@@ -9,6 +9,7 @@ import pytest
 
 import pmcalib
 from pmcalib import design
+from pmcalib.selection import select_uniform
 
 
 @pytest.fixture(scope="module")
@@ -79,17 +80,34 @@ def test_uniform_is_the_finest_grid_within_budget(robot):
 
 @pytest.mark.parametrize("budget", [20, 250])
 def test_d_optimal_poses_beat_the_grid_over_the_workspace(robot, coarse, budget):
-    """Predicted worst-case position standard error over the workspace, same budget."""
-    qu, xu, _ = design.uniform(robot, budget)
+    """Predicted worst-case position standard error over the region the real robot
+    surely reaches, against the seed's grid at the same budget."""
+    uni = select_uniform(robot, budget=budget)
     blocks = design.information_blocks(robot, coarse.joints, coarse.poses)
+    # on this coarse grid, 250 distinct poses cannot cluster; let them repeat
     idx = design.d_optimal(blocks, budget, distinct=budget <= 20)
-    uni = design.predict(robot, qu, xu, coarse, pose_std=0.05)
-    opt = design.predict(robot, coarse.joints[idx], coarse.poses[idx], coarse, pose_std=0.05)
-    assert uni.worst_position_std / opt.worst_position_std >= 3.0
+    a = design.predict(robot, uni.joints, uni.poses, coarse, pose_std=0.05)
+    b = design.predict(robot, coarse.joints[idx], coarse.poses[idx], coarse, pose_std=0.05)
+    assert a.worst_position_std / b.worst_position_std >= 1.5
+    assert np.mean(a.parameter_std / b.parameter_std) > 1.2
     assert _logdet(blocks, idx) > _logdet(
-        design.information_blocks(robot, qu, xu), np.arange(len(qu)))
+        design.information_blocks(robot, uni.joints, uni.poses), np.arange(len(uni)))
     # Kiefer-Wolfowitz: no design can push the worst case below σ √(P/K)
-    assert opt.worst_position_std >= 0.05 * np.sqrt(9 / budget) * (1 - 1e-6)
+    assert b.worst_position_std >= 0.05 * np.sqrt(9 / budget) * (1 - 1e-6)
+
+
+def test_candidates_tolerate_parameter_error(robot, coarse):
+    """The optimal design lives at the edge of the reachable region; without the
+    guard the true robot (up to 0.8 mm and 0.02 rad off) misses many of its poses."""
+    bare = design.candidates(robot, step=2.5, tolerance=0.0)
+    assert len(coarse) < len(bare)
+    for cand, complete in ((coarse, True), (bare, False)):
+        blocks = design.information_blocks(robot, cand.joints, cand.poses)
+        idx = design.d_optimal(blocks, 20)
+        reached = len(pmcalib.simulate(robot, cand.joints[idx], noise_std=0.0))
+        assert (reached == 20) == complete
+    with pytest.raises(pmcalib.InputError, match="no parameter 'l99'"):
+        design.parameter_tolerance(robot, {"l99": 1.0})
 
 
 def test_select_returns_the_budget(robot):

@@ -14,7 +14,13 @@ from pathlib import Path
 import numpy as np
 
 from pmcalib import io, report
-from pmcalib.calibration import calibrate, parameter_vector
+from pmcalib.calibration import (
+    DEFAULT_FORMULATION,
+    FORMULATIONS,
+    LOSSES,
+    calibrate,
+    parameter_vector,
+)
 from pmcalib.errors import InputError, PmcalibError
 from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
 from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, select_uniform
@@ -82,9 +88,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"robot: {robot.name} ({robot.mechanism.title}) from {robot.source}")
     outcome = run(robot, args.out, budget=None if args.step else args.budget, step=args.step,
                   margin=args.margin, seed=args.seed, noise_std=args.noise,
-                  max_iterations=args.max_iterations)
+                  max_iterations=args.max_iterations, formulation=args.formulation,
+                  loss=args.loss, fix=estimator_options(args, robot).get("fix"))
     print()
     _print_calibration(robot, outcome.result, outcome.std_errors)
+    _print_uncertainty(outcome.result)
     v = outcome.validation
     print()
     print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(v)))
@@ -100,12 +108,56 @@ def cmd_select(args: argparse.Namespace) -> int:
 
     robot = load_robot(args.robot)
     io.refuse_overwrite(args.out, args.robot)
+    if args.strategy == "d-optimal":
+        return _select_d_optimal(robot, args)
     sel = select_uniform(robot, budget=None if args.step else args.budget, step=args.step,
                          min_margin=args.margin)
     io.atomic_write(args.out, points_csv(robot, sel))
     how = "given" if args.step else f"largest count not over the budget {args.budget}"
     print(f"{len(sel)} calibration poses at grid step {sel.step:g} mm ({how}; "
           f"{sel.grid_size} grid poses) -> {args.out}")
+    return 0
+
+
+def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
+    from pmcalib import design
+    if args.step:
+        raise InputError("--strategy d-optimal picks --budget poses; --step is for uniform")
+    mech = robot.mechanism
+    budget = args.budget
+    cand = design.candidates(robot, margin=args.margin)
+    if len(cand) == 0:
+        raise InputError(f"{robot.source}: no usable pose in the [workspace]")
+    blocks = design.information_blocks(robot, cand.joints, cand.poses,
+                                       formulation=args.formulation)
+    idx = design.d_optimal(blocks, budget, distinct=not args.replicates)
+    q, x = cand.joints[idx], cand.poses[idx]
+    comments = [f"D-optimal calibration points for {robot.name} ({mech.name})",
+                f"{budget} poses maximising det(JᵀJ) of the {args.formulation} formulation "
+                f"at the nominal parameters, from {len(cand)} usable poses of a fine grid "
+                f"(singularity margin > {args.margin:g}); {len(np.unique(idx))} distinct",
+                "joints from the analytic inverse kinematics at the nominal parameters"]
+    io.atomic_write(args.out, io.format_csv(mech.joints + mech.pose, np.hstack([q, x]),
+                                            comments))
+    print(f"{budget} D-optimal calibration poses ({len(np.unique(idx))} distinct) from "
+          f"{len(cand)} candidates -> {args.out}")
+    # predicted accuracy against the seed's grid at the same budget
+    sigma = robot.noise_std if robot.noise_std > 0 else 1.0
+    uni = select_uniform(robot, budget=budget, min_margin=args.margin)
+    workspace = design.candidates(robot, step=float(np.min(np.ptp(robot.workspace, axis=1)))
+                                  / 80, margin=args.margin)
+    a = design.predict(robot, uni.joints, uni.poses, workspace, formulation=args.formulation,
+                       pose_std=sigma)
+    b = design.predict(robot, q, x, workspace, formulation=args.formulation, pose_std=sigma)
+    rows = [[n, mech.units[n], f"{a.parameter_std[i]:.3g}", f"{b.parameter_std[i]:.3g}"]
+            for i, n in enumerate(mech.params)]
+    rows.append(["position, worst", mech.units[mech.pose[0]], f"{a.worst_position_std:.3g}",
+                 f"{b.worst_position_std:.3g}"])
+    rows.append(["position, RMS", mech.units[mech.pose[0]], f"{a.mean_position_std:.3g}",
+                 f"{b.mean_position_std:.3g}"])
+    print(f"\npredicted standard errors at σ = {sigma:g} (uniform grid: {len(uni)} poses, "
+          f"step {uni.step:g}; position over {len(workspace)} workspace poses)")
+    print(report.text_table(["", "unit", "uniform", "d-optimal"], rows))
     return 0
 
 
@@ -151,13 +203,67 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     io.refuse_overwrite(args.out, args.robot, args.measurements)
     table = read_measurements(robot, args.measurements)
     q, x = table.stack(mech.joints), table.stack(mech.pose)
-    result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations)
+    if args.write_robot:
+        io.refuse_overwrite(args.write_robot, args.robot, args.measurements, args.out)
+    result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations,
+                       **estimator_options(args, robot))
     std = final_std_errors(result, q, x)
     doc = result_document(robot, result, std, measurements=str(args.measurements))
+    if len(result.outliers):
+        doc["outlier_lines"] = [int(table.lines[i]) for i in result.outliers]
     io.atomic_write(args.out, io.format_json(doc))
     _print_calibration(robot, result, std)
+    _print_uncertainty(result, table)
     print(f"\nresult -> {args.out}")
+    if args.write_robot:
+        from pmcalib.calibration import write_robot
+
+        write_robot(robot, result, args.write_robot)
+        print(f"calibrated robot file -> {args.write_robot}")
     return 0 if result.converged else 1
+
+
+def estimator_options(args: argparse.Namespace, robot: Robot) -> dict:
+    """calibrate() keywords from --formulation, --loss, --loss-scale, --fix, --pose-std,
+    --joint-std; the robot's assembly mode for the explicit formulation."""
+    mech = robot.mechanism
+    options: dict = {"formulation": args.formulation, "loss": args.loss,
+                     "assembly": robot.assembly_arg}
+    if getattr(args, "loss_scale", None) is not None:
+        options["loss_scale"] = args.loss_scale
+    if args.fix:
+        options["fix"] = [n.strip() for n in args.fix.split(",") if n.strip()]
+    if getattr(args, "pose_std", None) is not None:
+        options["pose_std"] = args.pose_std
+    if getattr(args, "joint_std", None):
+        values = {}
+        for part in args.joint_std.split(","):
+            name, _, value = part.partition("=")
+            if name.strip() not in mech.joints:
+                raise InputError(f"--joint-std: unknown joint {name.strip()!r} (joints: "
+                                 f"{', '.join(mech.joints)})")
+            try:
+                values[name.strip()] = float(value)
+            except ValueError:
+                raise InputError(f"--joint-std: {part!r} is not NAME=STD") from None
+        options["joint_std"] = values
+    return options
+
+
+def _print_uncertainty(result, table: io.Table | None = None) -> None:
+    ident = result.identifiability
+    if ident is not None:
+        print(f"\n{result.formulation} formulation, {result.loss} loss; σ = {result.sigma:.3g}"
+              f" ({'given' if result.sigma_given else 'estimated'}); scaled condition number "
+              f"{ident.condition:.3g}, rank {ident.rank} of {len(ident.names)}"
+              + (f"; fixed: {', '.join(result.fixed)}" if result.fixed else ""))
+    if len(result.outliers):
+        rows = (", ".join(str(int(table.lines[i])) for i in result.outliers[:20])
+                if table is not None else ", ".join(map(str, result.outliers[:20])))
+        where = "lines" if table is not None else "rows"
+        print(f"{len(result.outliers)} outlier pose(s) ({where} {rows}"
+              f"{' …' if len(result.outliers) > 20 else ''})"
+              + ("" if result.loss != "linear" else "; consider --loss huber or cauchy"))
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -207,6 +313,25 @@ def build_parser() -> argparse.ArgumentParser:
                             f"({robots})" + ("" if required else
                                              "; default: the embedded PR-RR robot"))
 
+    def estimator_args(p, full: bool = False) -> None:
+        p.add_argument("--formulation", choices=FORMULATIONS, default=DEFAULT_FORMULATION,
+                       help="implicit: raw loop residuals (the seed); weighted: whitened by "
+                            "their linearised covariance (default); explicit: forward-"
+                            "kinematics position error")
+        p.add_argument("--loss", choices=LOSSES, default="linear",
+                       help="linear (least squares, default), or robust huber / cauchy")
+        p.add_argument("--fix", metavar="NAME[,NAME]",
+                       help="hold these parameters at their nominal values")
+        if full:
+            p.add_argument("--loss-scale", type=_positive_float, metavar="S",
+                           help="scale of the robust loss (default: estimated robustly)")
+            p.add_argument("--pose-std", type=_positive_float, metavar="SIGMA",
+                           help="pose measurement noise in mm (default: estimated from the "
+                                "residuals)")
+            p.add_argument("--joint-std", metavar="NAME=STD[,NAME=STD]",
+                           help="joint reading noise, e.g. d1=0.05,theta2=0.001 (needs "
+                                "--pose-std)")
+
     def budget_args(p) -> None:
         g = p.add_mutually_exclusive_group()
         g.add_argument("--budget", type=_positive_int, default=DEFAULT_BUDGET, metavar="N",
@@ -229,6 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--noise", type=_nonneg_float, metavar="SIGMA",
                      help="measurement noise in mm (default: the robot's noise_std)")
     run.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
+    estimator_args(run)
     run.set_defaults(func=cmd_run)
 
     sel = sub.add_parser("select", help="choose calibration poses (points.csv)",
@@ -241,6 +367,13 @@ def build_parser() -> argparse.ArgumentParser:
     budget_args(sel)
     sel.add_argument("--margin", type=_nonneg_float, default=DEFAULT_MARGIN,
                      help=f"singularity margin in [0, 1] (default {DEFAULT_MARGIN})")
+    sel.add_argument("--strategy", choices=("uniform", "d-optimal"), default="uniform",
+                     help="uniform: the seed's grid (default); d-optimal: the --budget poses "
+                          "of a fine grid that maximise det(JᵀJ) (Fedorov exchange)")
+    sel.add_argument("--formulation", choices=FORMULATIONS, default=DEFAULT_FORMULATION,
+                     help="whose Jacobian the d-optimal design uses")
+    sel.add_argument("--replicates", action="store_true",
+                     help="d-optimal: a pose may be chosen more than once")
     sel.set_defaults(func=cmd_select)
 
     sim = sub.add_parser("simulate", help="measure points on a virtual robot",
@@ -255,13 +388,20 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_simulate)
 
     cal = sub.add_parser("calibrate", help="calibrate from measurements",
-                         description="Gauss-Newton from the robot's nominal parameters on the "
-                                     "loop-closure residuals of the measured poses.")
+                         description="Gauss-Newton (Levenberg-Marquardt when a step fails) "
+                                     "from the robot's nominal parameters on the residuals of "
+                                     "the measured poses; result.json carries the covariance, "
+                                     "standard errors, 95% intervals, correlations, "
+                                     "identifiability and outliers.")
     robot_arg(cal, required=True)
     cal.add_argument("--measurements", required=True, metavar="FILE",
                      help="CSV with the joint and pose columns")
     cal.add_argument("--out", required=True, metavar="FILE", help="result JSON to write")
     cal.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
+    estimator_args(cal, full=True)
+    cal.add_argument("--write-robot", metavar="FILE",
+                     help="also write a robot file whose [nominal] values are the calibrated "
+                          "ones (never over an input)")
     cal.set_defaults(func=cmd_calibrate)
 
     val = sub.add_parser("validate", help="position error before and after calibration",

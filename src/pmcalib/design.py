@@ -12,6 +12,7 @@ any mechanism.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -31,6 +32,9 @@ Array = npt.NDArray[np.float64]
 #: cluster tightly around the few best places, as an optimal design wants.
 CANDIDATE_STEP = 0.0025
 STRATEGIES = ("uniform", "d-optimal")
+#: How far the real robot's parameters may be from the nominal ones, for the
+#: candidates' sake: lengths in the mechanism's length unit, angles in radians.
+PARAMETER_TOLERANCE = {"length": 1.0, "rad": 0.02}
 #: Smallest singularity margin of a usable pose (pmcalib.selection.singularity_margin).
 MIN_MARGIN = 0.05
 
@@ -48,17 +52,62 @@ class Candidates:
 
 
 def candidates(robot: Robot, step: float | None = None, margin: float = MIN_MARGIN,
-               params: npt.ArrayLike | None = None) -> Candidates:
-    """The usable points of a workspace grid: reachable, and away from singularities."""
+               params: npt.ArrayLike | None = None,
+               tolerance: float | dict[str, float] | None = None) -> Candidates:
+    """The usable points of a workspace grid that the real robot will reach too.
+
+    Usable: reachable by the inverse kinematics within the joint limits, the
+    forward kinematics gives the pose back, and the singularity margin exceeds
+    ``margin``.  An optimal design goes to the edges of that region, where the
+    real robot, a little different from the nominal one, may not assemble at
+    the commanded joints; so a candidate is kept only if the forward kinematics
+    at its joints still exists with the parameters at every corner of the box
+    nominal ± ``tolerance`` (default PARAMETER_TOLERANCE: 1 length unit,
+    0.02 rad).
+    """
+    mech = robot.mechanism
+    p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
+    span = float(np.min(robot.workspace[:, 1] - robot.workspace[:, 0]))
     if step is None:
-        span = float(np.min(robot.workspace[:, 1] - robot.workspace[:, 0]))
         step = CANDIDATE_STEP * span
     x = grid(robot, step)
-    q, ok = reachable(robot, x, params)
+    q, ok = reachable(robot, x, p)
     x, q = x[ok], q[ok]
-    m = singularity_margin(robot, q, x, params)
+    m = singularity_margin(robot, q, x, p)
     keep = m > margin
-    return Candidates(x[keep], q[keep], m[keep])
+    x, q, m = x[keep], q[keep], m[keep]
+    tol = parameter_tolerance(robot, tolerance)
+    if np.any(tol > 0) and len(x) and mech.has_forward_kinematics:
+        keep = np.ones(len(x), bool)
+        with np.errstate(invalid="ignore"):
+            for corner in tolerance_corners(len(p)):
+                xf = mech.forward_kinematics(p + corner * tol, q, robot.assembly_arg)
+                keep &= np.isfinite(xf).all(axis=1)
+        x, q, m = x[keep], q[keep], m[keep]
+    return Candidates(x, q, m)
+
+
+def tolerance_corners(n: int, limit: int = 512) -> Array:
+    """Sign vectors of the corners of an n-dimensional box (all, or ``limit`` of them)."""
+    if 2**n <= limit:
+        return np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
+    rng = np.random.default_rng(0)
+    return rng.choice([-1.0, 1.0], size=(limit, n))
+
+
+def parameter_tolerance(robot: Robot, tolerance: float | dict[str, float] | None = None,
+                        ) -> Array:
+    """Per-parameter uncertainty of the nominal values that candidates must tolerate."""
+    mech = robot.mechanism
+    if isinstance(tolerance, dict):
+        for n in tolerance:
+            if n not in mech.params:
+                raise InputError(f"tolerance: mechanism {mech.name} has no parameter {n!r}")
+        return np.array([float(tolerance.get(n, 0.0)) for n in mech.params])
+    if tolerance is not None:
+        return np.full(len(mech.params), float(tolerance))
+    return np.array([PARAMETER_TOLERANCE["rad" if mech.units[n] == "rad" else "length"]
+                     for n in mech.params])
 
 
 def information_blocks(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike, *,
@@ -214,20 +263,23 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
            formulation: str = DEFAULT_FORMULATION, distinct: bool = True,
            step: float | None = None, margin: float = MIN_MARGIN,
            joint_std: npt.ArrayLike | None = None,
-           fix: Iterable[str] | str | None = None) -> tuple[Array, Array]:
+           fix: Iterable[str] | str | None = None,
+           tolerance: float | dict[str, float] | None = None) -> tuple[Array, Array]:
     """Joints and poses of ``budget`` calibration poses by ``strategy``.
 
     ``uniform`` is the seed's grid (the finest with at most ``budget`` usable
     points); ``d-optimal`` picks from the usable points of a fine grid
-    (``step``, default CANDIDATE_STEP of the workspace span) to maximise
-    det(JᵀJ) of ``formulation`` at the nominal parameters.
+    (``step``, default CANDIDATE_STEP of the workspace span) that the real
+    robot reaches even if its parameters are ``tolerance`` off (see
+    candidates(); 0 turns the guard off), to maximise det(JᵀJ) of
+    ``formulation`` at the nominal parameters.
     """
     if strategy not in STRATEGIES:
         raise InputError(f"unknown strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
     if strategy == "uniform":
         q, x, _ = uniform(robot, budget)
         return q, x
-    cand = candidates(robot, step, margin)
+    cand = candidates(robot, step, margin, tolerance=tolerance)
     sx = max(robot.noise_std, 1e-12) if joint_std is not None else 1.0
     blocks = information_blocks(robot, cand.joints, cand.poses, formulation=formulation,
                                 pose_std=sx, joint_std=joint_std, fix=fix)
