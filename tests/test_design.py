@@ -130,3 +130,17 @@ def test_position_map_covers_the_usable_workspace(robot, tmp_path):
     assert np.nanmax(sd) < 1.0  # kept away from singularities, where it is unbounded
     design.figure_position_map(robot, cov, tmp_path / "map.png", poses=x, step=5.0)
     assert (tmp_path / "map.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_select_command_d_optimal(tmp_path, capsys):
+    from pmcalib.cli import main
+
+    out = tmp_path / "points.csv"
+    assert main(["select", "--robot", "prrr", "--out", str(out), "--strategy", "d-optimal",
+                 "--budget", "12"]) == 0
+    rows = [line for line in out.read_text().splitlines() if line and line[0] != "#"]
+    assert rows[0] == "d1,theta2,x,y" and len(rows) == 13
+    text = capsys.readouterr().out
+    assert "d-optimal" in text and "position, worst" in text
+    assert main(["select", "--robot", "prrr", "--out", str(tmp_path / "p2.csv"),
+                 "--strategy", "d-optimal", "--step", "10"]) == 2

@@ -218,3 +218,29 @@ def test_when_no_damped_step_helps_the_solve_stops_with_diverged(robot, poses, m
     monkeypatch.setattr(calibration.Model, "evaluate", undefined_after_the_start)
     with pytest.raises(pmcalib.DivergedError, match="no step lowers the cost"):
         pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+
+
+def test_calibrate_command_options(tmp_path, capsys):
+    from pmcalib.cli import main
+
+    robot = pmcalib.default_robot()
+    q = study_poses(robot, 10.0)
+    meas = pmcalib.simulate(robot, q, seed=8)
+    path = tmp_path / "m.csv"
+    rows = "\n".join(",".join(f"{v:.10g}" for v in r)
+                     for r in np.hstack([meas.joints, meas.poses]))
+    path.write_text("d1,theta2,x,y\n" + rows + "\n")
+    out, cal = tmp_path / "r.json", tmp_path / "calibrated.toml"
+    assert main(["calibrate", "--robot", "prrr", "--measurements", str(path), "--out",
+                 str(out), "--formulation", "explicit", "--loss", "huber", "--fix", "gamma2",
+                 "--pose-std", "0.05", "--joint-std", "d1=0.01", "--write-robot",
+                 str(cal)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["formulation"] == "explicit" and doc["loss"] == "huber"
+    assert doc["fixed"] == ["gamma2"] and doc["sigma_given"]
+    assert set(doc["intervals_95"]) == set(robot.mechanism.params)
+    assert doc["identifiability"]["rank"] == 8
+    assert pmcalib.load_robot(cal).nominal[4] == robot.nominal[4]
+    assert main(["calibrate", "--robot", "prrr", "--measurements", str(path), "--out",
+                 str(tmp_path / "r2.json"), "--joint-std", "d9=1", "--pose-std", "1"]) == 2
+    assert "unknown joint 'd9'" in capsys.readouterr().err
