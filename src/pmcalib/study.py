@@ -24,12 +24,12 @@ import numpy.typing as npt
 from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, LOSSES, calibrate
 from pmcalib.errors import CalibrationError, InputError
 from pmcalib.robot import Robot, default_robot, load_robot
-from pmcalib.selection import grid, reachable
+from pmcalib.selection import select_uniform
 from pmcalib.simulation import simulate
 from pmcalib.stats import Z95, cramer_rao
 
-#: Grid step (mm) giving about 250 reachable poses on the default robot (248), as in the seed.
-DEFAULT_STEP = 6.5
+#: Point budget of the seed's uniform grid (pmcalib.selection.select_uniform).
+DEFAULT_BUDGET = 250
 
 Array = npt.NDArray[np.float64]
 
@@ -103,10 +103,13 @@ class StudyResult:
         return "\n".join(lines)
 
 
-def study_poses(robot: Robot, step: float = DEFAULT_STEP) -> Array:
-    """Joints of the seed's calibration poses: the workspace grid, reachable by IK."""
-    q, ok = reachable(robot, grid(robot, step))
-    return q[ok]
+def study_poses(robot: Robot, step: float | None = None,
+                budget: int = DEFAULT_BUDGET) -> Array:
+    """Joints of the seed's calibration poses, as ``pmcalib run`` selects them: the
+    usable poses of the workspace grid at ``step``, or of the finest grid with at
+    most ``budget`` of them."""
+    sel = select_uniform(robot, budget=None if step else budget, step=step)
+    return sel.joints
 
 
 def run_study(
@@ -116,7 +119,7 @@ def run_study(
     formulation: str = DEFAULT_FORMULATION,
     loss: str = "linear",
     joints: npt.ArrayLike | None = None,
-    step: float = DEFAULT_STEP,
+    step: float | None = None,
     noise_std: float | None = None,
     joint_noise_std: npt.ArrayLike | None = None,
     known_noise: bool = True,
@@ -125,7 +128,8 @@ def run_study(
 ) -> StudyResult:
     """Simulate and calibrate ``trials`` times with fresh noise.
 
-    Poses are ``joints`` or the workspace grid at ``step``; noise is
+    Poses are ``joints``, or the seed's grid (study_poses(), at ``step`` or for
+    250 poses); noise is
     ``noise_std`` (default: the robot's) on every pose coordinate and
     ``joint_noise_std`` (per joint; default: the robot's, if any) on the joint
     readings.  With ``known_noise`` the calibration is told the noise (the
@@ -286,8 +290,9 @@ def register(subparsers) -> None:
                    help=f"one or more of {', '.join(FORMULATIONS)}, comma separated "
                         f"(default {DEFAULT_FORMULATION})")
     p.add_argument("--loss", default="linear", choices=LOSSES)
-    p.add_argument("--step", type=float, default=DEFAULT_STEP,
-                   help=f"grid step in mm (default {DEFAULT_STEP:g}, about 250 poses)")
+    p.add_argument("--step", type=float,
+                   help=f"grid step in mm (default: the finest grid with at most "
+                        f"{DEFAULT_BUDGET} usable poses, as pmcalib run selects)")
     p.add_argument("--noise-std", type=float, help="pose noise in mm (default: the robot's)")
     p.add_argument("--joint-noise", metavar="NAME=STD[,NAME=STD]",
                    help="joint noise, e.g. d1=0.05,theta2=0.001 (default: the robot's)")
