@@ -99,7 +99,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"\nvalidation at {v.before_stats.n} held-out poses: RMS position error "
           f"{v.before_stats.rms:.3f} mm -> {v.after_stats.rms:.4f} mm")
     print(f"report: {Path(args.out) / 'report.md'} (and points.csv, measurements.csv, "
-          "result.json, fig1_points.png, fig2_convergence.png, fig3_error_map.png)")
+          "result.json, fig1_points.png … fig4_position_std.png)")
     return 0
 
 
