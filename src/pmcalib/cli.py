@@ -28,7 +28,7 @@ from pmcalib.simulation import simulate
 
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
-COMMAND_MODULES: tuple[str, ...] = ("pmcalib.study",)
+COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study")
 
 
 def _robot(arg: str | None) -> Robot:

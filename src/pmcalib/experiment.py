@@ -116,10 +116,13 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     folder.add(pngs["convergence"], figures.convergence_figure(norms, steps))
     folder.add(pngs["error_map"], figures.error_map_figure(robot, val.poses, val.before,
                                                            val.after))
-    from pmcalib.design import figure_position_map
+    if len(robot.mechanism.pose) == 2:  # a map over a planar workspace
+        from pmcalib.design import figure_position_map
 
-    folder.add(pngs["position_std"], figure_position_map(robot, result.covariance,
-                                                         poses=meas.poses))
+        folder.add(pngs["position_std"], figure_position_map(robot, result.covariance,
+                                                             poses=meas.poses))
+    else:
+        del pngs["position_std"]
     folder.add("points.csv", points_csv(robot, sel))
     folder.add("measurements.csv", measurements_csv(robot, meas, note))
     doc = result_document(

@@ -9,17 +9,33 @@ import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import InputError
+from pmcalib.kinematics import forward_kinematics, inverse_kinematics
 from pmcalib.robot import Robot
 
 
 def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float64]:
-    """Cartesian product of ``lo + offset : step : hi`` over every pose coordinate."""
+    """Cartesian product of ``lo + offset : step : hi`` over every pose coordinate.
+
+    ``step`` and ``offset`` are in mm and apply as they are to the coordinates
+    measured in mm.  A coordinate in another unit (an orientation angle, say) is
+    divided as finely as the mm coordinates: its step is ``step`` times its
+    range over their mean range.
+    """
     if not step > 0:
         raise InputError(f"grid step must be positive, got {step}")
+    mech = robot.mechanism
+    ranges = robot.workspace[:, 1] - robot.workspace[:, 0]
+    mm = np.array([mech.units[n] == "mm" for n in mech.pose])
+    reference = float(np.mean(ranges[mm])) if mm.any() and np.mean(ranges[mm]) > 0 else 1.0
     axes = []
-    for lo, hi in robot.workspace:
-        n = int(np.floor((hi - lo - offset) / step + 1e-9)) + 1
-        axes.append(lo + offset + step * np.arange(max(n, 0)))
+    for (lo, hi), span, is_mm in zip(robot.workspace, ranges, mm, strict=True):
+        factor = 1.0 if is_mm else span / reference
+        h, o = step * factor, offset * factor
+        if h <= 0:  # a coordinate held at one value
+            axes.append(np.array([lo]))
+            continue
+        n = int(np.floor((hi - lo - o) / h + 1e-9)) + 1
+        axes.append(lo + o + h * np.arange(max(n, 0)))
     return np.array(list(itertools.product(*axes)), dtype=np.float64).reshape(-1, len(axes))
 
 
@@ -30,15 +46,14 @@ def reachable(robot: Robot, poses: npt.ArrayLike, params: npt.ArrayLike | None =
     A pose is usable when its IK exists, the joints are within the joint limits
     and the forward kinematics in the robot's assembly mode gives the pose back.
     """
-    mech = robot.mechanism
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     x = np.asarray(poses, dtype=np.float64)
-    q = mech.inverse_kinematics(p, x, np.array(robot.working, dtype=np.float64))
+    q = inverse_kinematics(robot, p, x)
     ok = np.isfinite(q).all(axis=1)
     lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     with np.errstate(invalid="ignore"):
         ok &= ((q >= lo) & (q <= hi)).all(axis=1)
-        x_fk = mech.forward_kinematics(p, q, robot.assembly_arg)
+        x_fk = forward_kinematics(robot, p, q)
         scale = 1e-6 * (1.0 + np.abs(x).max(initial=1.0))
         ok &= (np.abs(x_fk - x) <= scale).all(axis=1)
     return q, ok
@@ -48,8 +63,10 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
                        params: npt.ArrayLike | None = None) -> npt.NDArray[np.float64]:
     """A dimensionless distance of each pose from singularities, in [0, 1].
 
-    Each constraint's row is divided by the length of its ∂f/∂pose row, so
-    that all constraints weigh alike whatever their units.  Then
+    Pose columns of each unit are scaled by their RMS over the given poses
+    (so millimetres and radians compare), then each constraint's row is
+    divided by the length of its ∂f/∂pose row, so that all constraints weigh
+    alike whatever their units.  Then
 
     * the inverse condition number of the normalised ∂f/∂pose is 0 at a
       type-II (forward kinematic) singularity, where the legs stop holding the
@@ -69,6 +86,14 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
         return np.zeros(0)
     jx = mech.jacobian_pose(p, q, x)
     jq = mech.jacobian_joints(p, q, x)
+    # pose coordinates of different units (mm, rad) made comparable: the columns of
+    # each unit scaled by one RMS over the given poses (a single unit is untouched)
+    units = [mech.units[n] for n in mech.pose]
+    usable = np.isfinite(jx).all(axis=(1, 2))
+    for unit in sorted(set(units)):
+        c = [j for j, u in enumerate(units) if u == unit]
+        rms = float(np.sqrt(np.mean(jx[usable][:, :, c] ** 2))) if usable.any() else 0.0
+        jx[:, :, c] /= rms if rms > 0 else 1.0
     rows = np.linalg.norm(jx, axis=2, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         jx_n = jx / rows

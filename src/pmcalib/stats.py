@@ -241,10 +241,14 @@ def position_std(mech: str | Mechanism, p: npt.ArrayLike, covariance: npt.ArrayL
 
     The parameter covariance C (P, P) maps to the covariance of the predicted
     pose, Gᵢ C Gᵢᵀ with Gᵢ = ∂x̂/∂p; the value returned is the root of its
-    trace (the RMS position error, in the pose's units). Poses are (q, x)
+    trace over the position coordinates (those not measured in radians): the
+    RMS position error, in their length unit. Poses are (q, x)
     pairs on the constraints, e.g. a workspace grid with its inverse kinematics.
     """
-    gp, _ = explicit_jacobians(mech, p, q, x)
+    m = mechanism(mech)
+    gp, _ = explicit_jacobians(m, p, q, x)
+    lengths = [i for i, n in enumerate(m.pose) if n not in m.angles]
+    gp = gp[:, lengths, :]
     c = np.asarray(covariance, dtype=np.float64)
     return np.sqrt(np.einsum("nij,jk,nik->n", gp, c, gp))
 

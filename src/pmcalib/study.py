@@ -145,13 +145,19 @@ def run_study(
     sigma = robot.noise_std if noise_std is None else float(noise_std)
     if not sigma > 0:
         raise InputError("a study needs pose noise: noise_std must be positive")
+    # per pose coordinate: lengths get sigma, angles the robot's angle noise scaled alike
+    pose_std = robot.pose_noise_std(sigma) if hasattr(robot, "pose_noise_std") \
+        else np.full(len(mech.pose), sigma)
+    if not np.all(pose_std > 0):
+        raise InputError(f"{robot.source}: a study needs noise on every pose coordinate "
+                         "(set [measurement] angle_noise_std for the angular ones)")
     sq = robot.joint_noise_std if joint_noise_std is None else np.asarray(joint_noise_std,
                                                                          dtype=np.float64)
     if sq is not None and not np.any(sq > 0):
         sq = None
     clean = simulate(robot, q, noise_std=0.0, joint_noise_std=np.zeros(len(mech.joints)))
     q_true, x_true = clean.joints, clean.poses
-    crb = np.sqrt(np.diag(cramer_rao(mech, robot.true, q_true, x_true, sigma, sq)))
+    crb = np.sqrt(np.diag(cramer_rao(mech, robot.true, q_true, x_true, pose_std, sq)))
     rng = np.random.default_rng(seed)
     estimates, errors_reported = [], []
     failed = 0
@@ -162,7 +168,7 @@ def run_study(
         try:
             result = calibrate(mech, robot.nominal, meas.joints, meas.poses,
                                formulation=formulation, loss=loss,
-                               pose_std=sigma if known_noise else None,
+                               pose_std=pose_std if known_noise else None,
                                joint_std=sq if known_noise else None,
                                assembly=robot.assembly_arg)
         except CalibrationError:
