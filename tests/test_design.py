@@ -144,3 +144,11 @@ def test_select_command_d_optimal(tmp_path, capsys):
     assert "d-optimal" in text and "position, worst" in text
     assert main(["select", "--robot", "prrr", "--out", str(tmp_path / "p2.csv"),
                  "--strategy", "d-optimal", "--step", "10"]) == 2
+
+
+@pytest.mark.parametrize("name", pmcalib.builtin_robots())
+def test_d_optimal_on_every_builtin_robot(name):
+    robot = pmcalib.load_robot(name)
+    q, x = design.select(robot, 15, "d-optimal", step=design.grid_step(robot, 0.04))
+    assert q.shape == (15, len(robot.mechanism.joints))
+    assert len(pmcalib.simulate(robot, q, noise_std=0.0)) == 15  # the true robot reaches all

@@ -27,11 +27,13 @@ from pmcalib.stats import position_std, symmetric_inverse
 
 Array = npt.NDArray[np.float64]
 
-#: Fine grid step (as a share of the smallest workspace span) for candidate poses:
+#: Fine grid step (as a share of the mean mm workspace range) for candidate poses:
 #: 0.5 mm on a 200 mm workspace.  A fine grid lets the distinct chosen poses
 #: cluster tightly around the few best places, as an optimal design wants.
 CANDIDATE_STEP = 0.0025
 STRATEGIES = ("uniform", "d-optimal")
+#: Most grid points to consider for candidates (the grid is coarsened beyond it).
+MAX_CANDIDATES = 200_000
 #: How far the real robot's parameters may be from the nominal ones, for the
 #: candidates' sake: lengths in the mechanism's length unit, angles in radians.
 PARAMETER_TOLERANCE = {"length": 1.0, "rad": 0.02}
@@ -67,9 +69,8 @@ def candidates(robot: Robot, step: float | None = None, margin: float = MIN_MARG
     """
     mech = robot.mechanism
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
-    span = float(np.min(robot.workspace[:, 1] - robot.workspace[:, 0]))
     if step is None:
-        step = CANDIDATE_STEP * span
+        step = grid_step(robot, CANDIDATE_STEP)
     x = grid(robot, step)
     q, ok = reachable(robot, x, p)
     x, q = x[ok], q[ok]
@@ -93,6 +94,18 @@ def tolerance_corners(n: int, limit: int = 512) -> Array:
         return np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
     rng = np.random.default_rng(0)
     return rng.choice([-1.0, 1.0], size=(limit, n))
+
+
+def grid_step(robot: Robot, share: float, max_points: int | None = None) -> float:
+    """A grid step (mm) of ``share`` of the mean mm workspace range, coarsened so that
+    the grid (pmcalib.selection.grid, which divides angles as finely) has at most
+    ``max_points`` (default MAX_CANDIDATES) points."""
+    mech = robot.mechanism
+    ranges = robot.workspace[:, 1] - robot.workspace[:, 0]
+    mm = np.array([mech.units[n] == "mm" for n in mech.pose])
+    reference = float(np.mean(ranges[mm])) if mm.any() else 1.0
+    cap = MAX_CANDIDATES if max_points is None else max_points
+    return max(share * reference, reference / cap ** (1.0 / len(ranges)))
 
 
 def parameter_tolerance(robot: Robot, tolerance: float | dict[str, float] | None = None,
@@ -199,7 +212,7 @@ def uniform(robot: Robot, budget: int, margin: float = 0.0) -> tuple[Array, Arra
 
     Returns joints, poses and the grid step; the step is found by bisection.
     """
-    span = float(np.min(robot.workspace[:, 1] - robot.workspace[:, 0]))
+    span = grid_step(robot, 1.0)
 
     def usable(step: float):
         x = grid(robot, step)
@@ -267,9 +280,9 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
            tolerance: float | dict[str, float] | None = None) -> tuple[Array, Array]:
     """Joints and poses of ``budget`` calibration poses by ``strategy``.
 
-    ``uniform`` is the seed's grid (the finest with at most ``budget`` usable
-    points); ``d-optimal`` picks from the usable points of a fine grid
-    (``step``, default CANDIDATE_STEP of the workspace span) that the real
+    ``uniform`` is the seed's grid (pmcalib.selection.select_uniform: the finest
+    with at most ``budget`` usable points); ``d-optimal`` picks from the usable
+    points of a fine grid (``step``, default grid_step()) that the real
     robot reaches even if its parameters are ``tolerance`` off (see
     candidates(); 0 turns the guard off), to maximise det(JᵀJ) of
     ``formulation`` at the nominal parameters.
@@ -277,8 +290,10 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
     if strategy not in STRATEGIES:
         raise InputError(f"unknown strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
     if strategy == "uniform":
-        q, x, _ = uniform(robot, budget)
-        return q, x
+        from pmcalib.selection import select_uniform
+
+        sel = select_uniform(robot, budget=budget, min_margin=margin)
+        return sel.joints, sel.poses
     cand = candidates(robot, step, margin, tolerance=tolerance)
     sx = max(robot.noise_std, 1e-12) if joint_std is not None else 1.0
     blocks = information_blocks(robot, cand.joints, cand.poses, formulation=formulation,
@@ -298,8 +313,7 @@ def position_map(robot: Robot, covariance: npt.ArrayLike, step: float | None = N
     of a calibration (CalibrationResult.covariance).
     """
     if step is None:
-        span = float(np.min(robot.workspace[:, 1] - robot.workspace[:, 0]))
-        step = 0.01 * span
+        step = grid_step(robot, 0.01, MAX_CANDIDATES // 4)
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     x = grid(robot, step)
     q, ok = reachable(robot, x, p)
