@@ -34,9 +34,10 @@ def test_recovers_true_parameters_from_noisy_data():
     rad = np.array([robot.mechanism.units[n] == "rad" for n in robot.mechanism.params])
     assert np.all(np.abs(err[~rad]) < 0.2), dict(zip(robot.mechanism.params, err, strict=True))
     assert np.all(np.abs(err[rad]) < 0.005)
-    # the residual norms fall monotonically and the steps shrink
+    # the residual norms fall monotonically and the steps shrink (the weighted
+    # formulation re-weights as it goes, which may move ‖r‖ by a few parts in 1e8)
     norms = [it.residual_norm for it in result.history] + [result.residual_norm]
-    assert all(b <= a * (1 + 1e-9) for a, b in zip(norms, norms[1:], strict=False))
+    assert all(b <= a * (1 + 1e-6) for a, b in zip(norms, norms[1:], strict=False))
     assert result.history[-1].step_norm < result.history[0].step_norm * 1e-3
     assert result.parameters["l21"] == result.values[0]
 
@@ -73,12 +74,15 @@ def test_rank_deficient_data_name_the_inseparable_parameters():
 
 
 def test_a_diverging_solve_is_reported():
+    """Levenberg-Marquardt rescues most bad starts (tests/test_estimators.py); a start
+    from which the forward kinematics cannot reach the poses still fails, in words."""
     robot, q = _default_poses()
     meas = pmcalib.simulate(robot, q, noise_std=0.0)
     wild = robot.by_name(robot.nominal)
     wild["P1y"] = 500.0  # the rail's base point half a metre off
-    with pytest.raises(pmcalib.DivergedError, match="residual grew"):
-        pmcalib.calibrate(robot.mechanism, wild, meas.joints, meas.poses, max_iterations=50)
+    with pytest.raises(pmcalib.DivergedError, match="closer to the robot's geometry"):
+        pmcalib.calibrate(robot.mechanism, wild, meas.joints, meas.poses, max_iterations=50,
+                          formulation="explicit", assembly=robot.assembly_arg)
 
 
 @pytest.mark.parametrize(

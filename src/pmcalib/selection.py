@@ -113,6 +113,8 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
 #: to a type-I or type-II singularity are not used for calibration.
 DEFAULT_MARGIN = 0.05
 DEFAULT_BUDGET = 250
+#: Largest grid probed when looking for any usable pose at all.
+MAX_PROBE = 200_000
 
 
 @dataclass(frozen=True)
@@ -183,7 +185,9 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
 
     k = max(1, round(extent / 20.0 / lattice))
     probe = on(k)
-    while len(probe) == 0 and k > 4:
+    # finer probes, while the grid stays below MAX_PROBE poses
+    finest = max(1, int(np.ceil(extent / lattice / MAX_PROBE ** (1.0 / dims))))
+    while len(probe) == 0 and k // 4 >= finest:
         k //= 4
         probe = on(k)
     if len(probe) == 0:

@@ -1,0 +1,154 @@
+"""D-optimal calibration poses by exchange, against brute force and the seed's grid."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+import pmcalib
+from pmcalib import design
+from pmcalib.selection import select_uniform
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return pmcalib.default_robot()
+
+
+@pytest.fixture(scope="module")
+def coarse(robot):
+    """Usable poses of a 2.5 mm grid: fast enough for tests."""
+    return design.candidates(robot, step=2.5)
+
+
+def _logdet(blocks, idx):
+    sign, value = np.linalg.slogdet(np.einsum("nip,niq->pq", blocks[idx], blocks[idx]))
+    return value if sign > 0 else -np.inf
+
+
+def test_gain_is_the_determinant_ratio():
+    rng = np.random.default_rng(0)
+    blocks = rng.normal(size=(6, 2, 4))
+    info = np.einsum("nip,niq->pq", blocks, blocks)
+    g = design._gain(blocks, np.linalg.inv(info))
+    for i in range(6):
+        new = info + blocks[i].T @ blocks[i]
+        assert g[i] == pytest.approx(np.linalg.det(new) / np.linalg.det(info), rel=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_exchange_finds_the_best_subset_of_a_small_problem(seed):
+    rng = np.random.default_rng(seed)
+    blocks = rng.normal(size=(12, 2, 4)) * rng.uniform(0.2, 2.0, size=(12, 1, 1))
+    best = max(_logdet(blocks, list(c)) for c in itertools.combinations(range(12), 4))
+    idx = design.d_optimal(blocks, 4)
+    assert len(set(idx.tolist())) == 4
+    assert _logdet(blocks, idx) >= best - np.log(1.05)  # within 5% of the optimum
+
+
+def test_replicates_allowed_give_at_least_as_much_information():
+    rng = np.random.default_rng(9)
+    blocks = rng.normal(size=(30, 2, 5))
+    a = design.d_optimal(blocks, 10)
+    b = design.d_optimal(blocks, 10, distinct=False)
+    assert len(b) == 10 and _logdet(blocks, b) >= _logdet(blocks, a) - 1e-9
+
+
+def test_bad_budgets_are_named():
+    blocks = np.ones((5, 2, 4))
+    with pytest.raises(pmcalib.InputError, match="budget must be between"):
+        design.d_optimal(blocks, 6)
+    with pytest.raises(pmcalib.InputError, match="fewer than the 4 parameters"):
+        design.d_optimal(blocks, 1)
+
+
+def test_candidates_are_usable(robot, coarse):
+    mech = robot.mechanism
+    assert len(coarse) > 1000 and np.all(coarse.margin > design.MIN_MARGIN)
+    x = mech.forward_kinematics(robot.nominal, coarse.joints, robot.assembly_arg)
+    np.testing.assert_allclose(x, coarse.poses, atol=1e-8)
+
+
+def test_uniform_is_the_finest_grid_within_budget(robot):
+    q, x, step = design.uniform(robot, 20)
+    assert 15 <= len(q) <= 20
+    q2, _, _ = design.uniform(robot, 250)
+    assert 240 <= len(q2) <= 250
+
+
+@pytest.mark.parametrize("budget", [20, 250])
+def test_d_optimal_poses_beat_the_grid_over_the_workspace(robot, coarse, budget):
+    """Predicted worst-case position standard error over the region the real robot
+    surely reaches, against the seed's grid at the same budget."""
+    uni = select_uniform(robot, budget=budget)
+    blocks = design.information_blocks(robot, coarse.joints, coarse.poses)
+    # on this coarse grid, 250 distinct poses cannot cluster; let them repeat
+    idx = design.d_optimal(blocks, budget, distinct=budget <= 20)
+    a = design.predict(robot, uni.joints, uni.poses, coarse, pose_std=0.05)
+    b = design.predict(robot, coarse.joints[idx], coarse.poses[idx], coarse, pose_std=0.05)
+    assert a.worst_position_std / b.worst_position_std >= 1.5
+    assert np.mean(a.parameter_std / b.parameter_std) > 1.2
+    assert _logdet(blocks, idx) > _logdet(
+        design.information_blocks(robot, uni.joints, uni.poses), np.arange(len(uni)))
+    # Kiefer-Wolfowitz: no design can push the worst case below σ √(P/K)
+    assert b.worst_position_std >= 0.05 * np.sqrt(9 / budget) * (1 - 1e-6)
+
+
+def test_candidates_tolerate_parameter_error(robot, coarse):
+    """The optimal design lives at the edge of the reachable region; without the
+    guard the true robot (up to 0.8 mm and 0.02 rad off) misses many of its poses."""
+    bare = design.candidates(robot, step=2.5, tolerance=0.0)
+    assert len(coarse) < len(bare)
+    for cand, complete in ((coarse, True), (bare, False)):
+        blocks = design.information_blocks(robot, cand.joints, cand.poses)
+        idx = design.d_optimal(blocks, 20)
+        reached = len(pmcalib.simulate(robot, cand.joints[idx], noise_std=0.0))
+        assert (reached == 20) == complete
+    with pytest.raises(pmcalib.InputError, match="no parameter 'l99'"):
+        design.parameter_tolerance(robot, {"l99": 1.0})
+
+
+def test_select_returns_the_budget(robot):
+    q, x = design.select(robot, 12, "d-optimal", step=5.0)
+    assert q.shape == (12, 2) and x.shape == (12, 2)
+    q, x = design.select(robot, 30, "uniform")
+    assert len(q) <= 30
+    with pytest.raises(pmcalib.InputError, match="unknown strategy"):
+        design.select(robot, 12, "random")
+
+
+def test_position_map_covers_the_usable_workspace(robot, tmp_path):
+    from pmcalib.stats import cramer_rao
+
+    q, x, _ = design.uniform(robot, 60)
+    cov = cramer_rao(robot.mechanism, robot.nominal, q, x, 0.05)
+    poses, sd = design.position_map(robot, cov, step=5.0)
+    usable = np.isfinite(sd)
+    assert usable.sum() > 100 and np.all(sd[usable] > 0)
+    assert np.nanmax(sd) < 1.0  # kept away from singularities, where it is unbounded
+    design.figure_position_map(robot, cov, tmp_path / "map.png", poses=x, step=5.0)
+    assert (tmp_path / "map.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_select_command_d_optimal(tmp_path, capsys):
+    from pmcalib.cli import main
+
+    out = tmp_path / "points.csv"
+    assert main(["select", "--robot", "prrr", "--out", str(out), "--strategy", "d-optimal",
+                 "--budget", "12"]) == 0
+    rows = [line for line in out.read_text().splitlines() if line and line[0] != "#"]
+    assert rows[0] == "d1,theta2,x,y" and len(rows) == 13
+    text = capsys.readouterr().out
+    assert "d-optimal" in text and "position, worst" in text
+    assert main(["select", "--robot", "prrr", "--out", str(tmp_path / "p2.csv"),
+                 "--strategy", "d-optimal", "--step", "10"]) == 2
+
+
+@pytest.mark.parametrize("name", pmcalib.builtin_robots())
+def test_d_optimal_on_every_builtin_robot(name):
+    robot = pmcalib.load_robot(name)
+    q, x = design.select(robot, 15, "d-optimal", step=design.grid_step(robot, 0.04))
+    assert q.shape == (15, len(robot.mechanism.joints))
+    assert len(pmcalib.simulate(robot, q, noise_std=0.0)) == 15  # the true robot reaches all
