@@ -59,9 +59,10 @@ LOSSES = ("linear", "huber", "cauchy")
 #: Tuning constants of the robust losses (95% efficiency at the normal distribution).
 HUBER_K = 1.345
 CAUCHY_C = 2.3849
-#: A pose is an outlier when its standardised residual norm exceeds the
-#: OUTLIER_PROBABILITY quantile of the χ distribution of a clean pose.
-OUTLIER_PROBABILITY = 0.999
+#: A pose is an outlier when its standardised residual norm is so large that,
+#: among N clean poses, one that large would turn up with probability
+#: OUTLIER_FALSE_ALARM only (the χ quantile at 1 − OUTLIER_FALSE_ALARM/N).
+OUTLIER_FALSE_ALARM = 0.01
 #: Levenberg-Marquardt: the first damping tried, its growth, and the give-up point
 #: (in column-scaled coordinates, where JᵀJ has a unit diagonal).
 LM_START = 1e-4
@@ -623,7 +624,7 @@ def _finish(m, formulation, loss, d0, d, history, converged, reason, r, jac, cov
     covariance = np.zeros((len(d), len(d)))
     covariance[np.ix_(free, free)] = 0.5 * (c_free + c_free.T)
     sigma = math.sqrt(sigma2) if not sigma_given else 1.0
-    cutoff = math.sqrt(chi2_quantile(OUTLIER_PROBABILITY, k))
+    cutoff = math.sqrt(chi2_quantile(1.0 - OUTLIER_FALSE_ALARM / max(n_poses, 1), k))
     ref = s if s is not None else math.sqrt(variance)
     outliers = np.flatnonzero(norms > cutoff * ref).astype(np.int64)
     fixed = tuple(n for n, f in zip(m.params, free, strict=True) if not f)
