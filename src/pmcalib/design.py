@@ -353,8 +353,9 @@ def figure_position_map(robot: Robot, covariance: npt.ArrayLike, path=None,
         ax.plot(pts[:, 0], pts[:, 1], "o", ms=2.5, mfc="white", mec="black", mew=0.3,
                 label="calibration poses")
         ax.legend(loc="upper right", fontsize=8)
-    ax.set_xlabel(robot.mechanism.pose[0])
-    ax.set_ylabel(robot.mechanism.pose[1])
+    units = robot.mechanism.units
+    ax.set_xlabel(f"{robot.mechanism.pose[0]} [{units[robot.mechanism.pose[0]]}]")
+    ax.set_ylabel(f"{robot.mechanism.pose[1]} [{units[robot.mechanism.pose[1]]}]")
     ax.set_aspect("equal")
     ax.set_title(title or "predicted end-effector position standard error")
     fig.tight_layout()
