@@ -108,7 +108,7 @@ def _inline_trivial(replacements, reduced):
     kept = []
     while pending:
         sym, e = pending.pop(0)
-        if sp.count_ops(e) <= 1 and len(e.free_symbols) <= 1:
+        if sp.count_ops(e) <= 1 and len(e.free_symbols) <= 1 and not e.has(sp.Function):
             sub = {sym: e}
             pending = [(s, v.xreplace(sub)) for s, v in pending]
             reduced = [r.xreplace(sub) for r in reduced]
@@ -118,3 +118,64 @@ def _inline_trivial(replacements, reduced):
     names = {s: sp.Symbol(f"_tmp{i}") for i, (s, _) in enumerate(kept)}
     kept = [(names[s], v.xreplace(names)) for s, v in kept]
     return kept, [r.xreplace(names) for r in reduced]
+
+
+def gather(expr: sp.Expr) -> sp.Expr:
+    """``expr`` regrouped on its function calls and factored: fewer array operations.
+
+    ``-2 x cos t + 2 O_x cos t`` becomes ``2 (O_x - x) cos t``, so that one CSE
+    can share ``O_x - x`` with the residual it came from.
+    """
+    funcs = sorted(expr.atoms(sp.Function), key=sp.default_sort_key)
+    return sp.factor_terms(sp.collect(sp.expand(expr), funcs))
+
+
+def build_shared_body(
+    printer: Printer,
+    outputs: Sequence[tuple[str, sp.Expr]],
+    steps: Sequence[Step],
+    allowed: set[sp.Symbol],
+    where: str,
+    *,
+    cse: bool = True,
+) -> Body:
+    """Like :func:`build_body`, but one CSE over the intermediate points and the outputs.
+
+    Subexpressions shared between a point and an output (``cos(γ2 + θ2)``) are
+    computed once, so the points are listed among the numbered terms, each after
+    the terms it uses.  This is the layout for speed (``linearize_sparse``).
+    """
+    body = Body()
+    exprs = [e for _, e in outputs]
+    chosen = needed_steps(exprs, steps)
+    declared = set(allowed)
+    for s in chosen:
+        check_declared(s.expr, declared, f"{where}: {s.symbol.name}")
+        declared.add(s.symbol)
+    for (target, e) in outputs:
+        check_declared(e, declared, f"{where}: {target}")
+    everything = [s.expr for s in chosen] + exprs
+    if cse and everything:
+        replacements, reduced = sp.cse(
+            everything, symbols=sp.numbered_symbols("_cse"), order="canonical"
+        )
+    else:
+        replacements, reduced = [], everything
+    points = [(s.symbol, e) for s, e in zip(chosen, reduced, strict=False)]
+    replacements, reduced_all = _inline_trivial(
+        replacements, [e for _, e in points] + list(reduced[len(chosen):])
+    )
+    points = [(s, e) for (s, _), e in zip(points, reduced_all, strict=False)]
+    # every statement after those it uses, points in their own order
+    pending = list(replacements) + points
+    defined = set(allowed)
+    while pending:
+        i = next(i for i, (_, e) in enumerate(pending) if e.free_symbols <= defined)
+        sym, e = pending.pop(i)
+        defined.add(sym)
+        body.temporaries.append((sym.name, printer.doprint(e)))
+        body.ops += sp.count_ops(e)
+    for (target, _), e in zip(outputs, reduced_all[len(chosen):], strict=True):
+        body.outputs.append((target, printer.doprint(e)))
+        body.ops += sp.count_ops(e)
+    return body

@@ -175,7 +175,7 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         ))
 
     lin = [(f"_f[:, {i}]", c.expr) for i, c in enumerate(C)] + [
-        (f"_jac[:, {i}, {j}]", pt.result)
+        (f"_jac[:, {i}, {j}]", codegen.gather(pt.result))
         for i, row in enumerate(partials["params"]) for j, pt in enumerate(row) if not pt.is_zero
     ]
     functions.append(_function(
@@ -184,8 +184,30 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
          "The two share their subexpressions; this is what the Gauss-Newton runner calls.", "",
          *shape_doc],
         prelude_pqx,
-        codegen.build_body(printer, lin, steps, params | joints | pose, "linearize", cse=cse),
+        codegen.build_shared_body(printer, lin, steps, params | joints | pose, "linearize",
+                                  cse=cse),
         f"_f = np.empty((_n, {m}))\n_jac = np.zeros((_n, {m}, {len(P)}))", "_f, _jac",
+    ))
+
+    # The same numbers laid out for speed (what pmcalib.solver calls): poses along the
+    # last axis, only the nonzero partials, each regrouped on its function calls, and
+    # one CSE over them and the intermediate points.
+    nonzero = [pt for row in partials["params"] for pt in row if not pt.is_zero]
+    sparse = [(f"_f[{i}]", c.expr) for i, c in enumerate(C)] + [
+        (f"_jac[{k}]", codegen.gather(pt.result)) for k, pt in enumerate(nonzero)
+    ]
+    functions.append(_function(
+        "linearize_sparse", args_pqx,
+        [f"Residuals f ({m}, N) and the nonzero partials of f wrt params ({len(nonzero)}, N).",
+         "",
+         "Poses run along the last axis.  Row k of the jacobian is the k-th nonzero",
+         "entry of jacobian_params, constraint by constraint: df_i/dp_j for j in",
+         "PARAMS_SPARSITY[i].  The solver builds the normal equations from these.", "",
+         *shape_doc],
+        prelude_pqx,
+        codegen.build_shared_body(printer, sparse, steps, params | joints | pose,
+                                  "linearize_sparse", cse=cse),
+        f"_f = np.empty(({m}, _n))\n_jac = np.empty(({len(nonzero)}, _n))", "_f, _jac",
     ))
 
     def closed(form: ClosedForm | None, fname: str, given, given_name, solved, mode_arg):
