@@ -189,25 +189,28 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         f"_f = np.empty((_n, {m}))\n_jac = np.zeros((_n, {m}, {len(P)}))", "_f, _jac",
     ))
 
-    # The same numbers laid out for speed (what pmcalib.solver calls): poses along the
-    # last axis, only the nonzero partials, each regrouped on its function calls, and
-    # one CSE over them and the intermediate points.
+    # The same numbers laid out for speed (what pmcalib.solver calls): one array with
+    # poses along the last axis, the residuals and then only the nonzero partials,
+    # each regrouped on its function calls, and one CSE over them and the points.
     nonzero = [pt for row in partials["params"] for pt in row if not pt.is_zero]
-    sparse = [(f"_f[{i}]", c.expr) for i, c in enumerate(C)] + [
-        (f"_jac[{k}]", codegen.gather(pt.result)) for k, pt in enumerate(nonzero)
+    rows = m + len(nonzero)
+    stacked = [(f"_out[{i}]", c.expr) for i, c in enumerate(C)] + [
+        (f"_out[{m + k}]", codegen.gather(pt.result)) for k, pt in enumerate(nonzero)
     ]
     functions.append(_function(
         "linearize_sparse", args_pqx,
-        [f"Residuals f ({m}, N) and the nonzero partials of f wrt params ({len(nonzero)}, N).",
+        [f"({rows}, N) residuals f ({m}) stacked over the nonzero entries of "
+         f"jacobian_params ({len(nonzero)}).",
          "",
-         "Poses run along the last axis.  Row k of the jacobian is the k-th nonzero",
-         "entry of jacobian_params, constraint by constraint: df_i/dp_j for j in",
-         "PARAMS_SPARSITY[i].  The solver builds the normal equations from these.", "",
+         f"Poses run along the last axis.  Rows 0..{m - 1} are f; then, constraint by",
+         "constraint, df_i/dp_j for j in PARAMS_SPARSITY[i].  One product of this",
+         "array with its transpose holds every term of the Gauss-Newton normal",
+         "equations (pmcalib.solver).", "",
          *shape_doc],
         prelude_pqx,
-        codegen.build_shared_body(printer, sparse, steps, params | joints | pose,
+        codegen.build_shared_body(printer, stacked, steps, params | joints | pose,
                                   "linearize_sparse", cse=cse),
-        f"_f = np.empty(({m}, _n))\n_jac = np.empty(({len(nonzero)}, _n))", "_f, _jac",
+        f"_out = np.empty(({rows}, _n))", "_out",
     ))
 
     def closed(form: ClosedForm | None, fname: str, given, given_name, solved, mode_arg):

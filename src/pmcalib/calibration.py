@@ -17,6 +17,11 @@ import numpy.typing as npt
 from pmcalib.errors import DivergedError, InputError
 from pmcalib.linalg import least_squares_step
 from pmcalib.mechanisms import Mechanism, mechanism
+from pmcalib.solver import gauss_newton  # issue 5
+
+#: issue 5: calibrate() runs pmcalib.solver.gauss_newton (same rule, same numbers);
+#: False runs the reference loop below (the tests compare the two).
+FAST_SOLVER = True
 
 #: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖).
 STEP_TOLERANCE = 1e-10
@@ -157,6 +162,14 @@ def calibrate(
     q, x = check_rows(m, joints, poses)
     if max_iterations < 1:
         raise InputError(f"max_iterations must be at least 1, got {max_iterations}")
+    # --- issue 5: the fast path (normal equations in chunks of poses) ---------------
+    if FAST_SOLVER:
+        sol = gauss_newton(m, d, q, x, max_iterations=max_iterations,
+                           step_tolerance=step_tolerance)
+        return CalibrationResult(m, d, sol.values, tuple(
+            Iteration(k, a, b) for k, (a, b) in enumerate(sol.history)), sol.converged,
+            sol.stop_reason, sol.residual_norm, len(q), sol.singular_values)
+    # --- end issue 5 ----------------------------------------------------------------
     names = m.params
     f, jac = m.linearize(d, q, x)
     r = f.reshape(-1)

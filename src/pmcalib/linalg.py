@@ -1,15 +1,23 @@
 """The linear least-squares step of Gauss-Newton, done soundly.
 
 Columns of the Jacobian are scaled to unit length (so millimetres and radians
-weigh alike), then the scaled problem is solved through its singular value
-decomposition: no explicit inverse of JᵀJ, and the singular values tell at once
-whether the data can separate every parameter.
+weigh alike).  Two ways to the step Δ minimising ‖J Δ + r‖:
+
+* :func:`normal_equations_step`, the fast one: Cholesky of the column-scaled
+  normal equations JᵀJ, which are small (parameters × parameters) however many
+  poses there are.  Its error grows with the square of the condition number of
+  J, so it is used only when a bound on that condition number says it is safe,
+  and otherwise it declines (returns None).
+* :func:`least_squares_step`: the singular value decomposition of the scaled J
+  itself (or of the R of its QR factorisation, :func:`qr_reduce`, which has the
+  same singular values); the singular values tell at once whether the data can
+  separate every parameter.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -18,6 +26,10 @@ from pmcalib.errors import RankDeficientError
 
 #: Smallest ratio of smallest to largest scaled singular value accepted as full rank.
 RANK_TOLERANCE = 1e-9
+#: Largest bound on the condition number of the column-scaled JᵀJ for which the
+#: Cholesky step is trusted (its relative error is about eps times this: ~2e-8).
+#: Above it the step is left to QR/SVD.
+NORMAL_CONDITION_LIMIT = 1e8
 
 
 @dataclass(frozen=True)
@@ -86,3 +98,80 @@ def least_squares_step(
         )
     delta = -(vt.T @ ((u.T @ residual) / s)) / scale
     return Step(delta, scale, s, vt)
+
+
+@dataclass(frozen=True)
+class NormalStep:
+    """A least-squares step from the normal equations, by Cholesky.
+
+    With D = diag(scale) and A = D⁻¹ JᵀJ D⁻¹ = L Lᵀ, ``lower_inverse`` is L⁻¹;
+    ``inverse`` is A⁻¹, and the unscaled (JᵀJ)⁻¹ — the covariance of the
+    parameters up to the noise variance — is ``inverse / scale / scale[:, None]``.
+    """
+
+    delta: npt.NDArray[np.float64]
+    scale: npt.NDArray[np.float64]  # column norms of J
+    scaled_normal: npt.NDArray[np.float64] = field(repr=False)  # A
+    lower_inverse: npt.NDArray[np.float64] = field(repr=False)  # L⁻¹
+    condition_bound: float  # P ‖L⁻¹‖_F² >= cond(A)
+
+    @property
+    def inverse(self) -> npt.NDArray[np.float64]:
+        return self.lower_inverse.T @ self.lower_inverse
+
+    @property
+    def singular_values(self) -> npt.NDArray[np.float64]:
+        """Singular values of the column-scaled J, descending (from the eigenvalues of A)."""
+        eig = np.linalg.eigvalsh(self.scaled_normal)
+        return np.sqrt(np.clip(eig, 0.0, None))[::-1]
+
+
+def normal_equations_step(
+    jtj: npt.NDArray[np.float64],
+    jtr: npt.NDArray[np.float64],
+    names: Sequence[str],
+    condition_limit: float = NORMAL_CONDITION_LIMIT,
+) -> NormalStep | None:
+    """Δ minimising ‖J Δ + r‖ from JᵀJ (P, P) and Jᵀr (P,), or None if not safe.
+
+    The normal equations are scaled to unit diagonal, A = D⁻¹ JᵀJ D⁻¹, and
+    factored by Cholesky, A = L Lᵀ.  The step is taken only when A is positive
+    definite and P ‖L⁻¹‖_F², an upper bound on its condition number (‖A‖₂ <=
+    trace A = P and ‖A⁻¹‖₂ = ‖L⁻¹‖₂² <= ‖L⁻¹‖_F²), is at most ``condition_limit``;
+    otherwise None is returned and the caller solves by QR/SVD, which also names
+    any parameters the data cannot separate.  A column of J that is all zeros
+    raises RankDeficientError at once.
+    """
+    diag = np.diagonal(jtj)
+    if not diag.min() > 0:
+        if np.isfinite(diag).all():
+            _zero_column(names, np.sqrt(np.clip(diag, 0.0, None)))
+        return None
+    scale = np.sqrt(diag)
+    scaled = jtj / np.outer(scale, scale)
+    try:
+        lower_inv = np.linalg.inv(np.linalg.cholesky(scaled))
+    except np.linalg.LinAlgError:
+        return None
+    bound = len(scale) * float(np.vdot(lower_inv, lower_inv))
+    if not bound <= condition_limit:
+        return None
+    delta = (lower_inv.T @ (lower_inv @ (jtr / scale))) / -scale
+    return NormalStep(delta, scale, scaled, lower_inv, bound)
+
+
+def qr_reduce(
+    r_upper: npt.NDArray[np.float64] | None, block: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """The R factor of [R_upper; block], (k, k) for a block of k columns.
+
+    Fed block after block of rows of [J | r], it ends with the R of the whole
+    stacked matrix (a tall-skinny QR that never holds all the rows at once):
+    ‖J Δ + r‖² = ‖R_J Δ + R_r‖² + ρ² with R = [[R_J, R_r], [0, ρ]].
+    """
+    k = block.shape[1]
+    stacked = block if r_upper is None else np.vstack([r_upper, block])
+    r = np.linalg.qr(stacked, mode="r")
+    if r.shape[0] < k:  # fewer rows than columns so far
+        r = np.vstack([r, np.zeros((k - r.shape[0], k))])
+    return r

@@ -1,0 +1,248 @@
+"""The fast Gauss-Newton loop: normal equations accumulated in chunks of poses.
+
+Each iteration needs only three numbers per pair of parameters, whatever the
+number of poses N:
+
+    JᵀJ (P, P),   Jᵀf (P,),   fᵀf
+
+so the poses are walked in chunks (``chunk`` poses at a time, 10⁵ by default)
+and those sums are accumulated; nothing of size (N, m, P) is ever built.  The
+generated ``linearize_sparse`` gives, per chunk, one array M whose rows are the
+residuals and the nonzero partials; M Mᵀ holds every product the sums need, and
+a fixed 0/1 matrix built once from ``PARAMS_SPARSITY`` picks them out.
+
+The step is :func:`pmcalib.linalg.normal_equations_step` (Cholesky of the
+column-scaled JᵀJ) when that is well conditioned; otherwise the iteration is
+redone by a tall-skinny QR of [J | f] over the same chunks and the SVD of its R
+(:func:`pmcalib.linalg.least_squares_step`), which is as accurate as an SVD of
+J itself and names the parameters the data cannot separate.
+
+The stopping rule and the numbers reported are those of
+:func:`pmcalib.calibrate`:  stop when ‖Δd‖ <= tol·(tol + ‖d‖); a step that
+makes ‖f‖ grow (beyond rounding) or gives non-finite values raises
+DivergedError.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.errors import DivergedError, InputError
+from pmcalib.linalg import least_squares_step, normal_equations_step, qr_reduce
+from pmcalib.mechanisms import Mechanism, mechanism
+
+#: Poses per chunk when accumulating the normal equations.
+CHUNK = 100_000
+#: Defaults of the stopping rule, as in pmcalib.calibration.
+STEP_TOLERANCE = 1e-10
+MAX_ITERATIONS = 20
+
+
+@dataclass(frozen=True)
+class Solution:
+    """What :func:`gauss_newton` found.
+
+    ``history`` holds, per iteration k, (‖f(d_k)‖, ‖Δd_k‖); ``methods`` says how
+    each step was solved ("cholesky" or "qr").
+    """
+
+    values: npt.NDArray[np.float64]
+    history: tuple[tuple[float, float], ...]
+    converged: bool
+    stop_reason: str
+    residual_norm: float
+    singular_values: npt.NDArray[np.float64] = field(repr=False)
+    methods: tuple[str, ...] = ()
+    #: (D⁻¹JᵀJD⁻¹)⁻¹ and D (column norms of J) at the last step, for covariances.
+    scaled_inverse: npt.NDArray[np.float64] | None = field(default=None, repr=False)
+    scale: npt.NDArray[np.float64] | None = field(default=None, repr=False)
+
+
+_PICKS: dict[tuple, npt.NDArray[np.float64]] = {}
+
+
+def _pick_matrix(sparsity: Sequence[Sequence[int]], n: int, m: int) -> npt.NDArray[np.float64]:
+    """The 0/1 matrix taking M Mᵀ (flattened) to [JᵀJ (flattened), Jᵀf, fᵀf].
+
+    M is the output of linearize_sparse: rows f_0..f_{m-1}, then one row per
+    (constraint i, parameter j) with j in sparsity[i].  Entry (j, j') of JᵀJ
+    sums the products of the rows (i, j) and (i, j') over constraints i.
+    """
+    key = (tuple(map(tuple, sparsity)), n, m)
+    if key not in _PICKS:
+        owner = [i for i, cols in enumerate(sparsity) for _ in cols]
+        param = [j for cols in sparsity for j in cols]
+        rows = m + len(param)
+        pick = np.zeros((n * n + n + 1, rows * rows))
+        for a, (ia, ja) in enumerate(zip(owner, param, strict=True)):
+            for b, (ib, jb) in enumerate(zip(owner, param, strict=True)):
+                if ia == ib:  # partials of the same residual entry
+                    pick[ja * n + jb, (m + a) * rows + (m + b)] += 1.0
+            pick[n * n + ja, (m + a) * rows + ia] += 1.0  # Jᵀf
+        for i in range(m):
+            pick[n * n + n, i * rows + i] = 1.0  # fᵀf
+        _PICKS[key] = pick
+    return _PICKS[key]
+
+
+class NormalEquations:
+    """Accumulates JᵀJ, Jᵀf and fᵀf of one mechanism over chunks of poses.
+
+    Parameters
+    ----------
+    mech : the mechanism
+    joints, poses : (N, ·) arrays, validated by the caller
+    chunk : poses per call of the generated code
+    """
+
+    def __init__(self, mech: Mechanism, joints: npt.NDArray[np.float64],
+                 poses: npt.NDArray[np.float64], chunk: int = CHUNK) -> None:
+        if chunk < 1:
+            raise InputError(f"chunk must be at least 1 pose, got {chunk}")
+        self.mech = mech
+        q = np.ascontiguousarray(joints, dtype=np.float64)
+        x = np.ascontiguousarray(poses, dtype=np.float64)
+        self.n_poses = len(q)
+        self.chunks = [(q[a:a + chunk], x[a:a + chunk]) for a in range(0, len(q), chunk)]
+        self.n_params = n = len(mech.params)
+        self.m = len(mech.constraint_names)
+        self._sparse = getattr(mech.module, "linearize_sparse", None)
+        self._pick = _pick_matrix(mech.module.PARAMS_SPARSITY, n, self.m)
+        self._rows = self.m + sum(len(c) for c in mech.module.PARAMS_SPARSITY)
+
+    def accumulate(self, p: npt.NDArray[np.float64],
+                   ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
+        """(JᵀJ, Jᵀf, fᵀf) at parameters ``p`` over every pose."""
+        n = self.n_params
+        if self._sparse is None:  # a module generated before linearize_sparse existed
+            return self._accumulate_dense(p)
+        products = np.zeros((self._rows, self._rows))
+        for q, x in self.chunks:
+            rows = self._sparse(p, q, x)
+            products += rows @ rows.T
+        sums = self._pick @ products.reshape(-1)
+        return sums[: n * n].reshape(n, n), sums[n * n: n * n + n], float(sums[-1])
+
+    def _accumulate_dense(self, p):
+        n = self.n_params
+        jtj, jtf, ftf = np.zeros((n, n)), np.zeros(n), 0.0
+        for q, x in self.chunks:
+            f, jac = self.mech.linearize(p, q, x)
+            jm, r = jac.reshape(-1, n), f.reshape(-1)
+            jtj += jm.T @ jm
+            jtf += jm.T @ r
+            ftf += float(r @ r)
+        return jtj, jtf, ftf
+
+    def residual_norm(self, p: npt.NDArray[np.float64]) -> float:
+        """‖f‖ at ``p`` over every pose (residuals only)."""
+        total = 0.0
+        for q, x in self.chunks:
+            f = self.mech.module.constraints(p, q, x)
+            total += float(np.vdot(f, f))
+        return math.sqrt(total)
+
+    def qr(self, p: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64],
+                                                       npt.NDArray[np.float64], float]:
+        """(R_J, R_f, ρ) of the QR factorisation of [J | f], chunk after chunk."""
+        n = self.n_params
+        upper = None
+        for q, x in self.chunks:
+            f, jac = self.mech.linearize(p, q, x)
+            block = np.empty((f.size, n + 1))
+            block[:, :n] = jac.reshape(-1, n)
+            block[:, n] = f.reshape(-1)
+            upper = qr_reduce(upper, block)
+        assert upper is not None
+        return upper[:n, :n], upper[:n, n], float(abs(upper[n, n]))
+
+
+def gauss_newton(
+    mech: str | Mechanism,
+    p0: npt.ArrayLike,
+    joints: npt.ArrayLike,
+    poses: npt.ArrayLike,
+    *,
+    max_iterations: int = MAX_ITERATIONS,
+    step_tolerance: float = STEP_TOLERANCE,
+    chunk: int = CHUNK,
+) -> Solution:
+    """Gauss-Newton from ``p0`` on the loop-closure residuals, in chunks of poses.
+
+    The implicit formulation of :func:`pmcalib.calibrate` (every constraint
+    residual weighs alike), with its stopping rule and its numbers.  Inputs are
+    taken as given: ``pmcalib.calibrate`` validates them first.
+
+    Parameters
+    ----------
+    mech : mechanism name or object
+    p0 : (P,) starting parameters in PARAMS order
+    joints : (N, len(JOINTS)) joint readings
+    poses : (N, len(POSE)) measured poses
+    chunk : poses per evaluation of the generated code (bounds the memory)
+
+    Raises
+    ------
+    RankDeficientError : the data cannot tell some parameters apart (names them)
+    DivergedError : a step made the residual grow or gave non-finite values
+    """
+    m = mechanism(mech)
+    names = m.params
+    d = np.array(p0, dtype=np.float64)
+    normal = NormalEquations(m, joints, poses, chunk)
+    jtj, jtf, ftf = normal.accumulate(d)
+    norm = math.sqrt(ftf)
+    history: list[tuple[float, float]] = []
+    methods: list[str] = []
+    converged = False
+    reason = f"reached the maximum of {max_iterations} iterations"
+    last = None
+    singular = np.array([])
+    for k in range(max_iterations):
+        step = normal_equations_step(jtj, jtf, names)
+        if step is not None:
+            delta, last = step.delta, step
+            methods.append("cholesky")
+        else:
+            r_j, r_f, _ = normal.qr(d)
+            svd_step = least_squares_step(r_j, r_f, names)
+            delta, last, singular = svd_step.delta, None, svd_step.singular_values
+            methods.append("qr")
+        d_new = d + delta
+        step_norm = math.sqrt(float(delta @ delta))
+        small = step_norm <= step_tolerance * (step_tolerance + math.sqrt(float(d @ d)))
+        if small:
+            # The last step: it is below tolerance (<= 1e-10·‖d‖ by default), so the
+            # linear model ‖f + JΔ‖² = fᵀf + 2Δᵀ(Jᵀf) + Δᵀ(JᵀJ)Δ gives ‖f(d_new)‖ to
+            # rounding (what it leaves out is second order in Δ): no evaluation.
+            ftf_new = ftf + float(delta @ (2.0 * jtf + jtj @ delta))
+            norm_new = math.sqrt(max(ftf_new, 0.0)) if math.isfinite(ftf_new) else math.nan
+        else:
+            jtj, jtf, ftf = normal.accumulate(d_new)
+            norm_new = math.sqrt(ftf) if ftf >= 0 else math.nan
+        history.append((norm, step_norm))
+        if not math.isfinite(norm_new) or not np.isfinite(d_new).all():
+            raise DivergedError(f"iteration {k}: the step gave non-finite residuals; start "
+                                "from values closer to the robot's geometry")
+        if norm_new > norm * (1 + 1e-9) + 1e-12 and not small:
+            raise DivergedError(
+                f"iteration {k}: the residual grew from {norm:.6g} to {norm_new:.6g}; the "
+                "initial values may be too far from the robot's geometry, or the "
+                "measurements do not fit this mechanism and its modes"
+            )
+        d, norm = d_new, norm_new
+        if small:
+            converged = True
+            reason = f"step below tolerance ({step_norm:.2g} <= {step_tolerance:g}·‖d‖)"
+            break
+    if last is not None:
+        singular = last.singular_values
+    return Solution(
+        d, tuple(history), converged, reason, norm, singular, tuple(methods),
+        None if last is None else last.inverse, None if last is None else last.scale,
+    )
