@@ -126,6 +126,14 @@ class NormalStep:
         return np.sqrt(np.clip(eig, 0.0, None))[::-1]
 
 
+def _zero_column(names: Sequence[str], scale: npt.NDArray[np.float64]) -> None:
+    """RankDeficientError naming the first parameter whose column of J is all zeros."""
+    if np.any(scale == 0):
+        j = int(np.flatnonzero(scale == 0)[0])
+        combo = {names[j]: 1.0}
+        raise RankDeficientError(rank_deficiency_message(names, combo), combo)
+
+
 def normal_equations_step(
     jtj: npt.NDArray[np.float64],
     jtr: npt.NDArray[np.float64],
