@@ -33,7 +33,12 @@ import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import DivergedError, InputError
-from pmcalib.linalg import least_squares_step, normal_equations_step, qr_reduce
+from pmcalib.linalg import (
+    NORMAL_CONDITION_LIMIT,
+    least_squares_step,
+    normal_equations_step,
+    qr_reduce,
+)
 from pmcalib.mechanisms import Mechanism, mechanism
 
 #: Poses per chunk when accumulating the normal equations.
@@ -171,6 +176,7 @@ def gauss_newton(
     max_iterations: int = MAX_ITERATIONS,
     step_tolerance: float = STEP_TOLERANCE,
     chunk: int = CHUNK,
+    condition_limit: float = NORMAL_CONDITION_LIMIT,
 ) -> Solution:
     """Gauss-Newton from ``p0`` on the loop-closure residuals, in chunks of poses.
 
@@ -185,6 +191,8 @@ def gauss_newton(
     joints : (N, len(JOINTS)) joint readings
     poses : (N, len(POSE)) measured poses
     chunk : poses per evaluation of the generated code (bounds the memory)
+    condition_limit : largest condition bound of the scaled JᵀJ solved by Cholesky;
+        above it the step is taken by QR/SVD (0 forces QR/SVD throughout)
 
     Raises
     ------
@@ -204,7 +212,7 @@ def gauss_newton(
     last = None
     singular = np.array([])
     for k in range(max_iterations):
-        step = normal_equations_step(jtj, jtf, names)
+        step = normal_equations_step(jtj, jtf, names, condition_limit)
         if step is not None:
             delta, last = step.delta, step
             methods.append("cholesky")
