@@ -150,13 +150,13 @@ def normal_equations_step(
     any parameters the data cannot separate.  A column of J that is all zeros
     raises RankDeficientError at once.
     """
-    diag = np.diagonal(jtj)
+    diag = jtj.diagonal()
     if not diag.min() > 0:
         if np.isfinite(diag).all():
             _zero_column(names, np.sqrt(np.clip(diag, 0.0, None)))
         return None
     scale = np.sqrt(diag)
-    scaled = jtj / np.outer(scale, scale)
+    scaled = jtj / (scale[:, None] * scale)
     try:
         lower_inv = np.linalg.inv(np.linalg.cholesky(scaled))
     except np.linalg.LinAlgError:

@@ -126,10 +126,13 @@ class NormalEquations:
         n = self.n_params
         if self._sparse is None:  # a module generated before linearize_sparse existed
             return self._accumulate_dense(p)
-        products = np.zeros((self._rows, self._rows))
+        products = None
         for q, x in self.chunks:
             rows = self._sparse(p, q, x)
-            products += rows @ rows.T
+            if products is None:
+                products = rows @ rows.T
+            else:
+                products += rows @ rows.T
         sums = self._pick @ products.reshape(-1)
         return sums[: n * n].reshape(n, n), sums[n * n: n * n + n], float(sums[-1])
 

@@ -1,0 +1,412 @@
+"""pmcalib's speed beside what a user would otherwise reach for: `make bench`.
+
+Prints one Markdown table (min and median over repeats, and the ratios), then
+which of the targets of issue 5 were met.  Not a test: nothing here is timed
+in the test suite.
+
+1. Calibrating the default robot (~250 poses, σ = 0.05 mm, seed 0):
+   pmcalib.calibrate against scipy.optimize.least_squares(method="lm") on the
+   same residuals, (a) with the generated analytic Jacobian, (b) with its own
+   finite differences; all must agree to 1e-8.
+2. Constraints + parameter Jacobian at N = 10⁵: the generated module against
+   sympy.lambdify of the same expressions (vectorised, cse=True) and against
+   a per-pose loop.
+3. Calibration at N = 10³ … 10⁶: time and peak memory, each N in its own
+   child process.
+4. `python -m derive --out <tmp>` (what `make generate` runs) from clean, and
+   `python -c "import pmcalib"`.
+
+    python benchmarks/run.py            # everything (a few minutes)
+    python benchmarks/run.py --quick    # fewer repeats, N up to 10⁵
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import glob
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # for derive/
+
+SUPERSCRIPT = str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹")
+ROWS: list[tuple[str, str, str, str, str, str, str]] = []
+TARGETS: list[tuple[str, bool, str]] = []
+
+
+# --- timing -------------------------------------------------------------------------
+
+
+def measure(fn, repeats: int, number: int = 1) -> tuple[float, float]:
+    """(min, median) seconds per call of fn over ``repeats`` runs of ``number`` calls."""
+    fn()  # warm up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - t0) / number)
+    return min(times), statistics.median(times)
+
+
+def auto_number(fn, budget: float = 0.02) -> int:
+    """Calls per timed run so that one run takes about ``budget`` seconds."""
+    t0 = time.perf_counter()
+    fn()
+    once = max(time.perf_counter() - t0, 1e-7)
+    return max(1, int(budget / once))
+
+
+def fmt(seconds: float) -> str:
+    if seconds < 1e-3:
+        return f"{seconds * 1e6:.1f} µs"
+    if seconds < 1:
+        return f"{seconds * 1e3:.2f} ms"
+    return f"{seconds:.2f} s"
+
+
+def row(bench, impl, n, stats, ratio="", note=""):
+    ROWS.append((bench, impl, n, fmt(stats[0]), fmt(stats[1]), ratio, note))
+
+
+def target(label: str, ok: bool, detail: str) -> None:
+    TARGETS.append((label, bool(ok), detail))
+
+
+def blas_core() -> str:
+    """The OpenBLAS kernel NumPy runs (best effort), and the OPENBLAS_* settings."""
+    core = "unknown"
+    libs = glob.glob(str(Path(np.__file__).parent.parent / "numpy.libs" / "*openblas*"))
+    for lib in libs:
+        try:
+            so = ctypes.CDLL(lib)
+            for sym in ("scipy_openblas_get_corename64_", "openblas_get_corename64_",
+                        "openblas_get_corename"):
+                if hasattr(so, sym):
+                    fn = getattr(so, sym)
+                    fn.restype = ctypes.c_char_p
+                    core = fn().decode()
+                    break
+        except OSError:
+            continue
+    env = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
+           if k in os.environ}
+    return f"OpenBLAS core {core}" + (f", {env}" if env else ", OPENBLAS_CORETYPE unset")
+
+
+# --- 1. the default robot -------------------------------------------------------------
+
+
+def default_problem(step: float = 6.5):
+    import pmcalib
+    from pmcalib.selection import grid, reachable
+
+    robot = pmcalib.default_robot()
+    q, ok = reachable(robot, grid(robot, step))
+    meas = pmcalib.simulate(robot, q[ok], noise_std=0.05, seed=0)
+    return robot, meas
+
+
+def bench_default(repeats: int) -> None:
+    import scipy.optimize
+
+    import pmcalib
+    from pmcalib.solver import gauss_newton
+
+    robot, meas = default_problem()
+    mech = robot.mechanism
+    gen = mech.module
+    p0, q, x = robot.nominal, meas.joints, meas.poses
+    n = f"{len(q)} poses"
+
+    def ours():
+        return pmcalib.calibrate(mech, p0, q, x)
+
+    def solver():
+        return gauss_newton(mech, p0, q, x)
+
+    def fun(p):
+        return gen.constraints(p, q, x).reshape(-1)
+
+    def jac(p):
+        return gen.jacobian_params(p, q, x).reshape(-1, len(p0))
+
+    # scipy's xtol is our own rule, ‖Δ‖ < tol·(tol + ‖p‖); ftol and gtol at the same
+    # 1e-10 (at their defaults of 1e-8 it stops 1.4e-8 short of the minimum).
+    tol = {"xtol": 1e-10, "ftol": 1e-10, "gtol": 1e-10}
+
+    def scipy_analytic():
+        return scipy.optimize.least_squares(fun, p0, jac=jac, method="lm", **tol)
+
+    def scipy_fd():
+        return scipy.optimize.least_squares(fun, p0, method="lm", **tol)
+
+    res = ours()
+    values = {"pmcalib.calibrate": res.values, "pmcalib.solver.gauss_newton": solver().values,
+              "scipy lm, analytic J": scipy_analytic().x, "scipy lm, finite diff.": scipy_fd().x}
+    agree = max(float(np.max(np.abs(v - res.values))) for v in values.values())
+    t_ours = measure(ours, repeats, auto_number(ours))
+    t_solver = measure(solver, repeats, auto_number(solver))
+    t_an = measure(scipy_analytic, repeats, auto_number(scipy_analytic))
+    t_fd = measure(scipy_fd, repeats, auto_number(scipy_fd))
+    sa, sf = scipy_analytic(), scipy_fd()
+    bench = "1. calibrate default robot"
+    row(bench, "pmcalib.calibrate", n, t_ours, "1", f"{res.iterations} iterations")
+    row(bench, "pmcalib.solver.gauss_newton", n, t_solver, f"{t_solver[1] / t_ours[1]:.2f}",
+        "same, without input checks")
+    row(bench, "scipy least_squares lm, generated J", n, t_an, f"{t_an[1] / t_ours[1]:.1f}",
+        f"{sa.nfev} f, {sa.njev} J evaluations")
+    row(bench, "scipy least_squares lm, finite diff.", n, t_fd, f"{t_fd[1] / t_ours[1]:.1f}",
+        f"{sf.nfev} f evaluations")
+    print(f"(1) {len(q)} poses; largest difference between the four solutions: {agree:.2e} "
+          "(mm or rad)")
+    target("(1) all four agree to 1e-8", agree <= 1e-8, f"{agree:.1e}")
+    target("(1) ≥ 2× faster than scipy, analytic J", t_an[1] / t_ours[1] >= 2,
+           f"{t_an[1] / t_ours[1]:.1f}×")
+    target("(1) ≥ 5× faster than scipy, finite differences", t_fd[1] / t_ours[1] >= 5,
+           f"{t_fd[1] / t_ours[1]:.1f}×")
+    target("(1) median under 0.25 ms", t_ours[1] < 0.25e-3, fmt(t_ours[1]))
+
+
+# --- 2. evaluation at N = 1e5 ----------------------------------------------------------
+
+
+def random_poses(robot, n: int, seed: int = 0):
+    """n poses the nominal robot reaches, drawn uniformly over its workspace."""
+    from pmcalib.selection import reachable
+
+    rng = np.random.default_rng(seed)
+    lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
+    qs, xs, have = [], [], 0
+    while have < n:
+        x = rng.uniform(lo, hi, size=(2 * n, len(lo)))
+        q, ok = reachable(robot, x)
+        qs.append(q[ok])
+        xs.append(x[ok])
+        have += int(ok.sum())
+    return np.concatenate(qs)[:n], np.concatenate(xs)[:n]
+
+
+def bench_evaluation(repeats: int, n: int = 100_000) -> None:
+    import sympy as sp
+
+    import pmcalib
+    from derive import calculus
+    from derive.generate import discover
+
+    robot = pmcalib.default_robot()
+    gen = robot.mechanism.module
+    (model,) = [m for m in discover() if m.name == gen.NAME]
+    q, x = random_poses(robot, n)
+    p = robot.nominal
+    # the same expressions, from derive/: residuals, then the nonzero partials
+    steps = model.intermediates
+    partials = calculus.jacobian(model, model.params)
+    where = [(i, j) for i, r in enumerate(partials) for j, pt in enumerate(r) if not pt.is_zero]
+    exprs = [calculus.expand_steps(c.expr, steps) for c in model.constraints] + [
+        calculus.expand_steps(partials[i][j].result, steps) for i, j in where]
+    symbols = [v.symbol for v in (*model.params, *model.joints, *model.pose)]
+    vector = sp.lambdify(symbols, exprs, modules="numpy", cse=True)
+    scalar = sp.lambdify(symbols, exprs, modules="math", cse=True)
+    m, n_par = len(model.constraints), len(model.params)
+
+    def lambdify_raw():  # the list lambdify returns (constant entries stay scalars)
+        return vector(*p, *q.T, *x.T)
+
+    def lambdify_dense():  # the same, as f (N, m) and J (N, m, P)
+        vals = vector(*p, *q.T, *x.T)
+        f, jac = np.empty((n, m)), np.zeros((n, m, n_par))
+        for k in range(m):
+            f[:, k] = vals[k]
+        for (i, j), v in zip(where, vals[m:], strict=True):
+            jac[:, i, j] = v
+        return f, jac
+
+    qx = np.column_stack([q, x]).tolist()
+    pl = p.tolist()
+
+    def per_pose():
+        return [scalar(*pl, *row) for row in qx]
+
+    def sparse():
+        return gen.linearize_sparse(p, q, x)
+
+    def dense():
+        return gen.linearize(p, q, x)
+
+    f, jac = dense()
+    ref = lambdify_dense()
+    assert np.allclose(ref[0], f, rtol=1e-12, atol=1e-9)
+    assert np.allclose(ref[1], jac, rtol=1e-12, atol=1e-9)
+    t_sparse = measure(sparse, repeats)
+    t_dense = measure(dense, repeats)
+    t_raw = measure(lambdify_raw, repeats)
+    t_ldense = measure(lambdify_dense, repeats)
+    t_loop = measure(per_pose, max(2, repeats // 4))
+    bench = "2. f + ∂f/∂p"
+    nn = "10⁵ poses"
+    row(bench, "generated linearize_sparse", nn, t_sparse, "1", "(m+nnz, N): 11 rows")
+    row(bench, "sympy.lambdify cse=True, vectorised", nn, t_raw,
+        f"{t_raw[1] / t_sparse[1]:.2f}", "its list of arrays, as returned")
+    row(bench, "generated linearize", nn, t_dense, f"{t_dense[1] / t_sparse[1]:.2f}",
+        "dense f (N,2), J (N,2,9)")
+    row(bench, "sympy.lambdify cse=True, into dense f, J", nn, t_ldense,
+        f"{t_ldense[1] / t_sparse[1]:.2f}", "same layout as linearize")
+    row(bench, "per-pose loop (lambdify, math)", nn, t_loop, f"{t_loop[1] / t_sparse[1]:.0f}",
+        "a Python loop over poses")
+    target("(2) generated no slower than lambdify (sparse vs its raw list)",
+           t_sparse[1] <= t_raw[1], f"{t_raw[1] / t_sparse[1]:.2f}×")
+    target("(2) generated no slower than lambdify (dense vs dense)",
+           t_dense[1] <= t_ldense[1], f"{t_ldense[1] / t_dense[1]:.2f}×")
+
+
+# --- 3. scale --------------------------------------------------------------------------
+
+
+def child_scale(n: int, repeats: int) -> dict:
+    """Run in a child process: time calibrate on n poses, then its peak memory."""
+    import resource
+    import tracemalloc
+
+    import pmcalib
+
+    robot = pmcalib.default_robot()
+    q, _ = random_poses(robot, n, seed=1)
+    meas = pmcalib.simulate(robot, q, noise_std=0.05, seed=2)
+    q, x = np.ascontiguousarray(meas.joints), np.ascontiguousarray(meas.poses)
+
+    def run():
+        return pmcalib.calibrate(robot.mechanism, robot.nominal, q, x)
+
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    res = run()
+    rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    tmin, tmed = measure(run, repeats)
+    tracemalloc.start()
+    run()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return {"n": len(q), "min": tmin, "median": tmed, "peak": peak,
+            "rss_growth": (rss_after - rss_before) * 1024, "iterations": res.iterations,
+            "input_bytes": q.nbytes + x.nbytes, "values": res.values.tolist()}
+
+
+def bench_scale(sizes: list[int], repeats: int) -> None:
+    results = {}
+    for n in sizes:
+        reps = repeats if n <= 100_000 else max(3, repeats // 2)
+        out = subprocess.run([sys.executable, __file__, "--child-scale", str(n), str(reps)],
+                             check=True, capture_output=True, text=True, env=os.environ)
+        results[n] = json.loads(out.stdout.strip().splitlines()[-1])
+    base = results[sizes[0]]
+    for n in sizes:
+        r = results[n]
+        label = "10" + str(round(math.log10(n))).translate(SUPERSCRIPT) + " poses"
+        ratio = f"{r['median'] / base['median']:.1f}"
+        row("3. scale: calibrate", "pmcalib.calibrate", label, (r["min"], r["median"]), ratio,
+            f"peak +{r['peak'] / 2**20:.0f} MB (inputs {r['input_bytes'] / 2**20:.0f} MB), "
+            f"{r['iterations']} it.")
+    if 100_000 in results and 1_000_000 in results:
+        a, b = results[100_000], results[1_000_000]
+        growth = b["median"] / a["median"]
+        print(f"(3) t(1e6)/t(1e5) = {growth:.2f}; peak memory during the 1e6 solve "
+              f"{b['peak'] / 2**20:.0f} MB (tracemalloc), max RSS grew "
+              f"{b['rss_growth'] / 2**20:.0f} MB")
+        target("(3) t(1e6)/t(1e5) ≤ 12", growth <= 12, f"{growth:.2f}")
+        target("(3) 1e6 poses under 1.5 s", b["median"] < 1.5, fmt(b["median"]))
+        target("(3) 1e6 poses under 300 MB extra peak", b["peak"] < 300 * 2**20,
+               f"{b['peak'] / 2**20:.0f} MB")
+
+
+# --- 4. generate and import --------------------------------------------------------------
+
+
+def bench_startup(repeats: int) -> None:
+    py = sys.executable
+
+    def generate():
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run([py, "-m", "derive", "--out", tmp], check=True, cwd=ROOT,
+                           capture_output=True)
+
+    probe = ("import sys, pmcalib; bad = [m for m in ('sympy', 'matplotlib', 'scipy') "
+             "if m in sys.modules]; sys.exit(1 if bad else 0)")
+
+    def import_pmcalib():
+        subprocess.run([py, "-c", probe], check=True)
+
+    def import_scipy_optimize():
+        subprocess.run([py, "-c", "import scipy.optimize"], check=True)
+
+    def import_numpy():
+        subprocess.run([py, "-c", "import numpy"], check=True)
+
+    t_gen = measure(generate, max(2, repeats // 4))
+    t_imp = measure(import_pmcalib, repeats)
+    t_np = measure(import_numpy, repeats)
+    t_sc = measure(import_scipy_optimize, repeats)
+    row("4. start-up", "python -m derive --out <tmp>", "all mechanisms", t_gen, "",
+        "what `make generate` runs")
+    row("4. start-up", 'python -c "import pmcalib"', "", t_imp, "1",
+        "no sympy, matplotlib, scipy")
+    row("4. start-up", 'python -c "import numpy"', "", t_np, f"{t_np[1] / t_imp[1]:.2f}",
+        "the floor")
+    row("4. start-up", 'python -c "import scipy.optimize"', "", t_sc,
+        f"{t_sc[1] / t_imp[1]:.2f}", "the peer")
+    target("(4) make generate under 10 s", t_gen[1] < 10, fmt(t_gen[1]))
+    target("(4) import pmcalib under 0.3 s, no sympy/matplotlib", t_imp[1] < 0.3,
+           fmt(t_imp[1]))
+
+
+# --- the table ----------------------------------------------------------------------------
+
+
+def print_table() -> None:
+    head = ("benchmark", "implementation", "N", "min", "median", "ratio (median)", "notes")
+    print()
+    print("| " + " | ".join(head) + " |")
+    print("|" + "|".join(["---"] * 3 + ["---:"] * 3 + ["---"]) + "|")
+    for r in ROWS:
+        print("| " + " | ".join(r) + " |")
+    print()
+    print("Ratios are the median time over that of the first row of the same benchmark "
+          "(benchmark 3: over 1e3 poses).")
+    print()
+    for label, ok, detail in TARGETS:
+        print(f"- [{'x' if ok else ' '}] {label}: {detail}{'' if ok else '  <-- NOT MET'}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats, N ≤ 1e5")
+    parser.add_argument("--strict", action="store_true", help="exit 1 if a target is missed")
+    parser.add_argument("--child-scale", nargs=2, type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child_scale:
+        print(json.dumps(child_scale(*args.child_scale)))
+        return 0
+    repeats = 5 if args.quick else 15
+    print(f"pmcalib benchmarks: Python {sys.version.split()[0]}, NumPy {np.__version__}, "
+          f"{os.cpu_count()} cores; {blas_core()}")
+    bench_default(repeats)
+    bench_evaluation(max(3, repeats // 3))
+    bench_scale([1_000, 10_000, 100_000] + ([] if args.quick else [1_000_000]),
+                max(3, repeats // 3))
+    bench_startup(max(5, repeats // 2))
+    print_table()
+    return 1 if args.strict and not all(ok for _, ok, _ in TARGETS) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
