@@ -28,7 +28,7 @@ run: $(STAMP)
 	$(PY) -m pmcalib run --out out/
 
 bench: $(STAMP)
-	$(PY) benchmarks/run.py
+	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(PY) benchmarks/run.py
 
 lint: $(STAMP)
 	$(PY) -m ruff check src derive tests benchmarks generated

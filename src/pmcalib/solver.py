@@ -5,7 +5,7 @@ number of poses N:
 
     JᵀJ (P, P),   Jᵀf (P,),   fᵀf
 
-so the poses are walked in chunks (``chunk`` poses at a time, 10⁵ by default)
+so the poses are walked in chunks (``chunk`` poses at a time, CHUNK by default)
 and those sums are accumulated; nothing of size (N, m, P) is ever built.  The
 generated ``linearize_sparse`` gives, per chunk, one array M whose rows are the
 residuals and the nonzero partials; M Mᵀ holds every product the sums need, and
@@ -41,8 +41,10 @@ from pmcalib.linalg import (
 )
 from pmcalib.mechanisms import Mechanism, mechanism
 
-#: Poses per chunk when accumulating the normal equations.
-CHUNK = 100_000
+#: Poses per chunk when accumulating the normal equations: small enough that the
+#: generated code's temporaries (a few dozen arrays of CHUNK doubles) stay in cache,
+#: large enough that the Python overhead per chunk is noise.
+CHUNK = 20_000
 #: Defaults of the stopping rule, as in pmcalib.calibration.
 STEP_TOLERANCE = 1e-10
 MAX_ITERATIONS = 20
@@ -237,7 +239,7 @@ def gauss_newton(
             jtj, jtf, ftf = normal.accumulate(d_new)
             norm_new = math.sqrt(ftf) if ftf >= 0 else math.nan
         history.append((norm, step_norm))
-        if not math.isfinite(norm_new) or not np.isfinite(d_new).all():
+        if not (math.isfinite(norm_new) and math.isfinite(step_norm)):  # finite Δ, finite d
             raise DivergedError(f"iteration {k}: the step gave non-finite residuals; start "
                                 "from values closer to the robot's geometry")
         if norm_new > norm * (1 + 1e-9) + 1e-12 and not small:
