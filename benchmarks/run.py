@@ -50,14 +50,28 @@ TARGETS: list[tuple[str, bool, str]] = []
 
 def measure(fn, repeats: int, number: int = 1) -> tuple[float, float]:
     """(min, median) seconds per call of fn over ``repeats`` runs of ``number`` calls."""
-    fn()  # warm up
-    times = []
+    return compare({"fn": fn}, repeats, {"fn": number})["fn"]
+
+
+def compare(fns: dict, repeats: int, numbers: dict | None = None,
+            ) -> dict[str, tuple[float, float]]:
+    """(min, median) seconds per call of each function, the runs interleaved.
+
+    Round after round every function runs once (``numbers[name]`` calls), so a
+    load that comes and goes on the machine falls on all of them alike and the
+    ratios stay fair.
+    """
+    numbers = numbers or {name: auto_number(fn) for name, fn in fns.items()}
+    for fn in fns.values():
+        fn()  # warm up
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(number):
-            fn()
-        times.append((time.perf_counter() - t0) / number)
-    return min(times), statistics.median(times)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(numbers[name]):
+                fn()
+            times[name].append((time.perf_counter() - t0) / numbers[name])
+    return {name: (min(t), statistics.median(t)) for name, t in times.items()}
 
 
 def auto_number(fn, budget: float = 0.02) -> int:
@@ -156,10 +170,9 @@ def bench_default(repeats: int) -> None:
     values = {"pmcalib.calibrate": res.values, "pmcalib.solver.gauss_newton": solver().values,
               "scipy lm, analytic J": scipy_analytic().x, "scipy lm, finite diff.": scipy_fd().x}
     agree = max(float(np.max(np.abs(v - res.values))) for v in values.values())
-    t_ours = measure(ours, repeats, auto_number(ours))
-    t_solver = measure(solver, repeats, auto_number(solver))
-    t_an = measure(scipy_analytic, repeats, auto_number(scipy_analytic))
-    t_fd = measure(scipy_fd, repeats, auto_number(scipy_fd))
+    t = compare({"ours": ours, "solver": solver, "an": scipy_analytic, "fd": scipy_fd},
+                repeats)
+    t_ours, t_solver, t_an, t_fd = t["ours"], t["solver"], t["an"], t["fd"]
     sa, sf = scipy_analytic(), scipy_fd()
     bench = "1. calibrate default robot"
     row(bench, "pmcalib.calibrate", n, t_ours, "1", f"{res.iterations} iterations")
@@ -249,10 +262,10 @@ def bench_evaluation(repeats: int, n: int = 100_000) -> None:
     ref = lambdify_dense()
     assert np.allclose(ref[0], f, rtol=1e-12, atol=1e-9)
     assert np.allclose(ref[1], jac, rtol=1e-12, atol=1e-9)
-    t_sparse = measure(sparse, repeats)
-    t_dense = measure(dense, repeats)
-    t_raw = measure(lambdify_raw, repeats)
-    t_ldense = measure(lambdify_dense, repeats)
+    t = compare({"sparse": sparse, "raw": lambdify_raw, "dense": dense,
+                 "ldense": lambdify_dense}, repeats, dict.fromkeys(
+                     ("sparse", "raw", "dense", "ldense"), 1))
+    t_sparse, t_raw, t_dense, t_ldense = t["sparse"], t["raw"], t["dense"], t["ldense"]
     t_loop = measure(per_pose, max(2, repeats // 4))
     bench = "2. f + ∂f/∂p"
     nn = "10⁵ poses"
@@ -274,41 +287,40 @@ def bench_evaluation(repeats: int, n: int = 100_000) -> None:
 # --- 3. scale --------------------------------------------------------------------------
 
 
-def child_scale(n: int, repeats: int) -> dict:
-    """Run in a child process: time calibrate on n poses, then its peak memory."""
-    import resource
+def child_scale(sizes: list[int], repeats: int) -> dict:
+    """Run in a child process: calibrate on the first n of 10⁶ poses, for each n.
+
+    Times are interleaved round by round (see :func:`compare`); then each size
+    is solved once more under tracemalloc for its peak memory.
+    """
     import tracemalloc
 
     import pmcalib
 
     robot = pmcalib.default_robot()
-    q, _ = random_poses(robot, n, seed=1)
+    q, _ = random_poses(robot, max(sizes), seed=1)
     meas = pmcalib.simulate(robot, q, noise_std=0.05, seed=2)
     q, x = np.ascontiguousarray(meas.joints), np.ascontiguousarray(meas.poses)
-
-    def run():
-        return pmcalib.calibrate(robot.mechanism, robot.nominal, q, x)
-
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    res = run()
-    rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    tmin, tmed = measure(run, repeats)
-    tracemalloc.start()
-    run()
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    return {"n": len(q), "min": tmin, "median": tmed, "peak": peak,
-            "rss_growth": (rss_after - rss_before) * 1024, "iterations": res.iterations,
-            "input_bytes": q.nbytes + x.nbytes, "values": res.values.tolist()}
+    runs = {n: (lambda n=n: pmcalib.calibrate(robot.mechanism, robot.nominal, q[:n], x[:n]))
+            for n in sizes}
+    times = compare({str(n): run for n, run in runs.items()}, repeats,
+                    {str(n): max(1, 10**5 // n) for n in sizes})
+    out = {}
+    for n, run in runs.items():
+        tracemalloc.start()
+        res = run()
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        out[n] = {"n": len(q[:n]), "min": times[str(n)][0], "median": times[str(n)][1],
+                  "peak": peak, "iterations": res.iterations,
+                  "input_bytes": q[:n].nbytes + x[:n].nbytes}
+    return out
 
 
 def bench_scale(sizes: list[int], repeats: int) -> None:
-    results = {}
-    for n in sizes:
-        reps = repeats if n <= 100_000 else max(3, repeats // 2)
-        out = subprocess.run([sys.executable, __file__, "--child-scale", str(n), str(reps)],
-                             check=True, capture_output=True, text=True, env=os.environ)
-        results[n] = json.loads(out.stdout.strip().splitlines()[-1])
+    args = [sys.executable, __file__, "--child-scale", str(repeats), *map(str, sizes)]
+    out = subprocess.run(args, check=True, capture_output=True, text=True, env=os.environ)
+    results = {int(k): v for k, v in json.loads(out.stdout.strip().splitlines()[-1]).items()}
     base = results[sizes[0]]
     for n in sizes:
         r = results[n]
@@ -320,9 +332,9 @@ def bench_scale(sizes: list[int], repeats: int) -> None:
     if 100_000 in results and 1_000_000 in results:
         a, b = results[100_000], results[1_000_000]
         growth = b["median"] / a["median"]
-        print(f"(3) t(1e6)/t(1e5) = {growth:.2f}; peak memory during the 1e6 solve "
-              f"{b['peak'] / 2**20:.0f} MB (tracemalloc), max RSS grew "
-              f"{b['rss_growth'] / 2**20:.0f} MB")
+        print(f"(3) t(1e6)/t(1e5) = {growth:.2f} (medians; {b['min'] / a['min']:.2f} on the "
+              f"minima); peak memory of the 1e6 solve {b['peak'] / 2**20:.0f} MB "
+              "(tracemalloc, beyond the inputs)")
         target("(3) t(1e6)/t(1e5) ≤ 12", growth <= 12, f"{growth:.2f}")
         target("(3) 1e6 poses under 1.5 s", b["median"] < 1.5, fmt(b["median"]))
         target("(3) 1e6 poses under 300 MB extra peak", b["peak"] < 300 * 2**20,
@@ -353,9 +365,10 @@ def bench_startup(repeats: int) -> None:
         subprocess.run([py, "-c", "import numpy"], check=True)
 
     t_gen = measure(generate, max(2, repeats // 4))
-    t_imp = measure(import_pmcalib, repeats)
-    t_np = measure(import_numpy, repeats)
-    t_sc = measure(import_scipy_optimize, repeats)
+    t = compare({"pmcalib": import_pmcalib, "numpy": import_numpy,
+                 "scipy": import_scipy_optimize}, repeats, dict.fromkeys(
+                     ("pmcalib", "numpy", "scipy"), 1))
+    t_imp, t_np, t_sc = t["pmcalib"], t["numpy"], t["scipy"]
     row("4. start-up", "python -m derive --out <tmp>", "all mechanisms", t_gen, "",
         "what `make generate` runs")
     row("4. start-up", 'python -c "import pmcalib"', "", t_imp, "1",
@@ -391,10 +404,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats, N ≤ 1e5")
     parser.add_argument("--strict", action="store_true", help="exit 1 if a target is missed")
-    parser.add_argument("--child-scale", nargs=2, type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--child-scale", nargs="+", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child_scale:
-        print(json.dumps(child_scale(*args.child_scale)))
+        repeats, *sizes = args.child_scale
+        print(json.dumps(child_scale(sizes, repeats)))
         return 0
     repeats = 5 if args.quick else 15
     print(f"pmcalib benchmarks: Python {sys.version.split()[0]}, NumPy {np.__version__}, "
@@ -402,7 +416,7 @@ def main() -> int:
     bench_default(repeats)
     bench_evaluation(max(3, repeats // 3))
     bench_scale([1_000, 10_000, 100_000] + ([] if args.quick else [1_000_000]),
-                max(3, repeats // 3))
+                max(3, repeats // 2))
     bench_startup(max(5, repeats // 2))
     print_table()
     return 1 if args.strict and not all(ok for _, ok, _ in TARGETS) else 0
