@@ -123,7 +123,7 @@ class NormalStep:
     def singular_values(self) -> npt.NDArray[np.float64]:
         """Singular values of the column-scaled J, descending (from the eigenvalues of A)."""
         eig = np.linalg.eigvalsh(self.scaled_normal)
-        return np.sqrt(np.clip(eig, 0.0, None))[::-1]
+        return np.sqrt(np.maximum(eig[::-1], 0.0))
 
 
 def _zero_column(names: Sequence[str], scale: npt.NDArray[np.float64]) -> None:
