@@ -125,6 +125,10 @@ def test_chunked_normal_equations_equal_the_unchunked_ones(mech_name):
         parts = NormalEquations(mech, q, x, chunk=chunk).accumulate(p)
         for a, b in zip(parts, whole, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+    dense = NormalEquations(mech, q, x, chunk=64)
+    dense._sparse = None  # as for a module generated before linearize_sparse
+    for a, b in zip(dense.accumulate(p), whole, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(whole[0], jm.T @ jm, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(whole[1], jm.T @ r, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(whole[2], r @ r, rtol=1e-12)

@@ -138,7 +138,8 @@ class NormalEquations:
         sums = self._pick @ products.reshape(-1)
         return sums[: n * n].reshape(n, n), sums[n * n: n * n + n], float(sums[-1])
 
-    def _accumulate_dense(self, p):
+    def _accumulate_dense(self, p: npt.NDArray[np.float64],
+                          ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
         n = self.n_params
         jtj, jtf, ftf = np.zeros((n, n)), np.zeros(n), 0.0
         for q, x in self.chunks:
@@ -148,14 +149,6 @@ class NormalEquations:
             jtf += jm.T @ r
             ftf += float(r @ r)
         return jtj, jtf, ftf
-
-    def residual_norm(self, p: npt.NDArray[np.float64]) -> float:
-        """‖f‖ at ``p`` over every pose (residuals only)."""
-        total = 0.0
-        for q, x in self.chunks:
-            f = self.mech.module.constraints(p, q, x)
-            total += float(np.vdot(f, f))
-        return math.sqrt(total)
 
     def qr(self, p: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64],
                                                        npt.NDArray[np.float64], float]:
