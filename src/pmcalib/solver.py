@@ -1,7 +1,7 @@
 """The fast Gauss-Newton loop: normal equations accumulated in chunks of poses.
 
-Each iteration needs only three numbers per pair of parameters, whatever the
-number of poses N:
+Each iteration needs only these sums over the poses, whose size does not
+depend on the number of poses N:
 
     JᵀJ (P, P),   Jᵀf (P,),   fᵀf
 
@@ -20,7 +20,8 @@ J itself and names the parameters the data cannot separate.
 The stopping rule and the numbers reported are those of
 :func:`pmcalib.calibrate`:  stop when ‖Δd‖ <= tol·(tol + ‖d‖); a step that
 makes ‖f‖ grow (beyond rounding) or gives non-finite values raises
-DivergedError.
+DivergedError.  The residual after the last, below-tolerance step is taken from
+the linear model rather than from one more pass over the poses.
 """
 
 from __future__ import annotations
