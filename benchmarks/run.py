@@ -136,6 +136,7 @@ def bench_default(repeats: int) -> None:
     import scipy.optimize
 
     import pmcalib
+    from pmcalib.calibration import STEP_TOLERANCE
     from pmcalib.solver import gauss_newton
 
     robot, meas = default_problem()
@@ -156,9 +157,10 @@ def bench_default(repeats: int) -> None:
     def jac(p):
         return gen.jacobian_params(p, q, x).reshape(-1, len(p0))
 
-    # scipy's xtol is our own rule, ‖Δ‖ < tol·(tol + ‖p‖); ftol and gtol at the same
-    # 1e-10 (at their defaults of 1e-8 it stops 1.4e-8 short of the minimum).
-    tol = {"xtol": 1e-10, "ftol": 1e-10, "gtol": 1e-10}
+    # scipy's xtol is our own rule, ‖Δ‖ < tol·(tol + ‖p‖), with calibrate's tolerance;
+    # ftol and gtol at 1e-10 (at their defaults of 1e-8 scipy stops 1.4e-8 short of
+    # the minimum, outside the 1e-8 agreement asked for).
+    tol = {"xtol": STEP_TOLERANCE, "ftol": 1e-10, "gtol": 1e-10}
 
     def scipy_analytic():
         return scipy.optimize.least_squares(fun, p0, jac=jac, method="lm", **tol)

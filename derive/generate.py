@@ -175,7 +175,7 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         ))
 
     lin = [(f"_f[:, {i}]", c.expr) for i, c in enumerate(C)] + [
-        (f"_jac[:, {i}, {j}]", codegen.gather(pt.result))
+        (f"_jac[:, {i}, {j}]", pt.result)
         for i, row in enumerate(partials["params"]) for j, pt in enumerate(row) if not pt.is_zero
     ]
     functions.append(_function(
@@ -184,8 +184,7 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
          "The two share their subexpressions; this is what the Gauss-Newton runner calls.", "",
          *shape_doc],
         prelude_pqx,
-        codegen.build_shared_body(printer, lin, steps, params | joints | pose, "linearize",
-                                  cse=cse),
+        codegen.build_body(printer, lin, steps, params | joints | pose, "linearize", cse=cse),
         f"_f = np.empty((_n, {m}))\n_jac = np.zeros((_n, {m}, {len(P)}))", "_f, _jac",
     ))
 
@@ -218,7 +217,9 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
             return None
         given_symbols = {q.symbol for q in given}
         modes = [mq.symbol for mq in form.modes]
-        if len(modes) == 1:
+        if not modes:
+            unpack_m = []  # a single branch: the argument is accepted and ignored
+        elif len(modes) == 1:
             unpack_m = [f"{modes[0].name} = np.asarray({mode_arg}, dtype=np.float64)"]
         else:
             unpack_m = [f"_m = np.asarray({mode_arg}, dtype=np.float64)"] + [
@@ -241,7 +242,8 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
             f"p : ({len(P)},) parameters in PARAMS order",
             f"{given_name} : (N, {len(given)}) "
             f"{'poses in POSE' if given_name == 'x' else 'joints in JOINTS'} order",
-            f"{mode_arg} : the branch signs ({mode_doc}), each +1 or -1",
+            f"{mode_arg} : the branch signs ({mode_doc}), each +1 or -1" if modes else
+            f"{mode_arg} : ignored (a single branch; accepted so every mechanism is called alike)",
         ]
         return _function(fname, ["p", given_name, mode_arg], doc, prelude, body,
                          f"_out = np.empty((_n, {len(solved)}))", "_out",

@@ -117,6 +117,7 @@ def test_linearize_sparse_holds_the_residuals_and_nonzero_partials(mech_name):
 def test_chunked_normal_equations_equal_the_unchunked_ones(mech_name):
     rng = np.random.default_rng(7)
     p, q, x, _ = configurations(mech_name, rng, n=200)
+    p = p + 0.01  # off the poses' own parameters, so that f (and Jᵀf) is not rounding
     mech = pmcalib.mechanism(mech_name)
     f, jac = mech.linearize(p, q, x)
     jm, r = jac.reshape(len(r_ := f.reshape(-1)), -1), r_

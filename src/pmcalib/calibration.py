@@ -24,7 +24,7 @@ from pmcalib.solver import gauss_newton  # issue 5
 FAST_SOLVER = True
 
 #: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖).
-STEP_TOLERANCE = 1e-10
+STEP_TOLERANCE = 1e-8
 MAX_ITERATIONS = 20
 
 

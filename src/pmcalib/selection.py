@@ -3,22 +3,39 @@
 from __future__ import annotations
 
 import itertools
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import InputError
+from pmcalib.kinematics import forward_kinematics, inverse_kinematics
 from pmcalib.robot import Robot
 
 
 def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float64]:
-    """Cartesian product of ``lo + offset : step : hi`` over every pose coordinate."""
+    """Cartesian product of ``lo + offset : step : hi`` over every pose coordinate.
+
+    ``step`` and ``offset`` are in mm and apply as they are to the coordinates
+    measured in mm.  A coordinate in another unit (an orientation angle, say) is
+    divided as finely as the mm coordinates: its step is ``step`` times its
+    range over their mean range.
+    """
     if not step > 0:
         raise InputError(f"grid step must be positive, got {step}")
+    mech = robot.mechanism
+    ranges = robot.workspace[:, 1] - robot.workspace[:, 0]
+    mm = np.array([mech.units[n] == "mm" for n in mech.pose])
+    reference = float(np.mean(ranges[mm])) if mm.any() and np.mean(ranges[mm]) > 0 else 1.0
     axes = []
-    for lo, hi in robot.workspace:
-        n = int(np.floor((hi - lo - offset) / step + 1e-9)) + 1
-        axes.append(lo + offset + step * np.arange(max(n, 0)))
+    for (lo, hi), span, is_mm in zip(robot.workspace, ranges, mm, strict=True):
+        factor = 1.0 if is_mm else span / reference
+        h, o = step * factor, offset * factor
+        if h <= 0:  # a coordinate held at one value
+            axes.append(np.array([lo]))
+            continue
+        n = int(np.floor((hi - lo - o) / h + 1e-9)) + 1
+        axes.append(lo + o + h * np.arange(max(n, 0)))
     return np.array(list(itertools.product(*axes)), dtype=np.float64).reshape(-1, len(axes))
 
 
@@ -29,15 +46,14 @@ def reachable(robot: Robot, poses: npt.ArrayLike, params: npt.ArrayLike | None =
     A pose is usable when its IK exists, the joints are within the joint limits
     and the forward kinematics in the robot's assembly mode gives the pose back.
     """
-    mech = robot.mechanism
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     x = np.asarray(poses, dtype=np.float64)
-    q = mech.inverse_kinematics(p, x, np.array(robot.working, dtype=np.float64))
+    q = inverse_kinematics(robot, p, x)
     ok = np.isfinite(q).all(axis=1)
     lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     with np.errstate(invalid="ignore"):
         ok &= ((q >= lo) & (q <= hi)).all(axis=1)
-        x_fk = mech.forward_kinematics(p, q, robot.assembly_arg)
+        x_fk = forward_kinematics(robot, p, q)
         scale = 1e-6 * (1.0 + np.abs(x).max(initial=1.0))
         ok &= (np.abs(x_fk - x) <= scale).all(axis=1)
     return q, ok
@@ -47,8 +63,10 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
                        params: npt.ArrayLike | None = None) -> npt.NDArray[np.float64]:
     """A dimensionless distance of each pose from singularities, in [0, 1].
 
-    Each constraint's row is divided by the length of its ∂f/∂pose row, so
-    that all constraints weigh alike whatever their units.  Then
+    Pose columns of each unit are scaled by their RMS over the given poses
+    (so millimetres and radians compare), then each constraint's row is
+    divided by the length of its ∂f/∂pose row, so that all constraints weigh
+    alike whatever their units.  Then
 
     * the inverse condition number of the normalised ∂f/∂pose is 0 at a
       type-II (forward kinematic) singularity, where the legs stop holding the
@@ -68,6 +86,14 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
         return np.zeros(0)
     jx = mech.jacobian_pose(p, q, x)
     jq = mech.jacobian_joints(p, q, x)
+    # pose coordinates of different units (mm, rad) made comparable: the columns of
+    # each unit scaled by one RMS over the given poses (a single unit is untouched)
+    units = [mech.units[n] for n in mech.pose]
+    usable = np.isfinite(jx).all(axis=(1, 2))
+    for unit in sorted(set(units)):
+        c = [j for j, u in enumerate(units) if u == unit]
+        rms = float(np.sqrt(np.mean(jx[usable][:, :, c] ** 2))) if usable.any() else 0.0
+        jx[:, :, c] /= rms if rms > 0 else 1.0
     rows = np.linalg.norm(jx, axis=2, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         jx_n = jx / rows
@@ -81,3 +107,89 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
         sq = np.linalg.svd(jq_n[finite], compute_uv=False)
         margin[finite] = np.minimum(sx[:, -1] / sx[:, 0], sq[:, -1] / sq[:, 0])
     return margin
+
+
+#: Default singularity margin (see singularity_margin): poses closer than this
+#: to a type-I or type-II singularity are not used for calibration.
+DEFAULT_MARGIN = 0.05
+DEFAULT_BUDGET = 250
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Usable calibration poses from a workspace grid."""
+
+    step: float
+    poses: npt.NDArray[np.float64]
+    joints: npt.NDArray[np.float64]
+    margin: npt.NDArray[np.float64]
+    grid_size: int
+    budget: int | None
+    min_margin: float
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def usable(robot: Robot, poses: npt.ArrayLike, min_margin: float = DEFAULT_MARGIN,
+           params: npt.ArrayLike | None = None):
+    """(poses, joints, margin) of the grid poses the robot can use, duplicates dropped."""
+    x = np.asarray(poses, dtype=np.float64)
+    q, ok = reachable(robot, x, params)
+    x, q = x[ok], q[ok]
+    margin = singularity_margin(robot, q, x, params)
+    keep = margin > min_margin
+    x, q, margin = x[keep], q[keep], margin[keep]
+    _, first = np.unique(np.round(x, 9), axis=0, return_index=True)
+    first = np.sort(first)
+    return x[first], q[first], margin[first]
+
+
+def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
+                   step: float | None = None, min_margin: float = DEFAULT_MARGIN,
+                   ) -> Selection:
+    """The seed's method: grid the workspace, keep poses the robot can use.
+
+    With ``step`` given, that grid step is used.  Otherwise the step is chosen
+    so that the number of usable poses is the largest not over ``budget``: a
+    coarse estimate from the point density, then a sweep of steps on a 0.01 mm
+    lattice around it.
+    """
+    if step is None and budget is None:
+        raise InputError("give a point budget or a grid step")
+    if budget is not None and budget < robot.mechanism.min_poses:
+        raise InputError(f"budget {budget} is too small: mechanism {robot.mechanism.name} "
+                         f"needs at least {robot.mechanism.min_poses} poses")
+    if not min_margin >= 0:
+        raise InputError(f"singularity margin must be >= 0, got {min_margin}")
+
+    def at(h: float) -> Selection:
+        g = grid(robot, h)
+        x, q, m = usable(robot, g, min_margin)
+        return Selection(h, x, q, m, len(g), budget, min_margin)
+
+    if step is not None:
+        return at(float(step))
+    extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
+    dims = len(robot.mechanism.pose)
+    h = extent / 20.0
+    probe = at(h)
+    if len(probe) == 0:
+        probe = at(h / 4)
+        h = h / 4
+        if len(probe) == 0:
+            raise InputError(f"{robot.source}: no usable pose in the [workspace]: check the "
+                             "workspace bounds, joint limits and modes")
+    estimate = h * (len(probe) / budget) ** (1.0 / dims)
+    best: Selection | None = None
+    lattice = 0.01 * max(1.0, extent / 200.0)
+    for h in np.arange(np.floor(0.85 * estimate / lattice),
+                       np.ceil(1.3 * estimate / lattice) + 1) * lattice:
+        if h <= 0:
+            continue
+        s = at(float(np.round(h, 6)))
+        if len(s) <= budget and (best is None or len(s) > len(best)):
+            best = s
+    if best is None:
+        raise InputError(f"could not find a grid step with at most {budget} usable poses")
+    return best

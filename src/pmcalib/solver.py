@@ -47,7 +47,7 @@ from pmcalib.mechanisms import Mechanism, mechanism
 #: large enough that the Python overhead per chunk is noise.
 CHUNK = 20_000
 #: Defaults of the stopping rule, as in pmcalib.calibration.
-STEP_TOLERANCE = 1e-10
+STEP_TOLERANCE = 1e-8
 MAX_ITERATIONS = 20
 
 
@@ -224,7 +224,7 @@ def gauss_newton(
         step_norm = math.sqrt(float(delta @ delta))
         small = step_norm <= step_tolerance * (step_tolerance + math.sqrt(float(d @ d)))
         if small:
-            # The last step: it is below tolerance (<= 1e-10·‖d‖ by default), so the
+            # The last step: it is below tolerance (<= 1e-8·‖d‖ by default), so the
             # linear model ‖f + JΔ‖² = fᵀf + 2Δᵀ(Jᵀf) + Δᵀ(JᵀJ)Δ gives ‖f(d_new)‖ to
             # rounding (what it leaves out is second order in Δ): no evaluation.
             ftf_new = ftf + float(delta @ (2.0 * jtf + jtj @ delta))
