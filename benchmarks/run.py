@@ -4,7 +4,8 @@ Prints one Markdown table (min and median over repeats, and the ratios), then
 which of the targets of issue 5 were met.  Not a test: nothing here is timed
 in the test suite.
 
-1. Calibrating the default robot (~250 poses, σ = 0.05 mm, seed 0):
+1. Calibrating the default robot (the ≈250 poses `pmcalib select` picks,
+   σ = 0.05 mm, seed 0):
    pmcalib.calibrate against scipy.optimize.least_squares(method="lm") on the
    same residuals, (a) with the generated analytic Jacobian, (b) with its own
    finite differences; all must agree to 1e-8.
@@ -122,13 +123,15 @@ def blas_core() -> str:
 # --- 1. the default robot -------------------------------------------------------------
 
 
-def default_problem(step: float = 6.5):
+def default_problem():
+    """The default robot's calibration poses as `pmcalib select` picks them (budget
+    250, default singularity margin), measured with σ = 0.05 mm, seed 0."""
     import pmcalib
-    from pmcalib.selection import grid, reachable
+    from pmcalib.selection import select_uniform
 
     robot = pmcalib.default_robot()
-    q, ok = reachable(robot, grid(robot, step))
-    meas = pmcalib.simulate(robot, q[ok], noise_std=0.05, seed=0)
+    sel = select_uniform(robot)
+    meas = pmcalib.simulate(robot, sel.joints, noise_std=0.05, seed=0)
     return robot, meas
 
 

@@ -138,12 +138,16 @@ def build_shared_body(
     where: str,
     *,
     cse: bool = True,
+    emit: Sequence[tuple[int, str]] | None = None,
 ) -> Body:
     """Like :func:`build_body`, but one CSE over the intermediate points and the outputs.
 
     Subexpressions shared between a point and an output (``cos(γ2 + θ2)``) are
     computed once, so the points are listed among the numbered terms, each after
-    the terms it uses.  This is the layout for speed (``linearize_sparse``).
+    the terms it uses.  This is the layout for speed (``linearize``,
+    ``linearize_sparse``).  With ``emit``, (index, target) pairs, only those
+    outputs are written, under new targets, with just the statements they need:
+    ``constraints`` is so cut from ``linearize``, and the two give the same bits.
     """
     body = Body()
     exprs = [e for _, e in outputs]
@@ -169,13 +173,29 @@ def build_shared_body(
     # every statement after those it uses, points in their own order
     pending = list(replacements) + points
     defined = set(allowed)
+    ordered = []
     while pending:
         i = next(i for i, (_, e) in enumerate(pending) if e.free_symbols <= defined)
         sym, e = pending.pop(i)
         defined.add(sym)
+        ordered.append((sym, e))
+    results = [(target, e) for (target, _), e in
+               zip(outputs, reduced_all[len(chosen):], strict=True)]
+    if emit is not None:
+        results = [(target, results[i][1]) for i, target in emit]
+        need: set[sp.Symbol] = set()
+        for _, e in results:
+            need |= e.free_symbols
+        kept = []
+        for sym, e in reversed(ordered):
+            if sym in need:
+                kept.append((sym, e))
+                need |= e.free_symbols
+        ordered = list(reversed(kept))
+    for sym, e in ordered:
         body.temporaries.append((sym.name, printer.doprint(e)))
         body.ops += sp.count_ops(e)
-    for (target, _), e in zip(outputs, reduced_all[len(chosen):], strict=True):
+    for target, e in results:
         body.outputs.append((target, printer.doprint(e)))
         body.ops += sp.count_ops(e)
     return body

@@ -148,13 +148,20 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     partials = {g: calculus.jacobian(mech, qs) for g, qs in groups.items()}
     functions = []
 
-    f_out = [(f"_out[:, {i}]", c.expr) for i, c in enumerate(C)]
+    # linearize: residuals and the nonzero partials, each partial regrouped on its
+    # function calls, one CSE over them and the points; constraints is cut from it
+    # (the same statements, so the same bits).
+    lin = [(f"_f[:, {i}]", c.expr) for i, c in enumerate(C)] + [
+        (f"_jac[:, {i}, {j}]", codegen.gather(pt.result))
+        for i, row in enumerate(partials["params"]) for j, pt in enumerate(row) if not pt.is_zero
+    ]
     functions.append(_function(
         "constraints", args_pqx,
         [f"({'N'}, {m}) loop-closure residuals f ({m}) at N poses.", "", *defining, "",
          *shape_doc],
         prelude_pqx,
-        codegen.build_body(printer, f_out, steps, params | joints | pose, "constraints", cse=cse),
+        codegen.build_shared_body(printer, lin, steps, params | joints | pose, "constraints",
+                                  cse=cse, emit=[(i, f"_out[:, {i}]") for i in range(m)]),
         f"_out = np.empty((_n, {m}))", "_out",
     ))
 
@@ -174,17 +181,14 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
             f"_out = np.zeros((_n, {m}, {len(qs)}))", "_out",
         ))
 
-    lin = [(f"_f[:, {i}]", c.expr) for i, c in enumerate(C)] + [
-        (f"_jac[:, {i}, {j}]", pt.result)
-        for i, row in enumerate(partials["params"]) for j, pt in enumerate(row) if not pt.is_zero
-    ]
     functions.append(_function(
         "linearize", args_pqx,
         [f"Residuals f (N, {m}) and jacobian_params (N, {m}, {len(P)}) in one pass.", "",
          "The two share their subexpressions; this is what the Gauss-Newton runner calls.", "",
          *shape_doc],
         prelude_pqx,
-        codegen.build_body(printer, lin, steps, params | joints | pose, "linearize", cse=cse),
+        codegen.build_shared_body(printer, lin, steps, params | joints | pose, "linearize",
+                                  cse=cse),
         f"_f = np.empty((_n, {m}))\n_jac = np.zeros((_n, {m}, {len(P)}))", "_f, _jac",
     ))
 
