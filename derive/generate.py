@@ -148,13 +148,20 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     partials = {g: calculus.jacobian(mech, qs) for g, qs in groups.items()}
     functions = []
 
-    f_out = [(f"_out[:, {i}]", c.expr) for i, c in enumerate(C)]
+    # linearize: residuals and the nonzero partials, each partial regrouped on its
+    # function calls, one CSE over them and the points; constraints is cut from it
+    # (the same statements, so the same bits).
+    lin = [(f"_f[:, {i}]", c.expr) for i, c in enumerate(C)] + [
+        (f"_jac[:, {i}, {j}]", codegen.gather(pt.result))
+        for i, row in enumerate(partials["params"]) for j, pt in enumerate(row) if not pt.is_zero
+    ]
     functions.append(_function(
         "constraints", args_pqx,
         [f"({'N'}, {m}) loop-closure residuals f ({m}) at N poses.", "", *defining, "",
          *shape_doc],
         prelude_pqx,
-        codegen.build_body(printer, f_out, steps, params | joints | pose, "constraints", cse=cse),
+        codegen.build_shared_body(printer, lin, steps, params | joints | pose, "constraints",
+                                  cse=cse, emit=[(i, f"_out[:, {i}]") for i in range(m)]),
         f"_out = np.empty((_n, {m}))", "_out",
     ))
 
@@ -174,18 +181,39 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
             f"_out = np.zeros((_n, {m}, {len(qs)}))", "_out",
         ))
 
-    lin = [(f"_f[:, {i}]", c.expr) for i, c in enumerate(C)] + [
-        (f"_jac[:, {i}, {j}]", pt.result)
-        for i, row in enumerate(partials["params"]) for j, pt in enumerate(row) if not pt.is_zero
-    ]
     functions.append(_function(
         "linearize", args_pqx,
         [f"Residuals f (N, {m}) and jacobian_params (N, {m}, {len(P)}) in one pass.", "",
          "The two share their subexpressions; this is what the Gauss-Newton runner calls.", "",
          *shape_doc],
         prelude_pqx,
-        codegen.build_body(printer, lin, steps, params | joints | pose, "linearize", cse=cse),
+        codegen.build_shared_body(printer, lin, steps, params | joints | pose, "linearize",
+                                  cse=cse),
         f"_f = np.empty((_n, {m}))\n_jac = np.zeros((_n, {m}, {len(P)}))", "_f, _jac",
+    ))
+
+    # The same numbers laid out for speed (what pmcalib.solver calls): one array with
+    # poses along the last axis, the residuals and then only the nonzero partials,
+    # each regrouped on its function calls, and one CSE over them and the points.
+    nonzero = [pt for row in partials["params"] for pt in row if not pt.is_zero]
+    rows = m + len(nonzero)
+    stacked = [(f"_out[{i}]", c.expr) for i, c in enumerate(C)] + [
+        (f"_out[{m + k}]", codegen.gather(pt.result)) for k, pt in enumerate(nonzero)
+    ]
+    functions.append(_function(
+        "linearize_sparse", args_pqx,
+        [f"({rows}, N) residuals f ({m}) stacked over the nonzero entries of "
+         f"jacobian_params ({len(nonzero)}).",
+         "",
+         f"Poses run along the last axis.  Rows 0..{m - 1} are f; then, constraint by",
+         "constraint, df_i/dp_j for j in PARAMS_SPARSITY[i].  One product of this",
+         "array with its transpose holds every term of the Gauss-Newton normal",
+         "equations (pmcalib.solver).", "",
+         *shape_doc],
+        prelude_pqx,
+        codegen.build_shared_body(printer, stacked, steps, params | joints | pose,
+                                  "linearize_sparse", cse=cse),
+        f"_out = np.empty(({rows}, _n))", "_out",
     ))
 
     def closed(form: ClosedForm | None, fname: str, given, given_name, solved, mode_arg):

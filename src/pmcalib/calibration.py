@@ -41,6 +41,7 @@ import numpy.typing as npt
 from pmcalib.errors import CalibrationError, DivergedError, InputError, RankDeficientError
 from pmcalib.linalg import least_squares_step
 from pmcalib.mechanisms import Mechanism, mechanism
+from pmcalib.solver import gauss_newton
 from pmcalib.stats import (
     Z95,
     Identifiability,
@@ -49,6 +50,11 @@ from pmcalib.stats import (
     explicit_jacobians,
     identifiability,
 )
+
+#: calibrate() runs the implicit formulation with the linear loss through
+#: pmcalib.solver.gauss_newton (normal equations in chunks; same stopping rule,
+#: same numbers); False runs the general loop (the tests compare the two).
+FAST_SOLVER = True
 
 #: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖).
 STEP_TOLERANCE = 1e-8
@@ -432,6 +438,7 @@ def calibrate(
     *,
     max_iterations: int = MAX_ITERATIONS,
     step_tolerance: float = STEP_TOLERANCE,
+    statistics: bool = True,
     formulation: str = DEFAULT_FORMULATION,
     loss: str = "linear",
     loss_scale: float | None = None,
@@ -462,6 +469,8 @@ def calibrate(
     assembly : the robot's assembly mode, for the closed-form forward
         kinematics of the explicit formulation; without it, the forward
         kinematics is solved by Newton's method from each measured pose
+    statistics : compute the covariance, outliers and identifiability at the
+        solution (default); False returns the parameters and history only
 
     Raises
     ------
@@ -501,16 +510,6 @@ def calibrate(
     names = tuple(n for n, keep in zip(m.params, free, strict=True) if keep)
     k = len(m.pose) if formulation == "explicit" else len(m.constraint_names)
 
-    r, jac, cov = model.evaluate(d)
-    bad = ~np.isfinite(r).all(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
-    if bad.any():
-        rows = ", ".join(str(int(i)) for i in np.flatnonzero(bad)[:10])
-        raise DivergedError(
-            f"the {formulation} residuals cannot be evaluated at the initial values for "
-            f"{int(bad.sum())} pose row(s) ({rows}): the forward kinematics fails there or "
-            "the pose is at a singularity; start from values closer to the robot's "
-            "geometry, or use the weighted formulation")
-
     def scale_of(r_, cov_):
         if loss == "linear":
             return None
@@ -522,6 +521,38 @@ def calibrate(
         if s_ is None:
             return np.ones(len(r_))
         return _weight(_pose_norms(r_, cov_) / s_, loss)
+
+    if FAST_SOLVER and formulation == "implicit" and loss == "linear" and not fixed.any() \
+            and sx is None and sq is None:
+        # normal equations accumulated in chunks of poses: the large-N path
+        try:
+            sol = gauss_newton(m, d, q, x, max_iterations=max_iterations,
+                               step_tolerance=step_tolerance)
+        except RankDeficientError as exc:
+            raise _with_fix_hint(exc) from None
+        except DivergedError:
+            sol = None  # the general loop below falls back to Levenberg-Marquardt
+        if sol is not None:
+            history = tuple(Iteration(i, a, b) for i, (a, b) in enumerate(sol.history))
+            if not statistics:
+                return CalibrationResult(m, d0, sol.values, history, sol.converged,
+                                         sol.stop_reason, sol.residual_norm, len(q),
+                                         sol.singular_values, formulation, loss)
+            r, jac, cov = model.evaluate(sol.values)
+            return _finish(m, formulation, loss, d0, sol.values, history, sol.converged,
+                           sol.stop_reason, r, jac, cov, free, names, k, len(q),
+                           sol.singular_values, False, loss_scale, scale_of)
+
+    r, jac, cov = model.evaluate(d)
+    bad = ~np.isfinite(r).all(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
+    if bad.any():
+        rows = ", ".join(str(int(i)) for i in np.flatnonzero(bad)[:10])
+        raise DivergedError(
+            f"the {formulation} residuals cannot be evaluated at the initial values for "
+            f"{int(bad.sum())} pose row(s) ({rows}): the forward kinematics fails there or "
+            "the pose is at a singularity; start from values closer to the robot's "
+            "geometry, or use the weighted formulation")
+
 
     history: list[Iteration] = []
     converged = False
