@@ -144,9 +144,14 @@ def _default_measurements(step=6.5, seed=0):
 
 def test_solver_gives_the_reference_loop_numbers(monkeypatch):
     robot, meas = _default_measurements()
-    fast = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    args = (robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    fast = pmcalib.calibrate(*args, formulation="implicit")
+    bare = pmcalib.calibrate(*args, formulation="implicit", statistics=False)
     monkeypatch.setattr(calibration, "FAST_SOLVER", False)
-    slow = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    slow = pmcalib.calibrate(*args, formulation="implicit")
+    np.testing.assert_array_equal(bare.values, fast.values)
+    assert bare.covariance is None
+    np.testing.assert_allclose(fast.std_errors, slow.std_errors, rtol=1e-6)
     assert fast.converged and slow.converged
     assert fast.iterations == slow.iterations
     np.testing.assert_allclose(fast.values, slow.values, rtol=1e-12, atol=1e-10)

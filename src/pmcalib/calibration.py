@@ -604,6 +604,10 @@ def calibrate(
             converged = True
             reason = f"step below tolerance ({step_norm:.2g} <= {step_tolerance:g}·‖d‖)"
             break
+    if not statistics:
+        return CalibrationResult(m, d0, d, tuple(history), converged, reason,
+                                 float(np.linalg.norm(r)), len(q), singular, formulation, loss,
+                                 tuple(n for n, f in zip(m.params, free, strict=True) if not f))
     return _finish(m, formulation, loss, d0, d, tuple(history), converged, reason, r, jac,
                    cov, free, names, k, len(q), singular, sx is not None, loss_scale,
                    scale_of)
