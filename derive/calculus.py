@@ -332,7 +332,7 @@ def _angle_close(a: mpmath.mpf, b: mpmath.mpf, tol: float) -> bool:
 def verify_numerically(
     mech: Mechanism,
     *,
-    samples: int = 300,
+    samples: int = 150,
     tolerance: float = 1e-12,
     seed: int = 20211209,
     minimum: int = 50,

@@ -11,9 +11,12 @@ templates in ``derive/templates/``.  Output is byte-for-byte deterministic.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import difflib
 import hashlib
 import importlib
+import multiprocessing
+import os
 import pkgutil
 import sys
 import tempfile
@@ -301,25 +304,47 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     }
 
 
-def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[Path]:
-    """Write every output file for ``mechanisms`` into ``out``; return their paths."""
+_PENDING: list[Mechanism] = []
+
+
+def _render_one(index: int, out: str, cse: bool, digest: str) -> list[str]:
+    """Build and write the files of ``_PENDING[index]``; return their paths."""
+    mech = _PENDING[index]
     env = environment()
+    ctx = build(mech, cse=cse)
+    ctx["input_hash"] = digest
+    written = []
+    for template, suffix in (("mechanism.py.jinja", ".py"), ("mechanism.md.jinja", ".md")):
+        text = env.get_template(template).render(**ctx)
+        path = Path(out) / f"{mech.name}{suffix}"
+        path.write_text(text, encoding="utf-8", newline="\n")
+        written.append(str(path))
+    if ctx["figure"] is not None:
+        written.append(str(figure.write(mech, ctx["tex"], Path(out) / ctx["figure"])))
+    return written
+
+
+def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[Path]:
+    """Write every output file for ``mechanisms`` into ``out``; return their paths.
+
+    Mechanisms are independent, so with several of them and more than one core
+    each is built in a forked worker process; the output does not depend on it.
+    """
     digest = input_hash()
     out.mkdir(parents=True, exist_ok=True)
-    written = []
-    names = []
-    for mech in mechanisms:
-        ctx = build(mech, cse=cse)
-        ctx["input_hash"] = digest
-        for template, suffix in (("mechanism.py.jinja", ".py"), ("mechanism.md.jinja", ".md")):
-            text = env.get_template(template).render(**ctx)
-            path = out / f"{mech.name}{suffix}"
-            path.write_text(text, encoding="utf-8", newline="\n")
-            written.append(path)
-        if ctx["figure"] is not None:
-            written.append(figure.write(mech, ctx["tex"], out / ctx["figure"]))
-        names.append(mech.name)
-    init = env.get_template("__init__.py.jinja").render(names=names, input_hash=digest)
+    _PENDING[:] = mechanisms
+    jobs = range(len(mechanisms))
+    workers = min(len(mechanisms), os.cpu_count() or 1)
+    if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("fork")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+            results = list(pool.map(_render_one, jobs, [str(out)] * len(jobs),
+                                    [cse] * len(jobs), [digest] * len(jobs)))
+    else:
+        results = [_render_one(i, str(out), cse, digest) for i in jobs]
+    written = [Path(p) for paths in results for p in paths]
+    init = environment().get_template("__init__.py.jinja").render(
+        names=[m.name for m in mechanisms], input_hash=digest)
     (out / "__init__.py").write_text(init, encoding="utf-8", newline="\n")
     written.append(out / "__init__.py")
     return written

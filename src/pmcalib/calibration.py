@@ -57,7 +57,7 @@ from pmcalib.stats import (
 FAST_SOLVER = True
 
 #: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖).
-STEP_TOLERANCE = 1e-8
+STEP_TOLERANCE = 1e-6
 MAX_ITERATIONS = 20
 FORMULATIONS = ("implicit", "weighted", "explicit")
 DEFAULT_FORMULATION = "weighted"

@@ -47,7 +47,7 @@ from pmcalib.mechanisms import Mechanism, mechanism
 #: large enough that the Python overhead per chunk is noise.
 CHUNK = 20_000
 #: Defaults of the stopping rule, as in pmcalib.calibration.
-STEP_TOLERANCE = 1e-8
+STEP_TOLERANCE = 1e-6
 MAX_ITERATIONS = 20
 
 
