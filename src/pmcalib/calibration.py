@@ -219,8 +219,9 @@ def parameter_vector(mech: Mechanism, values: Mapping[str, float] | npt.ArrayLik
         if vec.shape != (len(mech.params),):
             raise InputError(f"{what}: expected {len(mech.params)} values in the order "
                              f"{', '.join(mech.params)}; got shape {vec.shape}")
-    bad = [n for n, v in zip(mech.params, vec, strict=True) if not np.isfinite(v)]
-    if bad:
+    finite = np.isfinite(vec)
+    if not finite.all():
+        bad = [n for n, ok in zip(mech.params, finite, strict=True) if not ok]
         raise InputError(f"{what}: parameter(s) {', '.join(bad)} not finite")
     return vec
 
