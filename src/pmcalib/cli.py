@@ -45,24 +45,23 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _positive_float(text: str) -> float:
+def _float(text: str, *, zero_ok: bool) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0 or not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    if not np.isfinite(value) or value < 0 or (value == 0 and not zero_ok):
+        kind = "a number >= 0" if zero_ok else "a positive number"
+        raise argparse.ArgumentTypeError(f"must be {kind}, got {text}")
     return value
+
+
+def _positive_float(text: str) -> float:
+    return _float(text, zero_ok=False)
 
 
 def _nonneg_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value >= 0 or not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
-    return value
+    return _float(text, zero_ok=True)
 
 
 def _print_calibration(robot: Robot, result, std_errors) -> None:
