@@ -108,7 +108,7 @@ def cmd_select(args: argparse.Namespace) -> int:
 
     robot = load_robot(args.robot)
     io.refuse_overwrite(args.out, args.robot)
-    if args.strategy == "d-optimal":
+    if args.strategy in ("d-optimal", "g-optimal"):
         return _select_d_optimal(robot, args)
     sel = select_uniform(robot, budget=None if args.step else args.budget, step=args.step,
                          min_margin=args.margin)
@@ -121,8 +121,9 @@ def cmd_select(args: argparse.Namespace) -> int:
 
 def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
     from pmcalib import design
+    strategy = args.strategy
     if args.step:
-        raise InputError("--strategy d-optimal picks --budget poses; --step is for uniform")
+        raise InputError(f"--strategy {strategy} picks --budget poses; --step is for uniform")
     mech = robot.mechanism
     budget = args.budget
     cand = design.candidates(robot, margin=args.margin)
@@ -130,34 +131,50 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
         raise InputError(f"{robot.source}: no usable pose in the [workspace]")
     blocks = design.information_blocks(robot, cand.joints, cand.poses,
                                        formulation=args.formulation)
-    idx = design.d_optimal(blocks, budget, distinct=not args.replicates)
+    usable = design.workspace(robot, margin=args.margin)
+    if strategy == "d-optimal":
+        idx = design.d_optimal(blocks, budget, distinct=not args.replicates)
+        what = f"maximising det(JᵀJ) of the {args.formulation} formulation"
+    else:
+        g = design.position_jacobians(robot, usable.joints, usable.poses)
+        idx, approx = design.g_optimal(blocks, g, budget, distinct=not args.replicates)
+        what = (f"minimising the worst predicted position variance over {len(usable)} "
+                f"usable workspace poses ({args.formulation} formulation)")
     q, x = cand.joints[idx], cand.poses[idx]
-    comments = [f"D-optimal calibration points for {robot.name} ({mech.name})",
-                f"{budget} poses maximising det(JᵀJ) of the {args.formulation} formulation "
-                f"at the nominal parameters, from {len(cand)} usable poses of a fine grid "
-                f"(singularity margin > {args.margin:g}); {len(np.unique(idx))} distinct",
+    comments = [f"{strategy} calibration points for {robot.name} ({mech.name})",
+                f"{budget} poses {what} at the nominal parameters, from {len(cand)} usable "
+                f"poses of a fine grid (singularity margin > {args.margin:g}, reached even "
+                f"with the parameters off by the tolerance); {len(np.unique(idx))} distinct",
                 "joints from the analytic inverse kinematics at the nominal parameters"]
     io.atomic_write(args.out, io.format_csv(mech.joints + mech.pose, np.hstack([q, x]),
                                             comments))
-    print(f"{budget} D-optimal calibration poses ({len(np.unique(idx))} distinct) from "
+    print(f"{budget} {strategy} calibration poses ({len(np.unique(idx))} distinct) from "
           f"{len(cand)} candidates -> {args.out}")
     # predicted accuracy against the seed's grid at the same budget
     sigma = robot.noise_std if robot.noise_std > 0 else 1.0
     uni = select_uniform(robot, budget=budget, min_margin=args.margin)
-    workspace = design.candidates(robot, step=float(np.min(np.ptp(robot.workspace, axis=1)))
-                                  / 80, margin=args.margin)
-    a = design.predict(robot, uni.joints, uni.poses, workspace, formulation=args.formulation,
-                       pose_std=sigma)
-    b = design.predict(robot, q, x, workspace, formulation=args.formulation, pose_std=sigma)
-    rows = [[n, mech.units[n], f"{a.parameter_std[i]:.3g}", f"{b.parameter_std[i]:.3g}"]
-            for i, n in enumerate(mech.params)]
-    rows.append(["position, worst", mech.units[mech.pose[0]], f"{a.worst_position_std:.3g}",
-                 f"{b.worst_position_std:.3g}"])
-    rows.append(["position, RMS", mech.units[mech.pose[0]], f"{a.mean_position_std:.3g}",
-                 f"{b.mean_position_std:.3g}"])
+    guarded = design.candidates(robot, step=float(np.min(np.ptp(robot.workspace, axis=1)))
+                                / 80, margin=args.margin)
+    rows = []
+    for label, ws in (("guarded region", guarded), ("usable workspace", usable)):
+        a = design.predict(robot, uni.joints, uni.poses, ws, formulation=args.formulation,
+                           pose_std=sigma)
+        b = design.predict(robot, q, x, ws, formulation=args.formulation, pose_std=sigma)
+        if not rows:
+            rows = [[n, mech.units[n], f"{a.parameter_std[i]:.3g}", f"{b.parameter_std[i]:.3g}"]
+                    for i, n in enumerate(mech.params)]
+        rows.append([f"position, worst ({label})", mech.units[mech.pose[0]],
+                     f"{a.worst_position_std:.3g}", f"{b.worst_position_std:.3g}"])
+        rows.append([f"position, RMS ({label})", mech.units[mech.pose[0]],
+                     f"{a.mean_position_std:.3g}", f"{b.mean_position_std:.3g}"])
     print(f"\npredicted standard errors at σ = {sigma:g} (uniform grid: {len(uni)} poses, "
-          f"step {uni.step:g}; position over {len(workspace)} workspace poses)")
-    print(report.text_table(["", "unit", "uniform", "d-optimal"], rows))
+          f"step {uni.step:g}; position over the {len(guarded)} guarded candidate poses of a "
+          f"coarse grid and over the {len(usable)} usable workspace poses)")
+    print(report.text_table(["", "unit", "uniform", strategy], rows))
+    if strategy == "g-optimal":
+        print(f"no {budget} candidate poses can give a worst position standard error over "
+              f"the usable workspace below {sigma * np.sqrt(approx.lower / budget):.3g} "
+              f"{mech.units[mech.pose[0]]} (minimax bound)")
     return 0
 
 
@@ -367,13 +384,16 @@ def build_parser() -> argparse.ArgumentParser:
     budget_args(sel)
     sel.add_argument("--margin", type=_nonneg_float, default=DEFAULT_MARGIN,
                      help=f"singularity margin in [0, 1] (default {DEFAULT_MARGIN})")
-    sel.add_argument("--strategy", choices=("uniform", "d-optimal"), default="uniform",
+    sel.add_argument("--strategy", choices=("uniform", "d-optimal", "g-optimal"),
+                     default="uniform",
                      help="uniform: the seed's grid (default); d-optimal: the --budget poses "
-                          "of a fine grid that maximise det(JᵀJ) (Fedorov exchange)")
+                          "of a fine grid that maximise det(JᵀJ) (Fedorov exchange); "
+                          "g-optimal: those that minimise the worst predicted position "
+                          "variance over the usable workspace (minimax)")
     sel.add_argument("--formulation", choices=FORMULATIONS, default=DEFAULT_FORMULATION,
                      help="whose Jacobian the d-optimal design uses")
     sel.add_argument("--replicates", action="store_true",
-                     help="d-optimal: a pose may be chosen more than once")
+                     help="d-optimal, g-optimal: a pose may be chosen more than once")
     sel.set_defaults(func=cmd_select)
 
     sim = sub.add_parser("simulate", help="measure points on a virtual robot",

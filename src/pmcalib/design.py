@@ -1,4 +1,4 @@
-"""Optimal calibration poses: D-optimal selection by a Fedorov exchange.
+"""Optimal calibration poses: D-optimal (Fedorov exchange) and G-optimal (minimax) selection.
 
 Among candidate poses (the usable points of a fine workspace grid), choose K
 that maximise det(Σᵢ Jᵢᵀ Jᵢ), the information of the chosen formulation's
@@ -6,8 +6,15 @@ identification Jacobian at the nominal parameters: the smallest confidence
 ellipsoid of the parameters for the budget.  Each pose contributes a block
 Jᵢ (k, P); adding or removing it changes the determinant by the factor
 det(I ± Jᵢ M⁻¹ Jᵢᵀ), so a greedy start and the exchange passes need only
-small k × k determinants over all candidates at once.  Nothing here knows
-any mechanism.
+small k × k determinants over all candidates at once.
+
+G-optimal (minimax) selection minimises instead the worst predicted position
+variance over a workspace sample, which may reach beyond the candidates (the
+usable workspace, of which the candidates are the part the real robot surely
+reaches): an approximate design by a saddle-point multiplicative algorithm,
+with a certified lower bound on what any design from the candidates can do,
+then an exchange on the linear criterion that the saddle point's worst-case
+weights define.  Nothing here knows any mechanism.
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, Model, fixed_
 from pmcalib.errors import InputError
 from pmcalib.robot import Robot
 from pmcalib.selection import grid, reachable, singularity_margin
-from pmcalib.stats import position_std, symmetric_inverse
+from pmcalib.stats import explicit_jacobians, position_std, symmetric_inverse
 
 Array = npt.NDArray[np.float64]
 
@@ -31,7 +38,7 @@ Array = npt.NDArray[np.float64]
 #: 0.5 mm on a 200 mm workspace.  A fine grid lets the distinct chosen poses
 #: cluster tightly around the few best places, as an optimal design wants.
 CANDIDATE_STEP = 0.0025
-STRATEGIES = ("uniform", "d-optimal")
+STRATEGIES = ("uniform", "d-optimal", "g-optimal")
 #: Most grid points to consider for candidates (the grid is coarsened beyond it).
 MAX_CANDIDATES = 200_000
 #: How far the real robot's parameters may be from the nominal ones, for the
@@ -207,6 +214,167 @@ def d_optimal(blocks: npt.ArrayLike, budget: int, *, distinct: bool = True,
     return np.repeat(np.arange(n), count)
 
 
+def position_jacobians(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike,
+                       params: npt.ArrayLike | None = None,
+                       fix: Iterable[str] | str | None = None) -> Array:
+    """(M, r, P_free) ∂x̂/∂params over the position (non-angle) coordinates: the
+    predicted position variance at a pose is σ² tr(Gᵢ M⁻¹ Gᵢᵀ) (stats.position_std)."""
+    mech = robot.mechanism
+    p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
+    gp, _ = explicit_jacobians(mech, p, np.asarray(joints, dtype=np.float64),
+                               np.asarray(poses, dtype=np.float64))
+    lengths = [i for i, n in enumerate(mech.pose) if n not in mech.angles]
+    return gp[:, lengths, :][:, :, ~fixed_mask(mech, fix)]
+
+
+def _variances(rows: Array, r: int, minv: Array) -> Array:
+    """tr(Gᵢ M⁻¹ Gᵢᵀ) for blocks Gᵢ given as stacked rows (n·r, P)."""
+    w, v = np.linalg.eigh(0.5 * (minv + minv.T))
+    y = rows @ (v * np.sqrt(np.clip(w, 0, None)))
+    return (y * y).reshape(-1, r * y.shape[1]).sum(axis=1)
+
+
+@dataclass(frozen=True)
+class MinimaxDesign:
+    """An approximate (weighted) G-optimal design and the bounds it certifies.
+
+    ``upper`` is max over the workspace of tr(Gᵢ M(ξ)⁻¹ Gᵢᵀ) for the weights
+    ``weights`` (sum 1); ``lower`` is a lower bound on that worst case for
+    every weighting of the candidates, hence for every design of K poses,
+    whose worst predicted position standard error is at least σ √(lower/K).
+    ``focus`` are the workspace weights of the saddle point (the worst places).
+    """
+
+    weights: Array
+    focus: Array
+    upper: float
+    lower: float
+
+
+def minimax_design(blocks: npt.ArrayLike, targets: npt.ArrayLike, *, iterations: int = 1500,
+                   ) -> MinimaxDesign:
+    """Weights ξ on candidates minimising maxₜ tr(Gₜ M(ξ)⁻¹ Gₜᵀ), M(ξ) = Σ ξᵢ Jᵢᵀ Jᵢ.
+
+    The minimax problem is min over ξ of max over workspace weights μ of
+    tr(A_μ M(ξ)⁻¹), A_μ = Σ μₜ Gₜᵀ Gₜ.  Each iteration puts μ on the currently
+    worst targets (a soft maximum) and takes a multiplicative step of ξ toward
+    the design that is optimal for that linear criterion (ξᵢ ← ξᵢ (dᵢ/φ)^½,
+    dᵢ = tr(Jᵢ M⁻¹ A M⁻¹ Jᵢᵀ), φ = tr(A M⁻¹)).  For every μ and ξ,
+    φ(ξ)² / maxᵢ dᵢ(ξ) is below the best linear value for μ (convexity of M⁻¹
+    and scaling), hence below the minimax value: the lower bound.  The start
+    is the D-optimal approximate design.
+    """
+    j = np.asarray(blocks, dtype=np.float64)
+    g = np.asarray(targets, dtype=np.float64)
+    n, k, p = j.shape
+    r = g.shape[1]
+    jr, gr = j.reshape(n * k, p), g.reshape(-1, p)
+    xi = np.full(n, 1.0 / n)
+
+    def info(weights: Array) -> Array:
+        return jr.T @ (jr * np.repeat(weights, k)[:, None])
+
+    for _ in range(100):  # D-optimal start (multiplicative algorithm)
+        d = _variances(jr, k, symmetric_inverse(info(xi)))
+        xi *= d / p
+        xi /= xi.sum()
+    best, best_xi, best_mu, lower = np.inf, xi, None, 0.0
+    for it in range(iterations):
+        minv = symmetric_inverse(info(xi))
+        f = _variances(gr, r, minv)
+        worst = float(f.max())
+        temp = (0.02 if it < 0.75 * iterations else 0.005) * worst
+        mu = np.exp((f - worst) / temp)
+        mu /= mu.sum()
+        if worst < best:
+            best, best_xi, best_mu = worst, xi.copy(), mu
+        a = gr.T @ (gr * np.repeat(mu, r)[:, None])
+        b = minv @ a @ minv
+        d = _variances(jr, k, b)
+        phi = float(np.sum(a * minv))
+        lower = max(lower, phi**2 / float(d.max()))
+        xi = xi * np.sqrt(np.clip(d, 0, None) / phi)
+        xi /= xi.sum()
+    return MinimaxDesign(best_xi, best_mu, best, lower)
+
+
+def _linear_gain(blocks: Array, minv: Array, b: Array, sign: float = 1.0) -> Array:
+    """tr((I ± Jᵢ M⁻¹ Jᵢᵀ)⁻¹ Jᵢ B Jᵢᵀ): how much adding (+) or removing (−) block Jᵢ
+    lowers (+) or raises (−) tr(A M⁻¹), with B = M⁻¹ A M⁻¹ (Woodbury)."""
+    n, k, p = blocks.shape
+    flat = blocks.reshape(n * k, p)
+    bt = blocks.transpose(0, 2, 1)
+    s = np.matmul((flat @ minv).reshape(n, k, p), bt)
+    t = np.matmul((flat @ b).reshape(n, k, p), bt)
+    if k == 1:
+        return t[:, 0, 0] / (1 + sign * s[:, 0, 0])
+    if k == 2:  # (I ± S)⁻¹ in closed form
+        a, d, c = 1 + sign * s[:, 0, 0], 1 + sign * s[:, 1, 1], sign * s[:, 0, 1]
+        return (d * t[:, 0, 0] + a * t[:, 1, 1] - 2 * c * t[:, 0, 1]) / (a * d - c * c)
+    return np.einsum("nij,nji->n", np.linalg.inv(np.eye(k) + sign * s), t)
+
+
+def g_optimal(blocks: npt.ArrayLike, targets: npt.ArrayLike, budget: int, *,
+              distinct: bool = True, max_passes: int = 20, rounds: int = 3,
+              iterations: int = 1500,
+              start: npt.ArrayLike | None = None) -> tuple[npt.NDArray[np.int64], MinimaxDesign]:
+    """Indices of ``budget`` candidates minimising the worst tr(Gₜ M⁻¹ Gₜᵀ) over targets.
+
+    minimax_design() gives the approximate optimum, its bound and the worst-case
+    weights μ of the workspace; exchange passes (as in d_optimal) then lower
+    the linear criterion tr(A_μ M⁻¹) of an exact design of ``budget`` poses,
+    starting from ``start`` (default: the D-optimal design).  Each round
+    re-weighs μ toward the exact design's own worst targets; the design with
+    the smallest actual worst case is returned, with the MinimaxDesign.
+    """
+    j = np.asarray(blocks, dtype=np.float64)
+    g = np.asarray(targets, dtype=np.float64)
+    n, k, p = j.shape
+    r = g.shape[1]
+    gr = g.reshape(-1, p)
+    approx = minimax_design(j, g, iterations=iterations)
+    idx = d_optimal(j, budget, distinct=distinct) if start is None \
+        else np.asarray(start, dtype=np.int64)
+    count = np.bincount(idx, minlength=n)
+
+    def worst_of(c: Array) -> tuple[float, Array]:
+        m = np.einsum("n,nip,niq->pq", c.astype(float), j, j)
+        f = _variances(gr, r, symmetric_inverse(m))
+        return float(f.max()), f
+
+    best_value, f = worst_of(count)
+    best_count = count.copy()
+    mu = approx.focus
+    ridge = 1e-10 * np.trace(np.einsum("nip,niq->pq", j, j)) / n / p * np.eye(p)
+    for _ in range(rounds):
+        a = gr.T @ (gr * np.repeat(mu, r)[:, None])
+        info = np.einsum("n,nip,niq->pq", count.astype(float), j, j)
+        for _ in range(max_passes):
+            swapped = False
+            for i in np.repeat(np.arange(n), count):
+                reduced = info - j[i].T @ j[i]
+                minv = symmetric_inverse(reduced + ridge)
+                gain = _linear_gain(j, minv, minv @ a @ minv)
+                current = gain[i]
+                if distinct:
+                    gain[count > 0] = -np.inf
+                c = int(np.argmax(gain))
+                if gain[c] > current * (1 + 1e-9):
+                    count[i] -= 1
+                    count[c] += 1
+                    info = reduced + j[c].T @ j[c]
+                    swapped = True
+            if not swapped:
+                break
+        value, f = worst_of(count)
+        if value < best_value:
+            best_value, best_count = value, count.copy()
+        # re-weigh toward this design's worst targets
+        soft = np.exp((f - f.max()) / (0.005 * f.max()))
+        mu = 0.5 * mu + 0.5 * soft / soft.sum()
+    return np.repeat(np.arange(n), best_count), approx
+
+
 def uniform(robot: Robot, budget: int, margin: float = 0.0) -> tuple[Array, Array, float]:
     """The seed's grid: the largest number of usable grid points not above ``budget``.
 
@@ -232,6 +400,44 @@ def uniform(robot: Robot, budget: int, margin: float = 0.0) -> tuple[Array, Arra
             hi = mid
     q, x = usable(hi)
     return q, x, float(hi)
+
+
+def uniform_guarded(robot: Robot, budget: int, margin: float = MIN_MARGIN,
+                    tolerance: float | dict[str, float] | None = None,
+                    lattice: float = 0.01) -> Candidates:
+    """The seed's grid rule on the candidates' region: of the grids ``lo:h:hi`` with
+    h on a ``lattice`` (mm), the one with the most points that pass candidates()
+    (usable and guarded against parameter error) not over ``budget``.
+
+    The same grid rule as pmcalib.selection.select_uniform, with the same reach
+    requirement as the optimal designs, so that all compare on one region.
+    """
+    cache: dict[int, Candidates] = {}
+
+    def on(k: int) -> Candidates:
+        if k not in cache:
+            cache[k] = candidates(robot, round(k * lattice, 6), margin, tolerance=tolerance)
+        return cache[k]
+
+    extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
+    lo, hi = 1, max(2, int(extent / lattice))
+    if len(on(hi)) > budget:
+        raise InputError(f"no grid step gives at most {budget} usable poses")
+    lo = max(1, int(grid_step(robot, CANDIDATE_STEP) / lattice))
+    while len(on(lo)) <= budget and lo > 1:
+        lo = max(1, lo // 2)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if len(on(mid)) > budget:
+            lo = mid
+        else:
+            hi = mid
+    best = on(hi)
+    for kk in np.unique(np.round(np.linspace(hi, hi * 1.05 + 8, 25)).astype(int)):
+        c = on(int(kk))
+        if budget >= len(c) > len(best):
+            best = c
+    return best
 
 
 @dataclass(frozen=True)
@@ -272,12 +478,22 @@ def predict(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike,
     return DesignReport(np.asarray(joints), np.asarray(poses), np.sqrt(np.diag(cov)), pos)
 
 
+def workspace(robot: Robot, step: float | None = None, margin: float = MIN_MARGIN) -> Candidates:
+    """The usable workspace at the nominal parameters (no guard): where the robot is
+    used, and where g-optimal designs judge the worst case.  Default step: 0.5% of
+    the mean mm workspace range (1 mm on a 200 mm workspace)."""
+    if step is None:
+        step = grid_step(robot, 2 * CANDIDATE_STEP, MAX_CANDIDATES // 4)
+    return candidates(robot, step, margin, tolerance=0.0)
+
+
 def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
            formulation: str = DEFAULT_FORMULATION, distinct: bool = True,
            step: float | None = None, margin: float = MIN_MARGIN,
            joint_std: npt.ArrayLike | None = None,
            fix: Iterable[str] | str | None = None,
-           tolerance: float | dict[str, float] | None = None) -> tuple[Array, Array]:
+           tolerance: float | dict[str, float] | None = None,
+           targets: Candidates | None = None) -> tuple[Array, Array]:
     """Joints and poses of ``budget`` calibration poses by ``strategy``.
 
     ``uniform`` is the seed's grid (pmcalib.selection.select_uniform: the finest
@@ -285,7 +501,9 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
     points of a fine grid (``step``, default grid_step()) that the real
     robot reaches even if its parameters are ``tolerance`` off (see
     candidates(); 0 turns the guard off), to maximise det(JᵀJ) of
-    ``formulation`` at the nominal parameters.
+    ``formulation`` at the nominal parameters; ``g-optimal`` picks from the
+    same candidates to minimise the worst predicted position variance over
+    ``targets`` (default workspace(): the usable workspace, guard or not).
     """
     if strategy not in STRATEGIES:
         raise InputError(f"unknown strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
@@ -298,7 +516,12 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
     sx = max(robot.noise_std, 1e-12) if joint_std is not None else 1.0
     blocks = information_blocks(robot, cand.joints, cand.poses, formulation=formulation,
                                 pose_std=sx, joint_std=joint_std, fix=fix)
-    idx = d_optimal(blocks, budget, distinct=distinct)
+    if strategy == "d-optimal":
+        idx = d_optimal(blocks, budget, distinct=distinct)
+    else:
+        ws = workspace(robot, margin=margin) if targets is None else targets
+        g = position_jacobians(robot, ws.joints, ws.poses, fix=fix) / sx
+        idx, _ = g_optimal(blocks, g, budget, distinct=distinct)
     return cand.joints[idx], cand.poses[idx]
 
 
