@@ -152,3 +152,103 @@ def test_d_optimal_on_every_builtin_robot(name):
     q, x = design.select(robot, 15, "d-optimal", step=design.grid_step(robot, 0.04))
     assert q.shape == (15, len(robot.mechanism.joints))
     assert len(pmcalib.simulate(robot, q, noise_std=0.0)) == 15  # the true robot reaches all
+
+
+# --- G-optimal (minimax) designs ----------------------------------------------------
+
+
+def _worst(blocks, targets, idx):
+    m = np.einsum("nip,niq->pq", blocks[idx], blocks[idx])
+    return float(np.max(np.einsum("mip,pq,miq->m", targets, np.linalg.inv(m), targets)))
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_linear_gain_is_the_change_of_the_criterion(k):
+    rng = np.random.default_rng(k)
+    blocks = rng.normal(size=(7, k, 4))
+    m = 3 * np.eye(4) + np.cov(rng.normal(size=(4, 10)))
+    a = np.cov(rng.normal(size=(4, 9)))
+    minv = np.linalg.inv(m)
+    gain = design._linear_gain(blocks, minv, minv @ a @ minv)
+    for i in range(7):
+        assert gain[i] == pytest.approx(
+            np.trace(a @ minv) - np.trace(a @ np.linalg.inv(m + blocks[i].T @ blocks[i])))
+    big = m + blocks[0].T @ blocks[0]
+    bi = np.linalg.inv(big)
+    assert -design._linear_gain(blocks[:1], bi, bi @ a @ bi, -1.0)[0] == pytest.approx(
+        np.trace(a @ bi) - np.trace(a @ minv))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_minimax_bound_holds_and_exchange_is_near_the_best_subset(seed):
+    """Targets beyond the candidates (extrapolation): the bound is below every exact
+    design's worst case, and the exchange is close to the brute-force best."""
+    rng = np.random.default_rng(seed)
+    blocks = rng.normal(size=(12, 2, 4)) * rng.uniform(0.3, 1.5, size=(12, 1, 1))
+    targets = 2.0 * rng.normal(size=(40, 2, 4))
+    k = 6
+    best = min(_worst(blocks, targets, list(c)) for c in itertools.combinations(range(12), k))
+    idx, approx = design.g_optimal(blocks, targets, k, iterations=3000)
+    assert approx.lower <= approx.upper * (1 + 1e-9)
+    assert approx.upper <= 1.05 * approx.lower  # the saddle point is found
+    assert approx.lower / k <= best * (1 + 1e-9)
+    assert len(set(idx.tolist())) == k
+    assert _worst(blocks, targets, idx) <= 1.10 * best
+    assert _worst(blocks, targets, idx) <= _worst(blocks, targets, design.d_optimal(blocks, k))
+
+
+def test_g_optimal_poses_beat_d_optimal_over_the_usable_workspace(robot, coarse):
+    """The usable workspace reaches beyond the guarded candidates; minimax poses
+    predict its edges better than D-optimal ones, all still reached by the true robot."""
+    usable = design.workspace(robot, step=2.5)
+    assert len(usable) > len(coarse)
+    blocks = design.information_blocks(robot, coarse.joints, coarse.poses)
+    g = design.position_jacobians(robot, usable.joints, usable.poses)
+    gi, approx = design.g_optimal(blocks, g, 20)
+    di = design.d_optimal(blocks, 20)
+    a = design.predict(robot, coarse.joints[di], coarse.poses[di], usable, pose_std=0.05)
+    b = design.predict(robot, coarse.joints[gi], coarse.poses[gi], usable, pose_std=0.05)
+    assert b.worst_position_std < 0.97 * a.worst_position_std
+    assert b.worst_position_std >= 0.05 * np.sqrt(approx.lower / 20) * (1 - 1e-9)
+    assert len(pmcalib.simulate(robot, coarse.joints[gi], noise_std=0.0)) == 20
+
+
+@pytest.fixture(scope="module")
+def guarded20(robot):
+    return design.uniform_guarded(robot, 20)
+
+
+def test_three_fold_at_20_poses_is_out_of_reach(robot, coarse, guarded20):
+    """Why the 3x target fails at 20 poses (README): inside a region that holds the
+    design, no design beats σ √(P/K) (Kiefer–Wolfowitz), and the uniform grid is
+    within 3x of it; over the usable workspace, the minimax bound of designs from
+    the guarded candidates is within 3x of the uniform grid."""
+    sigma, k, p = 0.05, 20, len(robot.mechanism.params)
+    for uni in (select_uniform(robot, budget=k), guarded20):
+        a = design.predict(robot, uni.joints, uni.poses, coarse, pose_std=sigma)
+        assert a.worst_position_std < 3 * sigma * np.sqrt(p / k)
+    usable = design.workspace(robot, step=2.5)
+    blocks = design.information_blocks(robot, coarse.joints, coarse.poses)
+    approx = design.minimax_design(
+        blocks, design.position_jacobians(robot, usable.joints, usable.poses), iterations=800)
+    uni = select_uniform(robot, budget=k)
+    a = design.predict(robot, uni.joints, uni.poses, usable, pose_std=sigma)
+    assert a.worst_position_std < 3 * sigma * np.sqrt(approx.lower / k)
+
+
+def test_uniform_guarded_is_the_grid_rule_on_the_candidates(robot, guarded20):
+    u = guarded20
+    assert 15 <= len(u) <= 20 and np.all(u.margin > design.MIN_MARGIN)
+    assert len(pmcalib.simulate(robot, u.joints, noise_std=0.0)) == len(u)
+    step = round(float(np.min(np.diff(np.unique(u.poses[:, 0])))), 2)  # the lattice step
+    assert len(design.candidates(robot, step=step)) == len(u)
+
+
+def test_select_g_optimal(robot, tmp_path):
+    from pmcalib.cli import main
+
+    q, x = design.select(robot, 12, "g-optimal", step=5.0,
+                         targets=design.workspace(robot, step=5.0))
+    assert q.shape == (12, 2) and len(pmcalib.simulate(robot, q, noise_std=0.0)) == 12
+    assert main(["select", "--robot", "prrr", "--out", str(tmp_path / "p.csv"),
+                 "--strategy", "g-optimal", "--step", "10"]) == 2

@@ -283,7 +283,7 @@ def minimax_design(blocks: npt.ArrayLike, targets: npt.ArrayLike, *, iterations:
         minv = symmetric_inverse(info(xi))
         f = _variances(gr, r, minv)
         worst = float(f.max())
-        temp = (0.02 if it < 0.75 * iterations else 0.005) * worst
+        temp = 0.05 * 0.02 ** (it / max(iterations - 1, 1)) * worst  # annealed soft maximum
         mu = np.exp((f - worst) / temp)
         mu /= mu.sum()
         if worst < best:
