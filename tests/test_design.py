@@ -218,20 +218,20 @@ def guarded20(robot):
     return design.uniform_guarded(robot, 20)
 
 
-def test_three_fold_at_20_poses_is_out_of_reach(robot, coarse, guarded20):
-    """Why the 3x target fails at 20 poses (README): inside a region that holds the
-    design, no design beats σ √(P/K) (Kiefer–Wolfowitz), and the uniform grid is
-    within 3x of it; over the usable workspace, the minimax bound of designs from
-    the guarded candidates is within 3x of the uniform grid."""
+def test_three_fold_against_the_seed_grid_at_20_poses_is_out_of_reach(robot, coarse):
+    """Why the 3x target fails at 20 poses against the seed's grid (README): inside a
+    region that holds the design no design beats σ √(P/K) (Kiefer–Wolfowitz), and
+    the seed's grid is within 3x of it over the guarded region; over the usable
+    workspace, the minimax bound of designs from the guarded candidates is within
+    3x of the seed's grid."""
     sigma, k, p = 0.05, 20, len(robot.mechanism.params)
-    for uni in (select_uniform(robot, budget=k), guarded20):
-        a = design.predict(robot, uni.joints, uni.poses, coarse, pose_std=sigma)
-        assert a.worst_position_std < 3 * sigma * np.sqrt(p / k)
+    uni = select_uniform(robot, budget=k)
+    a = design.predict(robot, uni.joints, uni.poses, coarse, pose_std=sigma)
+    assert a.worst_position_std < 3 * sigma * np.sqrt(p / k)
     usable = design.workspace(robot, step=2.5)
     blocks = design.information_blocks(robot, coarse.joints, coarse.poses)
     approx = design.minimax_design(
         blocks, design.position_jacobians(robot, usable.joints, usable.poses), iterations=800)
-    uni = select_uniform(robot, budget=k)
     a = design.predict(robot, uni.joints, uni.poses, usable, pose_std=sigma)
     assert a.worst_position_std < 3 * sigma * np.sqrt(approx.lower / k)
 

@@ -372,7 +372,61 @@ def g_optimal(blocks: npt.ArrayLike, targets: npt.ArrayLike, budget: int, *,
         # re-weigh toward this design's worst targets
         soft = np.exp((f - f.max()) / (0.005 * f.max()))
         mu = 0.5 * mu + 0.5 * soft / soft.sum()
+    best_count = _minimax_exchange(j, g, best_count, distinct, max_passes)
     return np.repeat(np.arange(n), best_count), approx
+
+
+def _minimax_exchange(j: Array, g: Array, count: npt.NDArray[np.int64], distinct: bool,
+                      max_passes: int, shortlist: int = 12, active: int = 400,
+                      ) -> npt.NDArray[np.int64]:
+    """Exchange passes judged by the worst target variance itself.
+
+    Each chosen pose in turn is swapped for the best of a shortlist (the
+    candidates that most lower the linear criterion of the currently worst
+    ``active`` targets) if that lowers the worst variance over those targets;
+    a pass ends by checking the worst case over all targets, and the passes
+    stop when it no longer falls.
+    """
+    n, k, p = j.shape
+    r = g.shape[1]
+    gr = g.reshape(-1, p)
+    count = count.copy()
+    ridge = 1e-10 * np.trace(np.einsum("nip,niq->pq", j, j)) / n / p * np.eye(p)
+
+    def info_of(c: Array) -> Array:
+        return np.einsum("n,nip,niq->pq", c.astype(float), j, j)
+
+    info = info_of(count)
+    f = _variances(gr, r, symmetric_inverse(info))
+    worst, best = float(f.max()), count.copy()
+    for _ in range(max_passes):
+        act = np.argsort(f)[-active:]
+        rows = g[act].reshape(-1, p)
+        soft = np.exp((f[act] - f[act].max()) / (0.01 * f[act].max()))
+        a = rows.T @ (rows * np.repeat(soft / soft.sum(), r)[:, None])
+        for i in np.flatnonzero(count):
+            reduced = info - j[i].T @ j[i]
+            rinv = symmetric_inverse(reduced + ridge)
+            gain = _linear_gain(j, rinv, rinv @ a @ rinv)
+            if distinct:
+                gain[count > 0] = -np.inf
+            gain[i] = np.inf  # the pose itself is always on the shortlist
+            short = np.argpartition(-gain, min(shortlist, n - 1))[: shortlist + 1]
+            short = short[gain[short] > -np.inf]  # chosen poses are not candidates
+            values = [float(_variances(rows, r, symmetric_inverse(reduced + j[c].T @ j[c]
+                                                                  + ridge)).max())
+                      for c in short]
+            c = int(short[int(np.argmin(values))])
+            here = values[int(np.flatnonzero(short == i)[0])]
+            if c != i and min(values) < here * (1 - 1e-9):
+                count[i] -= 1
+                count[c] += 1
+                info = reduced + j[c].T @ j[c]
+        f = _variances(gr, r, symmetric_inverse(info))
+        if float(f.max()) >= worst * (1 - 1e-6):
+            break
+        worst, best = float(f.max()), count.copy()
+    return best
 
 
 def uniform(robot: Robot, budget: int, margin: float = 0.0) -> tuple[Array, Array, float]:
