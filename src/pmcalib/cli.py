@@ -150,27 +150,29 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
                                             comments))
     print(f"{budget} {strategy} calibration poses ({len(np.unique(idx))} distinct) from "
           f"{len(cand)} candidates -> {args.out}")
-    # predicted accuracy against the seed's grid at the same budget
+    # predicted accuracy against the seed's grid at the same budget, and against the
+    # same grid rule on the guarded region (README: the workspace of the comparison)
     sigma = robot.noise_std if robot.noise_std > 0 else 1.0
     uni = select_uniform(robot, budget=budget, min_margin=args.margin)
-    guarded = design.candidates(robot, step=float(np.min(np.ptp(robot.workspace, axis=1)))
-                                / 80, margin=args.margin)
+    ug = design.uniform_guarded(robot, budget, margin=args.margin)
+    designs = [(uni.joints, uni.poses), (ug.joints, ug.poses), (q, x)]
     rows = []
-    for label, ws in (("guarded region", guarded), ("usable workspace", usable)):
-        a = design.predict(robot, uni.joints, uni.poses, ws, formulation=args.formulation,
-                           pose_std=sigma)
-        b = design.predict(robot, q, x, ws, formulation=args.formulation, pose_std=sigma)
+    for label, ws in (("guarded region", cand), ("usable workspace", usable)):
+        preds = [design.predict(robot, qq, xx, ws, formulation=args.formulation,
+                                pose_std=sigma) for qq, xx in designs]
         if not rows:
-            rows = [[n, mech.units[n], f"{a.parameter_std[i]:.3g}", f"{b.parameter_std[i]:.3g}"]
+            rows = [[n, mech.units[n]] + [f"{d.parameter_std[i]:.3g}" for d in preds]
                     for i, n in enumerate(mech.params)]
-        rows.append([f"position, worst ({label})", mech.units[mech.pose[0]],
-                     f"{a.worst_position_std:.3g}", f"{b.worst_position_std:.3g}"])
-        rows.append([f"position, RMS ({label})", mech.units[mech.pose[0]],
-                     f"{a.mean_position_std:.3g}", f"{b.mean_position_std:.3g}"])
+        unit = mech.units[mech.pose[0]]
+        rows.append([f"position, worst ({label})", unit]
+                    + [f"{d.worst_position_std:.3g}" for d in preds])
+        rows.append([f"position, RMS ({label})", unit]
+                    + [f"{d.mean_position_std:.3g}" for d in preds])
     print(f"\npredicted standard errors at σ = {sigma:g} (uniform grid: {len(uni)} poses, "
-          f"step {uni.step:g}; position over the {len(guarded)} guarded candidate poses of a "
-          f"coarse grid and over the {len(usable)} usable workspace poses)")
-    print(report.text_table(["", "unit", "uniform", strategy], rows))
+          f"step {uni.step:g}; the same rule on the guarded region: {len(ug)} poses; "
+          f"position over the {len(cand)} guarded candidate poses and over the "
+          f"{len(usable)} usable workspace poses)")
+    print(report.text_table(["", "unit", "uniform", "uniform, guarded", strategy], rows))
     if strategy == "g-optimal":
         print(f"no {budget} candidate poses can give a worst position standard error over "
               f"the usable workspace below {sigma * np.sqrt(approx.lower / budget):.3g} "
