@@ -252,3 +252,30 @@ def test_select_g_optimal(robot, tmp_path):
     assert q.shape == (12, 2) and len(pmcalib.simulate(robot, q, noise_std=0.0)) == 12
     assert main(["select", "--robot", "prrr", "--out", str(tmp_path / "p.csv"),
                  "--strategy", "g-optimal", "--step", "10"]) == 2
+
+
+@pytest.fixture(scope="module")
+def fine(robot):
+    """The guarded candidates of the default 0.5 mm grid: the README's guarded region."""
+    cand = design.candidates(robot)
+    return cand, design.information_blocks(robot, cand.joints, cand.poses)
+
+
+@pytest.mark.parametrize("budget", [20, 250])
+def test_three_fold_over_the_guarded_region(robot, fine, budget):
+    """The README's 3x: over the guarded region, d-optimal poses against the same grid
+    rule on that region at the same budget (3.55x at 20, 3.20x at 250), while the
+    seed's grid, which also uses unguarded poses, stays within 3x of the
+    Kiefer–Wolfowitz limit σ √(P/K)."""
+    cand, blocks = fine
+    sigma, p = 0.05, len(robot.mechanism.params)
+    idx = design.d_optimal(blocks, budget)
+    assert len(pmcalib.simulate(robot, cand.joints[idx], noise_std=0.0)) == budget
+    b = design.predict(robot, cand.joints[idx], cand.poses[idx], cand, pose_std=sigma)
+    ug = design.uniform_guarded(robot, budget)
+    a = design.predict(robot, ug.joints, ug.poses, cand, pose_std=sigma)
+    assert a.worst_position_std >= 3 * b.worst_position_std
+    assert b.worst_position_std >= sigma * np.sqrt(p / budget) * (1 - 1e-9)
+    seed = select_uniform(robot, budget=budget)
+    s = design.predict(robot, seed.joints, seed.poses, cand, pose_std=sigma)
+    assert s.worst_position_std < 3 * sigma * np.sqrt(p / budget)
