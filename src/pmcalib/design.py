@@ -325,7 +325,11 @@ def g_optimal(blocks: npt.ArrayLike, targets: npt.ArrayLike, budget: int, *,
     the linear criterion tr(A_μ M⁻¹) of an exact design of ``budget`` poses,
     starting from ``start`` (default: the D-optimal design).  Each round
     re-weighs μ toward the exact design's own worst targets; the design with
-    the smallest actual worst case is returned, with the MinimaxDesign.
+    the smallest actual worst case goes on to exchange passes judged by the
+    worst variance itself (_minimax_exchange) and is returned, with the
+    MinimaxDesign.  Targets may lie beyond the candidates (the usable
+    workspace around the guarded candidates); with the candidates as targets
+    the result is close to the D-optimal design (Kiefer–Wolfowitz).
     """
     j = np.asarray(blocks, dtype=np.float64)
     g = np.asarray(targets, dtype=np.float64)
