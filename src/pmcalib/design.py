@@ -196,22 +196,32 @@ def d_optimal(blocks: npt.ArrayLike, budget: int, *, distinct: bool = True,
         info += j[best].T @ j[best]
     info -= ridge
     for _ in range(max_passes):
-        swapped = False
-        for i in np.repeat(np.arange(n), count):
-            reduced = info - j[i].T @ j[i]
-            g = _gain(j, symmetric_inverse(reduced + ridge))
-            current = g[i]
-            if distinct:
-                g[count > 0] = -np.inf
-            best = int(np.argmax(g))
-            if g[best] > current * (1 + 1e-9):
-                count[i] -= 1
-                count[best] += 1
-                info = reduced + j[best].T @ j[best]
-                swapped = True
+        info, swapped = _exchange_pass(j, info, count, ridge, lambda minv: _gain(j, minv),
+                                       distinct)
         if not swapped:
             break
     return np.repeat(np.arange(n), count)
+
+
+def _exchange_pass(j: Array, info: Array, count: npt.NDArray[np.int64], ridge: Array,
+                   gain_of, distinct: bool) -> tuple[Array, bool]:
+    """One pass of Fedorov exchanges: each chosen pose in turn, swapped for the
+    candidate whose ``gain_of(inverse information without it)`` is largest, if
+    that beats keeping it.  ``count`` is updated in place."""
+    swapped = False
+    for i in np.repeat(np.arange(len(count)), count):
+        reduced = info - j[i].T @ j[i]
+        gain = gain_of(symmetric_inverse(reduced + ridge))
+        current = gain[i]
+        if distinct:
+            gain[count > 0] = -np.inf
+        c = int(np.argmax(gain))
+        if gain[c] > current * (1 + 1e-9):
+            count[i] -= 1
+            count[c] += 1
+            info = reduced + j[c].T @ j[c]
+            swapped = True
+    return info, swapped
 
 
 def position_jacobians(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike,
@@ -354,20 +364,9 @@ def g_optimal(blocks: npt.ArrayLike, targets: npt.ArrayLike, budget: int, *,
         a = gr.T @ (gr * np.repeat(mu, r)[:, None])
         info = np.einsum("n,nip,niq->pq", count.astype(float), j, j)
         for _ in range(max_passes):
-            swapped = False
-            for i in np.repeat(np.arange(n), count):
-                reduced = info - j[i].T @ j[i]
-                minv = symmetric_inverse(reduced + ridge)
-                gain = _linear_gain(j, minv, minv @ a @ minv)
-                current = gain[i]
-                if distinct:
-                    gain[count > 0] = -np.inf
-                c = int(np.argmax(gain))
-                if gain[c] > current * (1 + 1e-9):
-                    count[i] -= 1
-                    count[c] += 1
-                    info = reduced + j[c].T @ j[c]
-                    swapped = True
+            info, swapped = _exchange_pass(
+                j, info, count, ridge,
+                lambda minv, a=a: _linear_gain(j, minv, minv @ a @ minv), distinct)
             if not swapped:
                 break
         value, f = worst_of(count)
