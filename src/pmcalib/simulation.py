@@ -34,7 +34,7 @@ class Measurements:
         shown = ", ".join(str(int(i)) for i in self.dropped[:20])
         more = f" and {len(self.dropped) - 20} more" if len(self.dropped) > 20 else ""
         return (f"dropped {len(self.dropped)} {label}(s) the true robot cannot reach "
-                f"(rows {shown}{more})")
+                f"(rows {shown}{more} of the poses given, counting from 0)")
 
 
 def simulate(
