@@ -41,7 +41,7 @@ import numpy.typing as npt
 from pmcalib.errors import CalibrationError, DivergedError, InputError, RankDeficientError
 from pmcalib.linalg import least_squares_step
 from pmcalib.mechanisms import Mechanism, mechanism
-from pmcalib.solver import gauss_newton
+from pmcalib.solver import MAX_ITERATIONS, STEP_TOLERANCE, gauss_newton
 from pmcalib.stats import (
     Z95,
     Identifiability,
@@ -56,9 +56,6 @@ from pmcalib.stats import (
 #: same numbers); False runs the general loop (the tests compare the two).
 FAST_SOLVER = True
 
-#: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖).
-STEP_TOLERANCE = 1e-6
-MAX_ITERATIONS = 20
 FORMULATIONS = ("implicit", "weighted", "explicit")
 DEFAULT_FORMULATION = "weighted"
 LOSSES = ("linear", "huber", "cauchy")

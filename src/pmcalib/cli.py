@@ -225,7 +225,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         io.refuse_overwrite(args.write_robot, args.robot, args.measurements, args.out)
     result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations,
                        **estimator_options(args, robot))
-    std = final_std_errors(result, q, x)
+    std = final_std_errors(result)
     doc = result_document(robot, result, std, measurements=str(args.measurements))
     if len(result.outliers):
         doc["outlier_lines"] = [int(table.lines[i]) for i in result.outliers]

@@ -71,16 +71,9 @@ def result_document(robot: Robot, result: CalibrationResult, std_errors: dict[st
     return doc
 
 
-def final_std_errors(result: CalibrationResult, joints, poses) -> dict[str, float]:
-    """Standard errors of the result: its own where it has them, else from the Jacobian."""
-    own = getattr(result, "std_errors", None)
-    if isinstance(own, dict):
-        return own
-    if getattr(result, "covariance", None) is not None:
-        return dict(zip(result.mechanism.params, map(float, own), strict=True))
-    mech = result.mechanism
-    f, jac = mech.linearize(result.values, joints, poses)
-    return report.std_errors_from_jacobian(jac.reshape(f.size, -1), f.reshape(-1), mech.params)
+def final_std_errors(result: CalibrationResult) -> dict[str, float]:
+    """The result's standard errors by parameter name."""
+    return dict(zip(result.mechanism.params, map(float, result.std_errors), strict=True))
 
 
 def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
@@ -103,7 +96,7 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     result = calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
                        max_iterations=max_iterations, loss=loss, fix=fix,
                        assembly=robot.assembly_arg, **options)
-    std = final_std_errors(result, meas.joints, meas.poses)
+    std = final_std_errors(result)
     val = validate_virtual(robot, result.values, validation_poses(robot, sel.step))
 
     norms = [it.residual_norm for it in result.history] + [result.residual_norm]

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from pmcalib.calibration import CalibrationResult
 from pmcalib.robot import Robot
 from pmcalib.validation import Validation
@@ -234,15 +232,3 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
               "- `result.json`: calibrated parameters, standard errors, iterations, "
               "validation", ""]
     return "\n".join(lines)
-
-
-def std_errors_from_jacobian(jac: np.ndarray, residual: np.ndarray,
-                             names: tuple[str, ...]) -> dict[str, float]:
-    """Standard errors s·sqrt(diag((JᵀJ)⁻¹)), s² = ‖r‖²/(M − P), through the SVD."""
-    m, p = jac.shape
-    scale = np.linalg.norm(jac, axis=0)
-    _, s, vt = np.linalg.svd(jac / scale, full_matrices=False)
-    sigma2 = float(residual @ residual) / max(m - p, 1)
-    cov_scaled = (vt.T / s**2) @ vt
-    se = np.sqrt(sigma2 * np.diag(cov_scaled)) / scale
-    return dict(zip(names, map(float, se), strict=True))

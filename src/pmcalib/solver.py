@@ -46,7 +46,8 @@ from pmcalib.mechanisms import Mechanism, mechanism
 #: generated code's temporaries (a few dozen arrays of CHUNK doubles) stay in cache,
 #: large enough that the Python overhead per chunk is noise.
 CHUNK = 20_000
-#: Defaults of the stopping rule, as in pmcalib.calibration.
+#: Default of the stopping rule.
+#: Stop when ‖Δd‖ <= STEP_TOLERANCE · (STEP_TOLERANCE + ‖d‖); calibrate uses it too.
 STEP_TOLERANCE = 1e-6
 MAX_ITERATIONS = 20
 
