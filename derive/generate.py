@@ -198,20 +198,27 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     # The same numbers laid out for speed (what pmcalib.solver calls): one array with
     # poses along the last axis, the residuals and then only the nonzero partials,
     # each regrouped on its function calls, and one CSE over them and the points.
+    # A numeric factor common to a whole partial (the 2 of d|v|²) is left out of its
+    # row and listed in SPARSE_ROW_SCALE: the solver puts it back in the 0/1 matrix
+    # that picks the normal equations out of M Mᵀ, for free, and the row costs one
+    # array operation less.
     nonzero = [pt for row in partials["params"] for pt in row if not pt.is_zero]
     rows = m + len(nonzero)
+    factored = [codegen.gather(pt.result).as_content_primitive() for pt in nonzero]
     stacked = [(f"_out[{i}]", c.expr) for i, c in enumerate(C)] + [
-        (f"_out[{m + k}]", codegen.gather(pt.result)) for k, pt in enumerate(nonzero)
+        (f"_out[{m + k}]", rest) for k, (_, rest) in enumerate(factored)
     ]
+    row_scale = [1] * m + [factor for factor, _ in factored]
     functions.append(_function(
         "linearize_sparse", args_pqx,
         [f"({rows}, N) residuals f ({m}) stacked over the nonzero entries of "
          f"jacobian_params ({len(nonzero)}).",
          "",
          f"Poses run along the last axis.  Rows 0..{m - 1} are f; then, constraint by",
-         "constraint, df_i/dp_j for j in PARAMS_SPARSITY[i].  One product of this",
-         "array with its transpose holds every term of the Gauss-Newton normal",
-         "equations (pmcalib.solver).", "",
+         "constraint, df_i/dp_j for j in PARAMS_SPARSITY[i], each divided by its",
+         "SPARSE_ROW_SCALE (a constant factor of the whole partial).  One product",
+         "of this array with its transpose holds every term of the Gauss-Newton",
+         "normal equations (pmcalib.solver).", "",
          *shape_doc],
         prelude_pqx,
         codegen.build_shared_body(printer, stacked, steps, params | joints | pose,
@@ -299,6 +306,7 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         "partials": partials,
         "groups": groups,
         "sparsity": sparsity,
+        "row_scale": row_scale,
         "verifications": verifications,
         "angles": [q.name for q in mech.inputs if q.unit == "rad"],
     }

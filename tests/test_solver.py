@@ -38,7 +38,7 @@ def test_normal_equations_step_agrees_with_lstsq_when_well_conditioned():
         step = normal_equations_step(jac.T @ jac, jac.T @ r, NAMES)
         assert step is not None
         np.testing.assert_allclose(step.delta, _lstsq(jac, r), rtol=1e-9, atol=1e-12)
-        assert step.condition_bound >= condition**2 * (1 - 1e-9) / 10  # a bound, loosely
+        np.testing.assert_allclose(step.condition, np.linalg.cond(jac / step.scale)**2, rtol=1e-6)
         np.testing.assert_allclose(step.singular_values,
                                    np.linalg.svd(jac / step.scale, compute_uv=False),
                                    rtol=1e-8)
@@ -99,7 +99,8 @@ def test_linearize_sparse_holds_the_residuals_and_nonzero_partials(mech_name):
     rng = np.random.default_rng(6)
     p, q, x, _ = configurations(mech_name, rng)
     mech = pmcalib.mechanism(mech_name)
-    rows = mech.linearize_sparse(p, q, x)
+    scale = np.asarray(mech.SPARSE_ROW_SCALE, dtype=float)
+    rows = mech.linearize_sparse(p, q, x) * scale[:, None]  # the factors put back
     f, jac = mech.linearize(p, q, x)
     sparsity = mech.PARAMS_SPARSITY
     m = len(mech.constraint_names)
@@ -181,7 +182,7 @@ def test_qr_path_gives_the_cholesky_parameters():
     chol = gauss_newton(robot.mechanism, robot.nominal, meas.joints, meas.poses)
     qr = gauss_newton(robot.mechanism, robot.nominal, meas.joints, meas.poses, chunk=50,
                       condition_limit=0.0)
-    assert set(chol.methods) == {"cholesky"} and set(qr.methods) == {"qr"}
+    assert set(chol.methods) == {"normal"} and set(qr.methods) == {"qr"}
     np.testing.assert_allclose(qr.values, chol.values, rtol=1e-12, atol=1e-10)
     np.testing.assert_allclose(qr.singular_values, chol.singular_values, rtol=1e-8)
 

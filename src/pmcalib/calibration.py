@@ -428,6 +428,29 @@ def _pose_norms(r, cov):
 # --- The solver --------------------------------------------------------------------
 
 
+def _setup(m, formulation, loss, loss_scale, q, x, sx, sq, assembly, free):
+    """The model of one formulation, the free names, residuals per pose, and the
+    robust scale and weights as functions of the residuals."""
+    model = Model(m, formulation, q, x, np.ones(len(m.pose)) if sx is None else sx**2,
+                  None if sq is None or not np.any(sq > 0) else sq**2, assembly)
+    names = tuple(n for n, keep in zip(m.params, free, strict=True) if keep)
+    k = len(m.pose) if formulation == "explicit" else len(m.constraint_names)
+
+    def scale_of(r_, cov_):
+        if loss == "linear":
+            return None
+        if loss_scale is not None:
+            return float(loss_scale)
+        return max(robust_scale(_pose_norms(r_, cov_), k), np.finfo(float).tiny)
+
+    def weights_of(r_, cov_, s_):
+        if s_ is None:
+            return np.ones(len(r_))
+        return _weight(_pose_norms(r_, cov_) / s_, loss)
+
+    return model, names, k, scale_of, weights_of
+
+
 def calibrate(
     mech: str | Mechanism,
     initial: Mapping[str, float] | npt.ArrayLike,
@@ -503,23 +526,6 @@ def calibrate(
         raise InputError(f"the explicit formulation needs as many constraints as pose "
                          f"coordinates; mechanism {m.name} has {len(m.constraint_names)} "
                          f"and {len(m.pose)}")
-    model = Model(m, formulation, q, x, np.ones(len(m.pose)) if sx is None else sx**2,
-                  None if sq is None or not np.any(sq > 0) else sq**2, assembly)
-    names = tuple(n for n, keep in zip(m.params, free, strict=True) if keep)
-    k = len(m.pose) if formulation == "explicit" else len(m.constraint_names)
-
-    def scale_of(r_, cov_):
-        if loss == "linear":
-            return None
-        if loss_scale is not None:
-            return float(loss_scale)
-        return max(robust_scale(_pose_norms(r_, cov_), k), np.finfo(float).tiny)
-
-    def weights_of(r_, cov_, s_):
-        if s_ is None:
-            return np.ones(len(r_))
-        return _weight(_pose_norms(r_, cov_) / s_, loss)
-
     if FAST_SOLVER and formulation == "implicit" and loss == "linear" and not fixed.any() \
             and sx is None and sq is None:
         # normal equations accumulated in chunks of poses: the large-N path
@@ -536,11 +542,15 @@ def calibrate(
                 return CalibrationResult(m, d0, sol.values, history, sol.converged,
                                          sol.stop_reason, sol.residual_norm, len(q),
                                          sol.singular_values, formulation, loss)
+            model, names, k, scale_of, _ = _setup(m, formulation, loss, loss_scale, q, x,
+                                                  sx, sq, assembly, free)
             r, jac, cov = model.evaluate(sol.values)
             return _finish(m, formulation, loss, d0, sol.values, history, sol.converged,
                            sol.stop_reason, r, jac, cov, free, names, k, len(q),
                            sol.singular_values, False, loss_scale, scale_of)
 
+    model, names, k, scale_of, weights_of = _setup(m, formulation, loss, loss_scale, q, x,
+                                                   sx, sq, assembly, free)
     r, jac, cov = model.evaluate(d)
     bad = ~np.isfinite(r).all(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
     if bad.any():

@@ -3,8 +3,8 @@
 Columns of the Jacobian are scaled to unit length (so millimetres and radians
 weigh alike).  Two ways to the step Δ minimising ‖J Δ + r‖:
 
-* :func:`normal_equations_step`, the fast one: Cholesky of the column-scaled
-  normal equations JᵀJ, which are small (parameters × parameters) however many
+* :func:`normal_equations_step`, the fast one: the symmetric eigensolve of the
+  column-scaled normal equations JᵀJ, which are small (parameters × parameters) however many
   poses there are.  Its error grows with the square of the condition number of
   J, so it is used only when a bound on that condition number says it is safe,
   and otherwise it declines (returns None).
@@ -26,8 +26,8 @@ from pmcalib.errors import RankDeficientError
 
 #: Smallest ratio of smallest to largest scaled singular value accepted as full rank.
 RANK_TOLERANCE = 1e-9
-#: Largest bound on the condition number of the column-scaled JᵀJ for which the
-#: Cholesky step is trusted (its relative error is about eps times this: ~2e-8).
+#: Largest condition number of the column-scaled JᵀJ for which the normal-equations
+#: step is trusted (its relative error is about eps times this: ~2e-8).
 #: Above it the step is left to QR/SVD.
 NORMAL_CONDITION_LIMIT = 1e8
 
@@ -102,28 +102,33 @@ def least_squares_step(
 
 @dataclass(frozen=True)
 class NormalStep:
-    """A least-squares step from the normal equations, by Cholesky.
+    """A least-squares step from the normal equations, by one symmetric eigensolve.
 
-    With D = diag(scale) and A = D⁻¹ JᵀJ D⁻¹ = L Lᵀ, ``lower_inverse`` is L⁻¹;
+    With D = diag(scale) and A = D⁻¹ JᵀJ D⁻¹ = V diag(w) Vᵀ (w ascending),
     ``inverse`` is A⁻¹, and the unscaled (JᵀJ)⁻¹ — the covariance of the
     parameters up to the noise variance — is ``inverse / scale / scale[:, None]``.
+    The singular values of the column-scaled J are √w.
     """
 
     delta: npt.NDArray[np.float64]
     scale: npt.NDArray[np.float64]  # column norms of J
-    scaled_normal: npt.NDArray[np.float64] = field(repr=False)  # A
-    lower_inverse: npt.NDArray[np.float64] = field(repr=False)  # L⁻¹
-    condition_bound: float  # P ‖L⁻¹‖_F² >= cond(A)
+    eigenvalues: npt.NDArray[np.float64] = field(repr=False)  # of A, ascending
+    eigenvectors: npt.NDArray[np.float64] = field(repr=False)  # of A, columns
+
+    @property
+    def condition(self) -> float:
+        """cond(A) = cond(scaled J)², exactly."""
+        return float(self.eigenvalues[-1] / self.eigenvalues[0])
 
     @property
     def inverse(self) -> npt.NDArray[np.float64]:
-        return self.lower_inverse.T @ self.lower_inverse
+        v = self.eigenvectors
+        return (v / self.eigenvalues) @ v.T
 
     @property
     def singular_values(self) -> npt.NDArray[np.float64]:
-        """Singular values of the column-scaled J, descending (from the eigenvalues of A)."""
-        eig = np.linalg.eigvalsh(self.scaled_normal)
-        return np.sqrt(np.maximum(eig[::-1], 0.0))
+        """Singular values of the column-scaled J, descending."""
+        return np.sqrt(self.eigenvalues[::-1])
 
 
 def _zero_column(names: Sequence[str], scale: npt.NDArray[np.float64]) -> None:
@@ -143,29 +148,29 @@ def normal_equations_step(
     """Δ minimising ‖J Δ + r‖ from JᵀJ (P, P) and Jᵀr (P,), or None if not safe.
 
     The normal equations are scaled to unit diagonal, A = D⁻¹ JᵀJ D⁻¹, and
-    factored by Cholesky, A = L Lᵀ.  The step is taken only when A is positive
-    definite and P ‖L⁻¹‖_F², an upper bound on its condition number (‖A‖₂ <=
-    trace A = P and ‖A⁻¹‖₂ = ‖L⁻¹‖₂² <= ‖L⁻¹‖_F²), is at most ``condition_limit``;
-    otherwise None is returned and the caller solves by QR/SVD, which also names
-    any parameters the data cannot separate.  A column of J that is all zeros
+    diagonalised, A = V diag(w) Vᵀ; then Δ = -D⁻¹ V diag(1/w) Vᵀ D⁻¹ Jᵀr.  The
+    step is taken only when A is positive definite and its condition number
+    w_max / w_min is at most ``condition_limit``; otherwise None is returned and
+    the caller solves by QR/SVD, which also names any parameters the data cannot
+    separate.  The eigenvalues are the squared singular values of the scaled J,
+    so the caller gets those for nothing.  A column of J that is all zeros
     raises RankDeficientError at once.
     """
     diag = jtj.diagonal()
-    if not diag.min() > 0:
+    if not min(diag.tolist()) > 0:  # a list: cheaper than a reduction at P ~ 10
         if np.isfinite(diag).all():
             _zero_column(names, np.sqrt(np.clip(diag, 0.0, None)))
         return None
     scale = np.sqrt(diag)
-    scaled = jtj / (scale[:, None] * scale)
     try:
-        lower_inv = np.linalg.inv(np.linalg.cholesky(scaled))
+        w, v = np.linalg.eigh(jtj / np.outer(scale, scale))
     except np.linalg.LinAlgError:
         return None
-    bound = len(scale) * float(np.vdot(lower_inv, lower_inv))
-    if not bound <= condition_limit:
+    lo, hi = float(w[0]), float(w[-1])
+    if not (lo > 0 and hi <= condition_limit * lo):
         return None
-    delta = (lower_inv.T @ (lower_inv @ (jtr / scale))) / -scale
-    return NormalStep(delta, scale, scaled, lower_inv, bound)
+    delta = (v @ (((jtr / scale) @ v) / w)) / -scale
+    return NormalStep(delta, scale, w, v)
 
 
 def qr_reduce(

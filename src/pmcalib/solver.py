@@ -8,11 +8,13 @@ depend on the number of poses N:
 so the poses are walked in chunks (``chunk`` poses at a time, CHUNK by default)
 and those sums are accumulated; nothing of size (N, m, P) is ever built.  The
 generated ``linearize_sparse`` gives, per chunk, one array M whose rows are the
-residuals and the nonzero partials; M Mᵀ holds every product the sums need, and
-a fixed 0/1 matrix built once from ``PARAMS_SPARSITY`` picks them out.
+residuals and the nonzero partials (each less a constant factor); M Mᵀ holds
+every product the sums need, and a fixed matrix built once from
+``PARAMS_SPARSITY`` and ``SPARSE_ROW_SCALE`` picks them out and puts the
+factors back.
 
-The step is :func:`pmcalib.linalg.normal_equations_step` (Cholesky of the
-column-scaled JᵀJ) when that is well conditioned; otherwise the iteration is
+The step is :func:`pmcalib.linalg.normal_equations_step` (one symmetric
+eigensolve of the column-scaled JᵀJ) when that is well conditioned; otherwise the iteration is
 redone by a tall-skinny QR of [J | f] over the same chunks and the SVD of its R
 (:func:`pmcalib.linalg.least_squares_step`), which is as accurate as an SVD of
 J itself and names the parameters the data cannot separate.
@@ -36,6 +38,7 @@ import numpy.typing as npt
 from pmcalib.errors import DivergedError, InputError
 from pmcalib.linalg import (
     NORMAL_CONDITION_LIMIT,
+    NormalStep,
     least_squares_step,
     normal_equations_step,
     qr_reduce,
@@ -57,7 +60,9 @@ class Solution:
     """What :func:`gauss_newton` found.
 
     ``history`` holds, per iteration k, (‖f(d_k)‖, ‖Δd_k‖); ``methods`` says how
-    each step was solved ("cholesky" or "qr").
+    each step was solved ("normal" equations or "qr").  ``last_step`` is the
+    last normal-equations step (None if it was solved by QR): its ``inverse`` is
+    (D⁻¹JᵀJD⁻¹)⁻¹ with D = diag(``scale``), the column norms of J, for covariances.
     """
 
     values: npt.NDArray[np.float64]
@@ -67,34 +72,35 @@ class Solution:
     residual_norm: float
     singular_values: npt.NDArray[np.float64] = field(repr=False)
     methods: tuple[str, ...] = ()
-    #: (D⁻¹JᵀJD⁻¹)⁻¹ and D (column norms of J) at the last step, for covariances.
-    scaled_inverse: npt.NDArray[np.float64] | None = field(default=None, repr=False)
-    scale: npt.NDArray[np.float64] | None = field(default=None, repr=False)
+    last_step: NormalStep | None = field(default=None, repr=False)
 
 
 _PICKS: dict[tuple, npt.NDArray[np.float64]] = {}
 
 
-def _pick_matrix(sparsity: Sequence[Sequence[int]], n: int, m: int) -> npt.NDArray[np.float64]:
-    """The 0/1 matrix taking M Mᵀ (flattened) to [JᵀJ (flattened), Jᵀf, fᵀf].
+def _pick_matrix(sparsity: tuple[tuple[int, ...], ...], n: int, m: int,
+                 row_scale: tuple[float, ...] | None = None) -> npt.NDArray[np.float64]:
+    """The matrix taking M Mᵀ (flattened) to [JᵀJ (flattened), Jᵀf, fᵀf].
 
     M is the output of linearize_sparse: rows f_0..f_{m-1}, then one row per
-    (constraint i, parameter j) with j in sparsity[i].  Entry (j, j') of JᵀJ
-    sums the products of the rows (i, j) and (i, j') over constraints i.
+    (constraint i, parameter j) with j in sparsity[i], row k divided by
+    row_scale[k].  Entry (j, j') of JᵀJ sums the products of the rows (i, j)
+    and (i, j') over constraints i, times their two scales.
     """
-    key = (tuple(map(tuple, sparsity)), n, m)
+    key = (sparsity, n, m, row_scale)  # the generated tuples: hashed as they are
     if key not in _PICKS:
         owner = [i for i, cols in enumerate(sparsity) for _ in cols]
         param = [j for cols in sparsity for j in cols]
         rows = m + len(param)
+        c = np.ones(rows) if row_scale is None else np.array(row_scale, dtype=np.float64)
         pick = np.zeros((n * n + n + 1, rows * rows))
         for a, (ia, ja) in enumerate(zip(owner, param, strict=True)):
             for b, (ib, jb) in enumerate(zip(owner, param, strict=True)):
                 if ia == ib:  # partials of the same residual entry
-                    pick[ja * n + jb, (m + a) * rows + (m + b)] += 1.0
-            pick[n * n + ja, (m + a) * rows + ia] += 1.0  # Jᵀf
+                    pick[ja * n + jb, (m + a) * rows + (m + b)] += c[m + a] * c[m + b]
+            pick[n * n + ja, (m + a) * rows + ia] += c[m + a] * c[ia]  # Jᵀf
         for i in range(m):
-            pick[n * n + n, i * rows + i] = 1.0  # fᵀf
+            pick[n * n + n, i * rows + i] = c[i] * c[i]  # fᵀf
         _PICKS[key] = pick
     return _PICKS[key]
 
@@ -121,7 +127,8 @@ class NormalEquations:
         self.n_params = n = len(mech.params)
         self.m = len(mech.constraint_names)
         self._sparse = getattr(mech.module, "linearize_sparse", None)
-        self._pick = _pick_matrix(mech.module.PARAMS_SPARSITY, n, self.m)
+        self._pick = _pick_matrix(mech.module.PARAMS_SPARSITY, n, self.m,
+                                  getattr(mech.module, "SPARSE_ROW_SCALE", None))
         self._rows = self.m + sum(len(c) for c in mech.module.PARAMS_SPARSITY)
 
     def accumulate(self, p: npt.NDArray[np.float64],
@@ -191,7 +198,8 @@ def gauss_newton(
     joints : (N, len(JOINTS)) joint readings
     poses : (N, len(POSE)) measured poses
     chunk : poses per evaluation of the generated code (bounds the memory)
-    condition_limit : largest condition bound of the scaled JᵀJ solved by Cholesky;
+    condition_limit : largest condition number of the scaled JᵀJ solved by the
+        normal equations;
         above it the step is taken by QR/SVD (0 forces QR/SVD throughout)
 
     Raises
@@ -215,7 +223,7 @@ def gauss_newton(
         step = normal_equations_step(jtj, jtf, names, condition_limit)
         if step is not None:
             delta, last = step.delta, step
-            methods.append("cholesky")
+            methods.append("normal")
         else:
             r_j, r_f, _ = normal.qr(d)
             svd_step = least_squares_step(r_j, r_f, names)
@@ -250,7 +258,4 @@ def gauss_newton(
             break
     if last is not None:
         singular = last.singular_values
-    return Solution(
-        d, tuple(history), converged, reason, norm, singular, tuple(methods),
-        None if last is None else last.inverse, None if last is None else last.scale,
-    )
+    return Solution(d, tuple(history), converged, reason, norm, singular, tuple(methods), last)
