@@ -29,7 +29,6 @@ the linear model rather than from one more pass over the poses.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
