@@ -198,9 +198,7 @@ def bench_default(repeats: int) -> None:
         f"{sf.nfev} f evaluations")
     print(f"(1) {len(q)} poses; largest difference between the four solutions: {agree:.2e} "
           f"(mm or rad), {relative:.1e} relative to 1 + |p|.  Scaled gradient ‖Jᵀf‖ at "
-          f"each: {', '.join(f'{k} {gradient(v):.1e}' for k, v in values.items())} "
-          "(scipy's LM accepts a step only if the cost visibly falls, so it stops once the "
-          "cost, ~‖f‖²/2, no longer resolves the minimum; Gauss-Newton goes on to Jᵀf = 0)")
+          f"each: {', '.join(f'{k} {gradient(v):.1e}' for k, v in values.items())}")
     target("(1) all four agree to 1e-8 (relative to 1 + |p|)", relative <= 1e-8,
            f"{relative:.1e} ({agree:.1e} absolute)")
     target("(1) ≥ 2× faster than scipy, analytic J", t_an[1] / t_ours[1] >= 2,
