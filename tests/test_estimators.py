@@ -9,6 +9,7 @@ import pytest
 
 import pmcalib
 from pmcalib.calibration import FORMULATIONS
+from pmcalib.selection import select_uniform
 from pmcalib.study import run_study, study_poses
 
 
@@ -244,3 +245,39 @@ def test_calibrate_command_options(tmp_path, capsys):
     assert main(["calibrate", "--robot", "prrr", "--measurements", str(path), "--out",
                  str(tmp_path / "r2.json"), "--joint-std", "d9=1", "--pose-std", "1"]) == 2
     assert "unknown joint 'd9'" in capsys.readouterr().err
+
+
+def test_pose_std_per_coordinate_and_angles_named(tmp_path, capsys):
+    """--pose-std takes one number in mm, or NAME=STD per coordinate; a pose with an
+    angle (rpr3's phi, rad) refuses a single number, which would weigh mm and rad alike.
+    Given per coordinate, σ is the noise the covariance uses, so the standard errors
+    follow it: doubling every coordinate's noise doubles them."""
+    from pmcalib.cli import main
+
+    robot = pmcalib.load_robot("rpr3")
+    q = select_uniform(robot).joints
+    meas = pmcalib.simulate(robot, q, seed=3)
+    path = tmp_path / "m.csv"
+    names = (*robot.mechanism.joints, *robot.mechanism.pose)
+    rows = "\n".join(",".join(f"{v:.12g}" for v in r)
+                     for r in np.hstack([meas.joints, meas.poses]))
+    path.write_text(",".join(names) + "\n" + rows + "\n")
+
+    def calibrate(std, name):
+        return main(["calibrate", "--robot", "rpr3", "--measurements", str(path), "--out",
+                     str(tmp_path / name), "--pose-std", std])
+
+    assert calibrate("0.05", "bad.json") == 2
+    assert "phi (rad)" in capsys.readouterr().err and not (tmp_path / "bad.json").exists()
+    for bad, message in (("x=0.05,q=1", "unknown pose coordinate 'q'"),
+                         ("x=-1", "non-negative"), ("x=0,y=0,phi=0", "needs noise > 0"),
+                         ("x:0.05", "NAME=STD")):
+        assert calibrate(bad, "bad.json") == 2
+        assert message in capsys.readouterr().err
+    assert calibrate("x=0.05,y=0.05,phi=0.0005", "one.json") == 0
+    assert calibrate("x=0.1,y=0.1,phi=0.001", "two.json") == 0
+    one = json.loads((tmp_path / "one.json").read_text())
+    two = json.loads((tmp_path / "two.json").read_text())
+    assert one["sigma_given"] and two["sigma_given"]
+    for name, se in one["std_errors"].items():
+        assert two["std_errors"][name] == pytest.approx(2 * se, rel=1e-3)

@@ -252,20 +252,37 @@ def estimator_options(args: argparse.Namespace, robot: Robot) -> dict:
     if args.fix:
         options["fix"] = [n.strip() for n in args.fix.split(",") if n.strip()]
     if getattr(args, "pose_std", None) is not None:
-        options["pose_std"] = args.pose_std
+        options["pose_std"] = pose_std_option(robot, args.pose_std)
     if getattr(args, "joint_std", None):
-        values = {}
-        for part in args.joint_std.split(","):
-            name, _, value = part.partition("=")
-            if name.strip() not in mech.joints:
-                raise InputError(f"--joint-std: unknown joint {name.strip()!r} (joints: "
-                                 f"{', '.join(mech.joints)})")
-            try:
-                values[name.strip()] = float(value)
-            except ValueError:
-                raise InputError(f"--joint-std: {part!r} is not NAME=STD") from None
-        options["joint_std"] = values
+        options["joint_std"] = io.named_values("--joint-std", args.joint_std, mech.joints,
+                                            "joint")
     return options
+
+
+def pose_std_option(robot: Robot, text: str) -> dict[str, float] | float:
+    """--pose-std: one SIGMA for every pose coordinate in mm, or NAME=STD per coordinate.
+
+    A single number is refused when the pose has an angle (rpr3's phi, in rad):
+    millimetres and radians do not weigh alike, so the angle's noise must be named.
+    Coordinates left out of NAME=STD are taken as noise-free.
+    """
+    mech = robot.mechanism
+    if "=" in text:
+        values = io.named_values("--pose-std", text, mech.pose, "pose coordinate")
+        if not any(v > 0 for v in values.values()):
+            raise InputError("--pose-std: at least one pose coordinate needs noise > 0")
+        return values
+    try:
+        sigma = _positive_float(text)
+    except argparse.ArgumentTypeError as exc:
+        raise InputError(f"--pose-std: {exc} (give SIGMA, or NAME=STD[,NAME=STD])") from None
+    angles = [n for n in mech.pose if mech.units[n] == "rad"]
+    if angles:
+        example = ",".join(f"{n}={'0.001' if n in angles else text}" for n in mech.pose)
+        raise InputError(f"--pose-std: the pose of {mech.name} has the angle(s) "
+                         f"{', '.join(angles)} (rad), which cannot share a noise in mm; "
+                         f"give each coordinate, e.g. --pose-std {example}")
+    return sigma
 
 
 def _print_uncertainty(result, table: io.Table | None = None) -> None:
@@ -343,9 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
         if full:
             p.add_argument("--loss-scale", type=_positive_float, metavar="S",
                            help="scale of the robust loss (default: estimated robustly)")
-            p.add_argument("--pose-std", type=_positive_float, metavar="SIGMA",
-                           help="pose measurement noise in mm (default: estimated from the "
-                                "residuals)")
+            p.add_argument("--pose-std", metavar="SIGMA|NAME=STD[,NAME=STD]",
+                           help="pose measurement noise: one number in mm for every "
+                                "coordinate, or per coordinate, e.g. x=0.05,y=0.05,"
+                                "phi=0.001 (needed when the pose has an angle); default: "
+                                "estimated from the residuals")
             p.add_argument("--joint-std", metavar="NAME=STD[,NAME=STD]",
                            help="joint reading noise, e.g. d1=0.05,theta2=0.001 (needs "
                                 "--pose-std)")

@@ -198,3 +198,25 @@ class OutputFolder:
 
     def commit(self) -> list[Path]:
         return [atomic_write(self.folder / name, data) for name, data in self.files.items()]
+
+
+def named_values(option: str, text: str, names: tuple[str, ...], kind: str,
+                 ) -> dict[str, float]:
+    """{name: value} from ``NAME=STD[,NAME=STD]``, each name one of ``names``, each
+    value a non-negative number; the error names the option and the bad part."""
+    values: dict[str, float] = {}
+    for part in text.split(","):
+        name, eq, value = (t.strip() for t in part.partition("="))
+        if not eq:
+            raise InputError(f"{option}: {part.strip()!r} is not NAME=STD")
+        if name not in names:
+            raise InputError(f"{option}: unknown {kind} {name!r} ({kind}s: "
+                             f"{', '.join(names)})")
+        try:
+            number = float(value)
+        except ValueError:
+            raise InputError(f"{option}: {part.strip()!r} is not NAME=STD") from None
+        if not (np.isfinite(number) and number >= 0):
+            raise InputError(f"{option}: {name} = {value} must be a non-negative number")
+        values[name] = number
+    return values

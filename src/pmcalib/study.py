@@ -23,6 +23,7 @@ import numpy.typing as npt
 
 from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, LOSSES, calibrate
 from pmcalib.errors import CalibrationError, InputError
+from pmcalib.io import named_values
 from pmcalib.robot import Robot, default_robot, load_robot
 from pmcalib.selection import select_uniform
 from pmcalib.simulation import simulate
@@ -244,17 +245,8 @@ def _joint_noise(text: str | None, robot: Robot) -> Array | None:
     if text is None:
         return None
     names = robot.mechanism.joints
-    out = np.zeros(len(names))
-    for part in text.split(","):
-        name, _, value = part.partition("=")
-        name = name.strip()
-        if name not in names:
-            raise InputError(f"--joint-noise: unknown joint {name!r} (joints: {', '.join(names)})")
-        try:
-            out[names.index(name)] = float(value)
-        except ValueError:
-            raise InputError(f"--joint-noise: {part!r} is not NAME=STD") from None
-    return out
+    values = named_values("--joint-noise", text, names, "joint")
+    return np.array([values.get(n, 0.0) for n in names])
 
 
 def cmd_study(args: argparse.Namespace) -> int:
