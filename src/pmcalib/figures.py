@@ -16,7 +16,7 @@ LINK_STYLES = {
 }
 
 
-def _pyplot():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -25,10 +25,10 @@ def _pyplot():
     return plt
 
 
-def _png(fig) -> bytes:
+def png_bytes(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight", metadata={"Software": None})
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return buf.getvalue()
 
 
@@ -76,7 +76,7 @@ def points_figure(robot: Robot, joints: npt.NDArray[np.float64],
     ``region``, if given, are usable poses of a finer grid, drawn faintly as the
     usable workspace behind the points.
     """
-    plt = _pyplot()
+    plt = pyplot()
     mech = robot.mechanism
     fig, (aj, ac) = plt.subplots(1, 2, figsize=(11, 4.8))
     jn = mech.joints
@@ -108,12 +108,12 @@ def points_figure(robot: Robot, joints: npt.NDArray[np.float64],
     ac.grid(alpha=0.3)
     ac.legend(loc="upper right", fontsize=8)
     fig.suptitle(f"{robot.name}: calibration points", fontsize=12)
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def convergence_figure(residual_norms: list[float], step_norms: list[float]) -> bytes:
     """Figure 2: (a) ‖f‖ per iteration and (b) ‖Δd‖ per iteration, log scale."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
     a.semilogy(range(len(residual_norms)), residual_norms, "o-", color="tab:blue")
     a.set_xlabel("iteration k")
@@ -129,13 +129,13 @@ def convergence_figure(residual_norms: list[float], step_norms: list[float]) -> 
         ax.xaxis.get_major_locator().set_params(integer=True)
     fig.suptitle("Gauss-Newton convergence", fontsize=12)
     fig.tight_layout()
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def error_map_figure(robot: Robot, poses: npt.NDArray[np.float64],
                      before: npt.NDArray[np.float64], after: npt.NDArray[np.float64]) -> bytes:
     """Figure 3: position error over the workspace before and after, one colour scale."""
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.colors import LogNorm
 
     i, j = _planar_axes(robot)
@@ -156,4 +156,4 @@ def error_map_figure(robot: Robot, poses: npt.NDArray[np.float64],
     axes[0].set_ylabel(_label(robot, robot.mechanism.pose[j]))
     fig.colorbar(sc, ax=axes, label="position error [mm] (log scale)", shrink=0.9)
     fig.suptitle("position error at validation poses", fontsize=12)
-    return _png(fig)
+    return png_bytes(fig)

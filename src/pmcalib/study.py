@@ -11,19 +11,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, LOSSES, calibrate
 from pmcalib.errors import CalibrationError, InputError
-from pmcalib.io import named_values
+from pmcalib.io import OutputFolder, named_values
 from pmcalib.robot import Robot, default_robot, load_robot
 from pmcalib.selection import select_uniform
 from pmcalib.simulation import simulate
@@ -185,13 +182,12 @@ def run_study(
                        np.array(estimates), np.array(errors_reported), crb)
 
 
-def figure(results: Sequence[StudyResult], path: str | Path) -> Path:
-    """RMSE over the Cramér–Rao bound and 95% coverage per parameter, one bar per study."""
-    import matplotlib
+def figure(results: Sequence[StudyResult]) -> bytes:
+    """PNG: RMSE over the Cramér–Rao bound and 95% coverage per parameter, one bar per
+    study."""
+    from pmcalib.figures import png_bytes, pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     names = results[0].robot.mechanism.params
     pos = np.arange(len(names))
     width = 0.8 / len(results)
@@ -212,22 +208,7 @@ def figure(results: Sequence[StudyResult], path: str | Path) -> Path:
     fig.suptitle(f"{res.robot.name}: {res.trials} trials, {res.n_poses} poses, "
                  f"σ = {res.noise_std:g} mm")
     fig.tight_layout()
-    out = Path(path)
-    _atomic_write(out, lambda f: fig.savefig(f, format="png", dpi=120))
-    plt.close(fig)
-    return out
-
-
-def _atomic_write(path: Path, write: Callable, binary: bool = True) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb" if binary else "w") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    return png_bytes(fig)
 
 
 # --- Command line --------------------------------------------------------------------
@@ -267,11 +248,11 @@ def cmd_study(args: argparse.Namespace) -> int:
               f"{res.trials} trials calibrated, {res.n_poses} poses, σ = {res.noise_std:g}")
         print(res.table())
     if args.out:
-        out = Path(args.out)
-        data = json.dumps([r.as_dict() for r in results], indent=2) + "\n"
-        _atomic_write(out / "study.json", lambda fh: fh.write(data), binary=False)
-        figure(results, out / "study.png")
-        print(f"\nwrote {out / 'study.json'} and {out / 'study.png'}")
+        out = OutputFolder(args.out)
+        out.add("study.json", json.dumps([r.as_dict() for r in results], indent=2) + "\n")
+        out.add("study.png", figure(results))
+        out.commit()
+        print(f"\nwrote {out.folder / 'study.json'} and {out.folder / 'study.png'}")
     return 0
 
 
