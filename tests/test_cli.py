@@ -82,9 +82,25 @@ def test_select_simulate_calibrate_validate_by_hand(tmp_path):
                  str(stats)]) == 0
     v = json.loads(stats.read_text())
     assert v["after"]["rms"] < v["before"]["rms"] / 10
-    # a real robot validates against held-out measurements
+    # a real robot validates against held-out measurements, and is told the error the
+    # measurement noise alone gives: there σ√2 (two mm coordinates), a floor the
+    # calibrated error sits just above, while the nominal one is far beyond it
+    held = tmp_path / "held.csv"
+    assert main(["simulate", "--robot", str(robot), "--points", str(points), "--out",
+                 str(held), "--seed", "4"]) == 0
     assert main(["validate", "--robot", str(robot), "--result", str(result),
-                 "--measurements", str(meas)]) == 0
+                 "--measurements", str(held), "--out", str(stats)]) == 0
+    v = json.loads(stats.read_text())
+    assert v["noise_floor_rms"] == pytest.approx(doc["sigma"] * np.sqrt(2))
+    assert 0.9 * v["noise_floor_rms"] < v["after"]["rms"] < 1.3 * v["noise_floor_rms"]
+    assert v["before"]["rms"] > 10 * v["noise_floor_rms"]
+    given = tmp_path / "given.json"
+    assert main(["calibrate", "--robot", str(robot), "--measurements", str(meas), "--out",
+                 str(given), "--pose-std", "0.05"]) == 0
+    assert json.loads(given.read_text())["pose_std"] == {"x": 0.05, "y": 0.05}
+    assert main(["validate", "--robot", str(robot), "--result", str(given),
+                 "--measurements", str(held), "--out", str(stats)]) == 0
+    assert json.loads(stats.read_text())["noise_floor_rms"] == pytest.approx(0.05 * np.sqrt(2))
 
 
 def test_step_fixes_the_grid(tmp_path):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 from pathlib import Path
 
@@ -223,10 +224,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     q, x = table.stack(mech.joints), table.stack(mech.pose)
     if args.write_robot:
         io.refuse_overwrite(args.write_robot, args.robot, args.measurements, args.out)
+    options = estimator_options(args, robot)
     result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations,
-                       **estimator_options(args, robot))
+                       **options)
     std = final_std_errors(result)
     doc = result_document(robot, result, std, measurements=str(args.measurements))
+    if "pose_std" in options:  # the noise it was told, per coordinate (validate uses it)
+        given = options["pose_std"]
+        doc["pose_std"] = {n: float(given.get(n, 0.0) if isinstance(given, dict) else given)
+                           for n in mech.pose}
     if len(result.outliers):
         doc["outlier_lines"] = [int(table.lines[i]) for i in result.outliers]
     io.atomic_write(args.out, io.format_json(doc))
@@ -301,6 +307,24 @@ def _print_uncertainty(result, table: io.Table | None = None) -> None:
               + ("" if result.loss != "linear" else "; consider --loss huber or cauchy"))
 
 
+def noise_floor(robot: Robot, doc: dict) -> tuple[float, str] | None:
+    """RMS position error that the measurement noise alone gives on held-out poses:
+    √(Σ σ_i²) over the pose coordinates in mm, with σ as the calibration was told it
+    (result ``pose_std``) or estimated it (``sigma``, mm per coordinate); None if the
+    result says neither."""
+    mech = robot.mechanism
+    mm = [n for n in mech.pose if mech.units[n] == "mm"]
+    given = doc.get("pose_std")
+    if isinstance(given, dict) and all(isinstance(given.get(n), (int, float)) for n in mm):
+        return (math.sqrt(sum(float(given[n]) ** 2 for n in mm)),
+                "the pose noise the calibration was given")
+    sigma = doc.get("sigma")
+    if not doc.get("sigma_given") and isinstance(sigma, (int, float)) and sigma > 0:
+        return (float(sigma) * math.sqrt(len(mm)),
+                f"σ = {sigma:.3g} mm per coordinate, estimated by the calibration")
+    return None
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     from pmcalib.validation import validate_measured, validate_virtual, validation_poses
 
@@ -326,9 +350,17 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(v)))
     print(f"\n{v.method} at {v.before_stats.n} poses: RMS {v.before_stats.rms:.4f} mm "
           f"(nominal) -> {v.after_stats.rms:.4f} mm (calibrated)")
+    stats = v.as_dict()
+    if args.measurements:
+        floor = noise_floor(robot, doc)
+        if floor is not None:
+            rms, how = floor
+            stats["noise_floor_rms"] = rms
+            print(f"the measurement noise alone gives an RMS of about {rms:.4f} mm ({how}); "
+                  "what is above it is model error and the calibration's own uncertainty")
     if args.out:
         io.refuse_overwrite(args.out, args.robot, args.result, args.measurements)
-        io.atomic_write(args.out, io.format_json(v.as_dict()))
+        io.atomic_write(args.out, io.format_json(stats))
     return 0
 
 
