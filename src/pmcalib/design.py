@@ -151,6 +151,19 @@ def information_blocks(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike
     return jac[:, :, ~fixed_mask(mech, fix)]
 
 
+def _block_products(a: Array, b: Array) -> Array:
+    """(n, k, k) products a[i] b[i]ᵀ of (n, k, P) stacks of small blocks.
+
+    One row-wise dot product per entry: for k of 1–3 that is several times faster
+    than np.matmul over n tiny matrices."""
+    n, k, _ = a.shape
+    out = np.empty((n, k, k))
+    for r in range(k):
+        for c in range(k):
+            out[:, r, c] = np.einsum("np,np->n", a[:, r], b[:, c])
+    return out
+
+
 def _gain(blocks: Array, minv: Array) -> Array:
     """det(I + Jᵢ M⁻¹ Jᵢᵀ) for every block Jᵢ (k, P), through one matrix product."""
     n, k, p = blocks.shape
@@ -159,7 +172,7 @@ def _gain(blocks: Array, minv: Array) -> Array:
     y = (blocks.reshape(n * k, p) @ root).reshape(n, k, p)
     if k == 1:
         return 1.0 + np.einsum("nip,nip->n", y, y)
-    s = np.matmul(y, y.transpose(0, 2, 1))
+    s = _block_products(y, y)
     if k == 2:
         return (1 + s[:, 0, 0]) * (1 + s[:, 1, 1]) - s[:, 0, 1] * s[:, 1, 0]
     return np.linalg.det(np.eye(k) + s)
@@ -277,30 +290,33 @@ def minimax_design(blocks: npt.ArrayLike, targets: npt.ArrayLike, *, iterations:
     j = np.asarray(blocks, dtype=np.float64)
     g = np.asarray(targets, dtype=np.float64)
     n, k, p = j.shape
-    r = g.shape[1]
-    jr, gr = j.reshape(n * k, p), g.reshape(-1, p)
+    # Everything the iterations need is linear in each pose's Gram matrix JᵢᵀJᵢ
+    # (M(ξ) = Σ ξᵢ JᵢᵀJᵢ, tr(Jᵢ B Jᵢᵀ) = ⟨JᵢᵀJᵢ, B⟩), so they are formed once,
+    # flattened, and each iteration is a few matrix-vector products.
+    gram_j = np.einsum("nkp,nkq->npq", j, j).reshape(n, p * p)
+    gram_g = np.einsum("nrp,nrq->npq", g, g).reshape(len(g), p * p)
     xi = np.full(n, 1.0 / n)
 
     def info(weights: Array) -> Array:
-        return jr.T @ (jr * np.repeat(weights, k)[:, None])
+        return (weights @ gram_j).reshape(p, p)
 
     for _ in range(100):  # D-optimal start (multiplicative algorithm)
-        d = _variances(jr, k, symmetric_inverse(info(xi)))
+        d = gram_j @ symmetric_inverse(info(xi)).reshape(-1)
         xi *= d / p
         xi /= xi.sum()
     best, best_xi, best_mu, lower = np.inf, xi, None, 0.0
     for it in range(iterations):
         minv = symmetric_inverse(info(xi))
-        f = _variances(gr, r, minv)
+        f = gram_g @ minv.reshape(-1)
         worst = float(f.max())
         temp = 0.05 * 0.02 ** (it / max(iterations - 1, 1)) * worst  # annealed soft maximum
         mu = np.exp((f - worst) / temp)
         mu /= mu.sum()
         if worst < best:
             best, best_xi, best_mu = worst, xi.copy(), mu
-        a = gr.T @ (gr * np.repeat(mu, r)[:, None])
+        a = (mu @ gram_g).reshape(p, p)
         b = minv @ a @ minv
-        d = _variances(jr, k, b)
+        d = gram_j @ b.reshape(-1)
         phi = float(np.sum(a * minv))
         lower = max(lower, phi**2 / float(d.max()))
         xi = xi * np.sqrt(np.clip(d, 0, None) / phi)
@@ -313,9 +329,8 @@ def _linear_gain(blocks: Array, minv: Array, b: Array, sign: float = 1.0) -> Arr
     lowers (+) or raises (−) tr(A M⁻¹), with B = M⁻¹ A M⁻¹ (Woodbury)."""
     n, k, p = blocks.shape
     flat = blocks.reshape(n * k, p)
-    bt = blocks.transpose(0, 2, 1)
-    s = np.matmul((flat @ minv).reshape(n, k, p), bt)
-    t = np.matmul((flat @ b).reshape(n, k, p), bt)
+    s = _block_products((flat @ minv).reshape(n, k, p), blocks)
+    t = _block_products((flat @ b).reshape(n, k, p), blocks)
     if k == 1:
         return t[:, 0, 0] / (1 + sign * s[:, 0, 0])
     if k == 2:  # (I ± S)⁻¹ in closed form
