@@ -42,6 +42,52 @@ def test_recovers_true_parameters_from_noisy_data():
     assert result.parameters["l21"] == result.values[0]
 
 
+def test_a_measurement_frame_moved_in_the_plane_moves_only_the_base():
+    """A real measuring device has its own frame.  A planar rigid motion of it
+    (rotation α, translation t) is absorbed by the base: P1, P2 move with the frame,
+    γ1 and γ2 gain α, the link lengths stay; the fit is exactly as good (README)."""
+    robot, q = _default_poses()
+    meas = pmcalib.simulate(robot, q, noise_std=0.05, seed=5)
+    mech = robot.mechanism
+    base = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses)
+    a, t = 0.03, np.array([2.0, -1.5])
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    moved = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses @ rot.T + t)
+    b, m = base.parameters, moved.parameters
+    assert moved.converged
+    assert moved.residual_norm == pytest.approx(base.residual_norm, rel=1e-8)
+    for name in ("l21", "l22", "l12"):
+        assert m[name] == pytest.approx(b[name], abs=1e-7)
+    for name in ("gamma1", "gamma2"):
+        assert m[name] == pytest.approx(b[name] + a, abs=1e-9)
+    for point in ("P1", "P2"):
+        np.testing.assert_allclose([m[point + "x"], m[point + "y"]],
+                                   rot @ [b[point + "x"], b[point + "y"]] + t, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", ["prrr", "fivebar", "rpr3"])
+def test_every_builtin_mechanism_absorbs_a_moved_measurement_frame(name):
+    """The same on every built-in mechanism: its base points and joint offsets are
+    parameters, so the fit in a rotated and shifted device frame (an orientation
+    coordinate gains α too) is exactly as good as in the robot's own."""
+    from pmcalib.selection import select_uniform
+
+    robot = pmcalib.load_robot(name)
+    mech = robot.mechanism
+    meas = pmcalib.simulate(robot, select_uniform(robot).joints, seed=6)
+    angle = np.array([mech.units[n] == "rad" for n in mech.pose])
+    std = np.where(angle, 0.0005, 0.05)
+    base = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses, pose_std=std)
+    a, t = 0.03, np.array([2.0, -1.5])
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    x = meas.poses.copy()
+    x[:, ~angle] = meas.poses[:, ~angle] @ rot.T + t
+    x[:, angle] += a
+    moved = pmcalib.calibrate(mech, robot.nominal, meas.joints, x, pose_std=std)
+    assert moved.converged
+    assert moved.residual_norm == pytest.approx(base.residual_norm, rel=1e-7)
+
+
 def test_simulate_drops_unreachable_poses_and_reports_them():
     robot, q = _default_poses()
     meas = pmcalib.simulate(robot, q, seed=0)
