@@ -132,6 +132,8 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
     blocks = design.information_blocks(robot, cand.joints, cand.poses,
                                        formulation=args.formulation)
     usable = design.workspace(robot, margin=args.margin)
+    print(f"choosing {budget} {strategy} poses from {len(cand)} candidates (this takes a "
+          "few seconds) …", file=sys.stderr, flush=True)
     if strategy == "d-optimal":
         idx = design.d_optimal(blocks, budget, distinct=not args.replicates)
         what = f"maximising det(JᵀJ) of the {args.formulation} formulation"
