@@ -268,3 +268,49 @@ def test_run_every_builtin_robot(tmp_path, name):
     assert doc["validation"]["after"]["rms"] < robot.noise_std
     assert doc["validation"]["after"]["rms"] < doc["validation"]["before"]["rms"] / 5
     assert (out / "fig1_points.png").read_bytes().startswith(PNG)
+
+
+def test_calibrate_report_for_a_real_robot(tmp_path, capsys):
+    """calibrate --held-out --report: a real robot (no [true] section) gets the report
+    `run` writes, its validation on the held-out measurements with the noise floor;
+    the report is drawn before anything is written, so a bad held-out file leaves
+    nothing behind, and the report never replaces an input."""
+    virtual = _robot_file(tmp_path)
+    real = _robot_file(tmp_path, ROBOT_TEXT.split("[true]")[0] + "[joint_limits]"
+                       + ROBOT_TEXT.split("[joint_limits]")[1], "real.toml")
+    assert pmcalib.load_robot(real).true is None
+    points, meas, held = tmp_path / "p.csv", tmp_path / "m.csv", tmp_path / "h.csv"
+    assert main(["select", "--robot", str(virtual), "--out", str(points), "--budget", "80"]) == 0
+    for out, seed in ((meas, "1"), (held, "2")):
+        assert main(["simulate", "--robot", str(virtual), "--points", str(points), "--out",
+                     str(out), "--seed", seed]) == 0
+    result, rep = tmp_path / "r.json", tmp_path / "report"
+    assert main(["calibrate", "--robot", str(real), "--measurements", str(meas),
+                 "--held-out", str(held), "--out", str(result), "--report", str(rep)]) == 0
+    doc = json.loads(result.read_text())
+    v = doc["validation"]
+    assert v["after"]["rms"] < v["before"]["rms"] / 10
+    assert 0.9 * v["noise_floor_rms"] < v["after"]["rms"] < 1.3 * v["noise_floor_rms"]
+    names = sorted(p.name for p in rep.iterdir())
+    assert names == ["fig1_points.png", "fig2_convergence.png", "fig3_error_map.png",
+                     "fig4_position_std.png", "report.md"]
+    text = (rep / "report.md").read_text()
+    assert "held-out measured poses" in text and "measurement noise alone" in text
+    assert f"{v['after']['rms']:.4f}" in text and "true" not in text.split("## Files")[0]
+    for png in names[:-1]:
+        assert (rep / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a bad held-out file: exit 2, and neither the result nor the report is written
+    bad = tmp_path / "bad.csv"
+    bad.write_text("d1,theta2,x\n1,2,3\n")
+    r2, rep2 = tmp_path / "r2.json", tmp_path / "report2"
+    assert main(["calibrate", "--robot", str(real), "--measurements", str(meas),
+                 "--held-out", str(bad), "--out", str(r2), "--report", str(rep2)]) == 2
+    assert "bad.csv" in capsys.readouterr().err
+    assert not r2.exists() and not rep2.exists()
+    # the report folder holding an input named like a report file is refused
+    clash = tmp_path / "clash"
+    clash.mkdir()
+    (clash / "report.md").write_text(meas.read_text())
+    assert main(["calibrate", "--robot", str(real), "--measurements", str(clash / "report.md"),
+                 "--out", str(r2), "--report", str(clash)]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import math
 import sys
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from pmcalib.calibration import (
     parameter_vector,
 )
 from pmcalib.errors import InputError, PmcalibError
+from pmcalib.experiment import REPORT_FIGURES
 from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
 from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, select_uniform
 from pmcalib.simulation import simulate
@@ -217,15 +217,21 @@ def read_measurements(robot: Robot, path: str) -> io.Table:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import final_std_errors, result_document
+    from pmcalib.experiment import calibration_report, final_std_errors, result_document
+    from pmcalib.validation import noise_floor, validate_measured
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
-    io.refuse_overwrite(args.out, args.robot, args.measurements)
+    inputs = (args.robot, args.measurements, args.held_out)
+    io.refuse_overwrite(args.out, *inputs)
+    if args.write_robot:
+        io.refuse_overwrite(args.write_robot, *inputs, args.out)
+    if args.report:
+        for name in ("report.md", *REPORT_FIGURES.values()):
+            io.refuse_overwrite(Path(args.report) / name, *inputs, args.out, args.write_robot)
     table = read_measurements(robot, args.measurements)
     q, x = table.stack(mech.joints), table.stack(mech.pose)
-    if args.write_robot:
-        io.refuse_overwrite(args.write_robot, args.robot, args.measurements, args.out)
+    held = read_measurements(robot, args.held_out) if args.held_out else None
     options = estimator_options(args, robot)
     result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations,
                        **options)
@@ -237,10 +243,39 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                            for n in mech.pose}
     if len(result.outliers):
         doc["outlier_lines"] = [int(table.lines[i]) for i in result.outliers]
+    validation, floor = None, None
+    if held is not None:
+        validation = validate_measured(robot, result.values, held.stack(mech.joints),
+                                       held.stack(mech.pose))
+        floor = noise_floor(robot, doc)
+        doc["validation"] = {**validation.as_dict(), "held_out": str(args.held_out)}
+        if floor is not None:
+            doc["validation"]["noise_floor_rms"] = floor[0]
+    report_files = None
+    if args.report:  # everything is drawn before anything is written
+        report_files = calibration_report(
+            robot, result, std, q, x, measurements=str(args.measurements),
+            result_file=str(args.out), validation=validation, held_out=args.held_out,
+            floor=floor, outlier_lines=doc.get("outlier_lines", []))
     io.atomic_write(args.out, io.format_json(doc))
     _print_calibration(robot, result, std)
     _print_uncertainty(result, table)
+    if validation is not None:
+        print()
+        print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(validation)))
+        print(f"\nheld-out measurements ({args.held_out}, {validation.before_stats.n} poses): "
+              f"RMS {validation.before_stats.rms:.4f} mm (nominal) -> "
+              f"{validation.after_stats.rms:.4f} mm (calibrated)"
+              + (f"; the measurement noise alone gives about {floor[0]:.4f} mm"
+                 if floor is not None else ""))
     print(f"\nresult -> {args.out}")
+    if report_files is not None:
+        folder = io.OutputFolder(args.report)
+        for name, data in report_files.items():
+            folder.add(name, data)
+        folder.commit()
+        print(f"report -> {Path(args.report) / 'report.md'} (and "
+              f"{', '.join(n for n in report_files if n != 'report.md')})")
     if args.write_robot:
         from pmcalib.calibration import write_robot
 
@@ -309,26 +344,13 @@ def _print_uncertainty(result, table: io.Table | None = None) -> None:
               + ("" if result.loss != "linear" else "; consider --loss huber or cauchy"))
 
 
-def noise_floor(robot: Robot, doc: dict) -> tuple[float, str] | None:
-    """RMS position error that the measurement noise alone gives on held-out poses:
-    √(Σ σ_i²) over the pose coordinates in mm, with σ as the calibration was told it
-    (result ``pose_std``) or estimated it (``sigma``, mm per coordinate); None if the
-    result says neither."""
-    mech = robot.mechanism
-    mm = [n for n in mech.pose if mech.units[n] == "mm"]
-    given = doc.get("pose_std")
-    if isinstance(given, dict) and all(isinstance(given.get(n), (int, float)) for n in mm):
-        return (math.sqrt(sum(float(given[n]) ** 2 for n in mm)),
-                "the pose noise the calibration was given")
-    sigma = doc.get("sigma")
-    if not doc.get("sigma_given") and isinstance(sigma, (int, float)) and sigma > 0:
-        return (float(sigma) * math.sqrt(len(mm)),
-                f"σ = {sigma:.3g} mm per coordinate, estimated by the calibration")
-    return None
-
-
 def cmd_validate(args: argparse.Namespace) -> int:
-    from pmcalib.validation import validate_measured, validate_virtual, validation_poses
+    from pmcalib.validation import (
+        noise_floor,
+        validate_measured,
+        validate_virtual,
+        validation_poses,
+    )
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
@@ -473,6 +495,11 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", required=True, metavar="FILE", help="result JSON to write")
     cal.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
     estimator_args(cal, full=True)
+    cal.add_argument("--held-out", metavar="FILE",
+                     help="measurements not used to calibrate: the position error before "
+                          "and after at them goes into result.json and the report")
+    cal.add_argument("--report", metavar="DIR",
+                     help="also write report.md and its figures into this folder")
     cal.add_argument("--write-robot", metavar="FILE",
                      help="also write a robot file whose [nominal] values are the calibrated "
                           "ones (never over an input)")

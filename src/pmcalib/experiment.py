@@ -20,6 +20,75 @@ from pmcalib.selection import (
 from pmcalib.simulation import Measurements, simulate
 from pmcalib.validation import Validation, validate_virtual, validation_poses
 
+#: The figures of a report, by what they show.
+REPORT_FIGURES = {"points": "fig1_points.png", "convergence": "fig2_convergence.png",
+                  "error_map": "fig3_error_map.png", "position_std": "fig4_position_std.png"}
+
+
+def _figures(robot: Robot, result: CalibrationResult, joints, poses, measured, step,
+             region, validation: Validation | None) -> dict[str, bytes]:
+    """The report's figures (PNG bytes by REPORT_FIGURES key): the calibration points,
+    the convergence, the error map if there is a validation, and the predicted
+    position standard error over a planar workspace."""
+    norms = [it.residual_norm for it in result.history] + [result.residual_norm]
+    steps = [it.step_norm for it in result.history]
+    out = {"points": figures.points_figure(robot, joints, poses, step, region),
+           "convergence": figures.convergence_figure(norms, steps)}
+    if validation is not None:
+        out["error_map"] = figures.error_map_figure(robot, validation.poses,
+                                                    validation.before, validation.after)
+    if len(robot.mechanism.pose) == 2 and result.covariance is not None:
+        from pmcalib.design import figure_position_map
+
+        out["position_std"] = figure_position_map(robot, result.covariance, poses=measured)
+    return out
+
+
+def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, float],
+                       joints, poses, *, measurements: str, result_file: str,
+                       validation: Validation | None = None, held_out: str | None = None,
+                       floor: tuple[float, str] | None = None,
+                       outlier_lines: list[int] | None = None) -> dict[str, str | bytes]:
+    """report.md and its figures for ``pmcalib calibrate --report``: a calibration from
+    measurements (a real robot's, or any), validated on held-out ones if given."""
+    region, _, _ = usable(robot, grid(robot, _region_step(robot)), DEFAULT_MARGIN)
+    pngs = _figures(robot, result, joints, poses, poses, None, region, validation)
+    selection = {"text": f"The calibration used the {len(joints)} measured poses of "
+                         f"`{measurements}` (the joints as read, the poses as measured)."}
+    text = (f"The covariance of the estimate uses σ = {result.sigma:.3g} "
+            f"({'given' if result.sigma_given else 'estimated from the residuals'}).")
+    if outlier_lines:
+        shown = ", ".join(map(str, outlier_lines[:20]))
+        text += (f" {len(outlier_lines)} pose(s) look like outliers (lines {shown}"
+                 f"{' …' if len(outlier_lines) > 20 else ''} of `{measurements}`).")
+    note = ""
+    if floor is not None:
+        note = (f"The measurement noise alone gives an RMS of about {floor[0]:.4f} mm "
+                f"({floor[1]}): a perfect calibration would not go below it; what is "
+                "above it is model error and the calibration's own uncertainty.")
+    files = [(result_file, "calibrated parameters, standard errors, iterations"
+              + (", validation" if validation is not None else "")),
+             (measurements, "the measurements calibrated from")]
+    if held_out:
+        files.append((held_out, "the held-out measurements validated on"))
+    md = report.report_markdown(
+        robot, result, std_errors=std, selection=selection, measurement={"text": text},
+        validation=validation, figures={k: REPORT_FIGURES[k] for k in pngs},
+        uncertainty=report.uncertainty_markdown(robot, result),
+        validation_where=f"held-out measured poses (`{held_out}`)", validation_note=note,
+        files=tuple(files))
+    out: dict[str, str | bytes] = {"report.md": md}
+    out.update({REPORT_FIGURES[k]: data for k, data in pngs.items()})
+    return out
+
+
+def _region_step(robot: Robot) -> float:
+    """A grid step giving about 100 poses along each mm coordinate of the workspace."""
+    mech = robot.mechanism
+    spans = [hi - lo for (lo, hi), n in zip(robot.workspace, mech.pose, strict=True)
+             if mech.units[n] == "mm"]
+    return float(np.mean(spans)) / 100
+
 
 def points_csv(robot: Robot, sel: Selection) -> str:
     mech = robot.mechanism
@@ -99,23 +168,11 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     std = final_std_errors(result)
     val = validate_virtual(robot, result.values, validation_poses(robot, sel.step))
 
-    norms = [it.residual_norm for it in result.history] + [result.residual_norm]
-    steps = [it.step_norm for it in result.history]
-    pngs = {"points": "fig1_points.png", "convergence": "fig2_convergence.png",
-            "error_map": "fig3_error_map.png", "position_std": "fig4_position_std.png"}
     region, _, _ = usable(robot, grid(robot, sel.step / 3), margin)
-    folder.add(pngs["points"], figures.points_figure(robot, sel.joints, sel.poses, sel.step,
-                                                     region))
-    folder.add(pngs["convergence"], figures.convergence_figure(norms, steps))
-    folder.add(pngs["error_map"], figures.error_map_figure(robot, val.poses, val.before,
-                                                           val.after))
-    if len(robot.mechanism.pose) == 2:  # a map over a planar workspace
-        from pmcalib.design import figure_position_map
-
-        folder.add(pngs["position_std"], figure_position_map(robot, result.covariance,
-                                                             poses=meas.poses))
-    else:
-        del pngs["position_std"]
+    pngs = _figures(robot, result, sel.joints, sel.poses, meas.poses, sel.step, region, val)
+    for key, data in pngs.items():
+        folder.add(REPORT_FIGURES[key], data)
+    pngs = {key: REPORT_FIGURES[key] for key in pngs}
     folder.add("points.csv", points_csv(robot, sel))
     folder.add("measurements.csv", measurements_csv(robot, meas, note))
     doc = result_document(

@@ -170,10 +170,28 @@ def validation_rows(validation: Validation) -> list[list[str]]:
 VALIDATION_HEADER = ["position error [mm]", "nominal", "calibrated"]
 
 
+#: The files `pmcalib run` writes beside its report.
+RUN_FILES = (
+    ("points.csv", "the selected calibration poses (joints from the analytic inverse "
+                   "kinematics at the nominal parameters, and the grid pose)"),
+    ("measurements.csv", "joint readings and measured poses used to calibrate"),
+    ("result.json", "calibrated parameters, standard errors, iterations, validation"),
+)
+
+
 def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict | None,
                     selection: dict, measurement: dict, validation: Validation | None,
-                    figures: dict[str, str], uncertainty: str | None = None) -> str:
-    """report.md: the outcome of a run, readable on its own."""
+                    figures: dict[str, str], uncertainty: str | None = None,
+                    validation_where: str = "poses of the workspace grid offset by half a "
+                                            "step",
+                    validation_note: str = "",
+                    files: tuple[tuple[str, str], ...] = RUN_FILES) -> str:
+    """report.md: the outcome of a calibration, readable on its own.
+
+    ``validation_where`` says which poses the validation used, ``validation_note``
+    adds a sentence after its table (the noise floor of measured validation);
+    ``files`` lists (name, what) of the files that go with the report.
+    """
     mech = robot.mechanism
     lines = [f"# Calibration report: {robot.name}", ""]
     verdict = "converged" if result.converged else "did NOT converge"
@@ -219,16 +237,18 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
         lines += ["", f"![convergence]({figures['convergence']})"]
     if validation is not None:
         lines += ["", "## Validation", ""]
-        lines.append(f"Method: {validation.method}, at {validation.before_stats.n} poses of "
-                     "the workspace grid offset by half a step.")
+        lines.append(f"Method: {validation.method}, at {validation.before_stats.n} "
+                     f"{validation_where}.")
         lines.append("")
         lines.append(markdown_table(VALIDATION_HEADER, validation_rows(validation)))
+        if validation_note:
+            lines += ["", validation_note]
         if "error_map" in figures:
             lines += ["", f"![position error map]({figures['error_map']})"]
-    lines += ["", "## Files", "",
-              "- `points.csv`: the selected calibration poses (joints from the analytic "
-              "inverse kinematics at the nominal parameters, and the grid pose)",
-              "- `measurements.csv`: joint readings and measured poses used to calibrate",
-              "- `result.json`: calibrated parameters, standard errors, iterations, "
-              "validation", ""]
+    lines += ["", "## Files", ""]
+    if files is not RUN_FILES:
+        lines += ["The files this report comes from (paths as given on the command line):",
+                  ""]
+    lines += [f"- `{name}`: {what}" for name, what in files]
+    lines.append("")
     return "\n".join(lines)

@@ -11,6 +11,7 @@ between the pose predicted from the joints, FK(p̂, q), and the measured one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,3 +119,21 @@ def validate_measured(robot: Robot, calibrated: npt.ArrayLike, joints: npt.Array
     if not ok.any():
         raise InputError("no held-out measurement can be predicted by forward kinematics")
     return Validation("measured: |FK(p, q) - X_measured|", x[ok], before[ok], after[ok])
+
+
+def noise_floor(robot: Robot, doc: dict) -> tuple[float, str] | None:
+    """RMS position error that the measurement noise alone gives on held-out poses:
+    √(Σ σ_i²) over the pose coordinates in mm, with σ as the calibration was told it
+    (result ``pose_std``) or estimated it (``sigma``, mm per coordinate); None if the
+    result says neither."""
+    mech = robot.mechanism
+    mm = [n for n in mech.pose if mech.units[n] == "mm"]
+    given = doc.get("pose_std")
+    if isinstance(given, dict) and all(isinstance(given.get(n), (int, float)) for n in mm):
+        return (math.sqrt(sum(float(given[n]) ** 2 for n in mm)),
+                "the pose noise the calibration was given")
+    sigma = doc.get("sigma")
+    if not doc.get("sigma_given") and isinstance(sigma, (int, float)) and sigma > 0:
+        return (float(sigma) * math.sqrt(len(mm)),
+                f"σ = {sigma:.3g} mm per coordinate, estimated by the calibration")
+    return None
