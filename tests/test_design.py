@@ -146,6 +146,40 @@ def test_select_command_d_optimal(tmp_path, capsys):
                  "--strategy", "d-optimal", "--step", "10"]) == 2
 
 
+def test_select_tolerance_sets_the_guard(tmp_path, capsys):
+    """--tolerance MM,RAD is the box the poses must be reachable in; 0 turns the guard
+    off (the poses go to the nominal robot's very edge, where this true robot, up to
+    0.8 mm / 0.02 rad off, misses some), and bad values are named."""
+    from pmcalib.cli import main
+
+    robot = pmcalib.default_robot()
+
+    def select(tol, name):
+        out = tmp_path / name
+        code = main(["select", "--robot", "prrr", "--out", str(out), "--strategy",
+                     "d-optimal", "--budget", "20", f"--tolerance={tol}"])
+        return code, out
+
+    code, off = select("0", "off.csv")
+    assert code == 0 and "no reachability guard" in off.read_text()
+    code, wide = select("1,0.02", "wide.csv")
+    assert code == 0 and "1 mm / 0.02 rad" in wide.read_text()
+    capsys.readouterr()
+
+    def reached(path):
+        from pmcalib.io import read_table
+
+        joints = read_table(path, robot.mechanism.joints + robot.mechanism.pose).stack(
+            robot.mechanism.joints)
+        return len(pmcalib.simulate(robot, joints, noise_std=0.0))
+
+    assert reached(off) < 20 and reached(wide) == 20
+    for bad, message in (("1", "give the length and the angle"), ("a,b", "not MM,RAD"),
+                         ("-1,0", ">= 0")):
+        assert select(bad, "bad.csv")[0] == 2
+        assert message in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("name", pmcalib.builtin_robots())
 def test_d_optimal_on_every_builtin_robot(name):
     robot = pmcalib.load_robot(name)

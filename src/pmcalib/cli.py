@@ -126,7 +126,8 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
         raise InputError(f"--strategy {strategy} picks --budget poses; --step is for uniform")
     mech = robot.mechanism
     budget = args.budget
-    cand = design.candidates(robot, margin=args.margin)
+    tol = tolerance_option(robot, args.tolerance)
+    cand = design.candidates(robot, margin=args.margin, tolerance=tol)
     if len(cand) == 0:
         raise InputError(f"{robot.source}: no usable pose in the [workspace]")
     blocks = design.information_blocks(robot, cand.joints, cand.poses,
@@ -145,8 +146,8 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
     q, x = cand.joints[idx], cand.poses[idx]
     comments = [f"{strategy} calibration points for {robot.name} ({mech.name})",
                 f"{budget} poses {what} at the nominal parameters, from {len(cand)} usable "
-                f"poses of a fine grid (singularity margin > {args.margin:g}, reached even "
-                f"with the parameters off by the tolerance); {len(np.unique(idx))} distinct",
+                f"poses of a fine grid (singularity margin > {args.margin:g}, "
+                f"{_guard_text(robot, tol)}); {len(np.unique(idx))} distinct",
                 "joints from the analytic inverse kinematics at the nominal parameters"]
     io.atomic_write(args.out, io.format_csv(mech.joints + mech.pose, np.hstack([q, x]),
                                             comments))
@@ -156,10 +157,12 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
     # same grid rule on the guarded region (README: the workspace of the comparison)
     sigma = robot.noise_std if robot.noise_std > 0 else 1.0
     uni = select_uniform(robot, budget=budget, min_margin=args.margin)
-    ug = design.uniform_guarded(robot, budget, margin=args.margin)
+    ug = design.uniform_guarded(robot, budget, margin=args.margin, tolerance=tol)
     designs = [(uni.joints, uni.poses), (ug.joints, ug.poses), (q, x)]
     rows = []
-    for label, ws in (("guarded region", cand), ("usable workspace", usable)):
+    region = "guarded region" if _guard_text(robot, tol) != "no reachability guard" \
+        else "candidates"
+    for label, ws in ((region, cand), ("usable workspace", usable)):
         preds = [design.predict(robot, qq, xx, ws, formulation=args.formulation,
                                 pose_std=sigma) for qq, xx in designs]
         if not rows:
@@ -180,6 +183,46 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
               f"the usable workspace below {sigma * np.sqrt(approx.lower / budget):.3g} "
               f"{mech.units[mech.pose[0]]} (minimax bound)")
     return 0
+
+
+def tolerance_option(robot: Robot, text: str | None) -> dict[str, float] | None:
+    """--tolerance MM,RAD: how far the real robot's parameters may be from nominal
+    (lengths, angles); the optimal poses must be reachable anywhere in that box.
+    0 turns the guard off; None keeps design.PARAMETER_TOLERANCE."""
+    from pmcalib import design
+
+    if text is None:
+        return None
+    parts = [t.strip() for t in text.split(",")]
+    try:
+        values = [float(t) for t in parts]
+    except ValueError:
+        raise InputError(f"--tolerance: {text!r} is not MM,RAD (two numbers, or 0)") from None
+    if not all(np.isfinite(v) and v >= 0 for v in values):
+        raise InputError(f"--tolerance: {text!r}: the tolerances must be >= 0")
+    if values == [0.0]:
+        values = [0.0, 0.0]
+    if len(values) != 2:
+        raise InputError(f"--tolerance: {text!r}: give the length and the angle tolerance, "
+                         f"e.g. {design.PARAMETER_TOLERANCE['length']:g},"
+                         f"{design.PARAMETER_TOLERANCE['rad']:g} (mm, rad), or 0 for no guard")
+    mech = robot.mechanism
+    return {n: values[1] if mech.units[n] == "rad" else values[0] for n in mech.params}
+
+
+def _guard_text(robot: Robot, tol: dict[str, float] | None) -> str:
+    from pmcalib import design
+
+    mech = robot.mechanism
+    if tol is None:
+        length, angle = design.PARAMETER_TOLERANCE["length"], design.PARAMETER_TOLERANCE["rad"]
+    else:
+        length = max([v for n, v in tol.items() if mech.units[n] != "rad"], default=0.0)
+        angle = max([v for n, v in tol.items() if mech.units[n] == "rad"], default=0.0)
+    if length == 0 and angle == 0:
+        return "no reachability guard"
+    return (f"reached even with every parameter off by up to {length:g} mm / {angle:g} rad "
+            "from nominal")
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -468,6 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "variance over the usable workspace (minimax)")
     sel.add_argument("--formulation", choices=FORMULATIONS, default=DEFAULT_FORMULATION,
                      help="whose Jacobian the d-optimal design uses")
+    sel.add_argument("--tolerance", metavar="MM,RAD",
+                     help="d-optimal, g-optimal: how far the robot's parameters may be from "
+                          "nominal (lengths, angles; default 1,0.02); the poses must be "
+                          "reachable anywhere in that box; 0 turns the guard off")
     sel.add_argument("--replicates", action="store_true",
                      help="d-optimal, g-optimal: a pose may be chosen more than once")
     sel.set_defaults(func=cmd_select)
