@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import pmcalib
-from pmcalib.calibration import FORMULATIONS
+from pmcalib.calibration import FORMULATIONS, pose_condition
 from pmcalib.selection import select_uniform
 from pmcalib.study import run_study, study_poses
 
@@ -281,3 +281,56 @@ def test_pose_std_per_coordinate_and_angles_named(tmp_path, capsys):
     assert one["sigma_given"] and two["sigma_given"]
     for name, se in one["std_errors"].items():
         assert two["std_errors"][name] == pytest.approx(2 * se, rel=1e-3)
+
+
+def _stretched_pose(robot, d1=90.0):
+    """Joints and pose of the PR-RR with both passive links in one line (X, O1, O2
+    collinear): a type-II singularity, where ∂f/∂pose is singular."""
+    p = robot.by_name(robot.nominal)
+    o1 = np.array([p["P1x"], p["P1y"]]) + d1 * np.array([np.cos(p["gamma1"]),
+                                                          np.sin(p["gamma1"])])
+
+    def gap(t):
+        o2 = np.array([p["P2x"], p["P2y"]]) + p["l12"] * np.array([np.cos(t + p["gamma2"]),
+                                                                    np.sin(t + p["gamma2"])])
+        return np.linalg.norm(o2 - o1) - (p["l21"] + p["l22"]), o2
+
+    ts = np.linspace(-np.pi, np.pi, 721)
+    signs = np.sign([gap(t)[0] for t in ts])
+    i = int(np.flatnonzero(signs[:-1] != signs[1:])[0])
+    lo, hi = ts[i], ts[i + 1]
+    for _ in range(80):  # bisection to the root
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if np.sign(gap(mid)[0]) == np.sign(gap(lo)[0]) else (lo, mid)
+    o2 = gap(lo)[1]
+    x = o1 + p["l21"] / (p["l21"] + p["l22"]) * (o2 - o1)
+    return np.array([d1, lo]), x
+
+
+def test_a_pose_at_a_singularity_is_named(robot, poses, tmp_path, capsys):
+    """A measured pose at a type-II singularity cannot be whitened (weighted) or
+    predicted (explicit): its row is named, as a line of the file on the command
+    line, exit 2; the implicit formulation, which needs no inverse of ∂f/∂pose,
+    calibrates with it."""
+    from pmcalib.cli import main
+
+    meas = pmcalib.simulate(robot, poses, noise_std=0.0)
+    qs, xs = _stretched_pose(robot)
+    q = np.insert(meas.joints, 3, qs, axis=0)
+    x = np.insert(meas.poses, 3, xs, axis=0)
+    assert pose_condition(robot.mechanism, robot.nominal, q[3:4], x[3:4])[0] < 1e-9
+    for formulation in ("weighted", "explicit"):
+        with pytest.raises(pmcalib.SingularPoseError, match="singularity") as info:
+            pmcalib.calibrate(robot.mechanism, robot.nominal, q, x, formulation=formulation,
+                              assembly=robot.assembly_arg)
+        assert info.value.rows == [3]
+    assert pmcalib.calibrate(robot.mechanism, robot.nominal, q, x,
+                             formulation="implicit").converged
+    path = tmp_path / "m.csv"
+    rows = "\n".join(",".join(f"{v:.15g}" for v in r) for r in np.hstack([q, x]))
+    path.write_text("# a comment line\nd1,theta2,x,y\n" + rows + "\n")
+    out = tmp_path / "r.json"
+    assert main(["calibrate", "--robot", "prrr", "--measurements", str(path), "--out",
+                 str(out)]) == 2
+    assert "m.csv: line(s) 6: the measured pose is at a singularity" in capsys.readouterr().err
+    assert not out.exists()

@@ -16,6 +16,7 @@ from pmcalib.errors import (
     InputError,
     PmcalibError,
     RankDeficientError,
+    SingularPoseError,
 )
 from pmcalib.mechanisms import Mechanism, available, mechanism
 from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
@@ -32,6 +33,7 @@ __all__ = [
     "PmcalibError",
     "RankDeficientError",
     "Robot",
+    "SingularPoseError",
     "available",
     "builtin_robots",
     "calibrate",

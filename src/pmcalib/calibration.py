@@ -38,7 +38,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from pmcalib.errors import CalibrationError, DivergedError, InputError, RankDeficientError
+from pmcalib.errors import (
+    CalibrationError,
+    DivergedError,
+    InputError,
+    RankDeficientError,
+    SingularPoseError,
+)
 from pmcalib.linalg import least_squares_step
 from pmcalib.mechanisms import Mechanism, mechanism
 from pmcalib.solver import MAX_ITERATIONS, STEP_TOLERANCE, gauss_newton
@@ -338,6 +344,26 @@ class Model:
         return newton_forward_kinematics(m, d, self.q, self.x)
 
 
+#: Poses whose row-normalised ∂f/∂pose has a reciprocal condition number below this are
+#: at a singularity: the weighted and explicit formulations cannot use them.
+SINGULAR_RCOND = 1e-9
+
+
+def pose_condition(m: Mechanism, d: npt.NDArray[np.float64], q: npt.NDArray[np.float64],
+                   x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Reciprocal condition number of ∂f/∂pose at each pose, rows scaled to unit length
+    (0 at a type-II singularity, NaN where it cannot be evaluated)."""
+    jx = m.jacobian_pose(d, q, x)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        jx = jx / np.linalg.norm(jx, axis=2, keepdims=True)
+        out = np.full(len(jx), np.nan)
+        ok = np.isfinite(jx).all(axis=(1, 2))
+        if ok.any():
+            s = np.linalg.svd(jx[ok], compute_uv=False)
+            out[ok] = s[:, -1] / s[:, 0]
+    return out
+
+
 def _whiten(cov, r, jac):
     """L⁻¹ r and L⁻¹ J for L Lᵀ = cov, per pose; NaN rows where cov is not positive."""
     n, k = r.shape
@@ -553,14 +579,25 @@ def calibrate(
                                                    sx, sq, assembly, free)
     r, jac, cov = model.evaluate(d)
     bad = ~np.isfinite(r).all(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
+    if formulation != "implicit":  # these divide by ∂f/∂pose
+        singular = ~(pose_condition(m, d, q, x) >= SINGULAR_RCOND)
+        if model.joint_var is not None and formulation == "weighted":
+            singular &= bad  # joint noise keeps the covariance of such a pose regular
+        if singular.any():
+            raise SingularPoseError(
+                [int(i) for i in np.flatnonzero(singular)],
+                f"the measured pose is at a singularity of {m.name} (∂f/∂pose is singular "
+                f"there, its reciprocal condition number below {SINGULAR_RCOND:g}), which "
+                f"the {formulation} formulation divides by; remove these poses, or use the "
+                "implicit formulation, which does not")
     if bad.any():
         rows = ", ".join(str(int(i)) for i in np.flatnonzero(bad)[:10])
         raise DivergedError(
             f"the {formulation} residuals cannot be evaluated at the initial values for "
-            f"{int(bad.sum())} pose row(s) ({rows}): the forward kinematics fails there or "
-            "the pose is at a singularity; start from values closer to the robot's "
-            "geometry, or use the weighted formulation")
-
+            f"{int(bad.sum())} pose row(s) ({rows}): the forward kinematics in the robot's "
+            "assembly mode has no solution there; start from values closer to the "
+            "robot's geometry, or use the implicit formulation, which needs no forward "
+            "kinematics")
 
     history: list[Iteration] = []
     converged = False

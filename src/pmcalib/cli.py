@@ -21,7 +21,7 @@ from pmcalib.calibration import (
     calibrate,
     parameter_vector,
 )
-from pmcalib.errors import InputError, PmcalibError
+from pmcalib.errors import InputError, PmcalibError, SingularPoseError
 from pmcalib.experiment import REPORT_FIGURES
 from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
 from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, select_uniform
@@ -276,8 +276,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     q, x = table.stack(mech.joints), table.stack(mech.pose)
     held = read_measurements(robot, args.held_out) if args.held_out else None
     options = estimator_options(args, robot)
-    result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations,
-                       **options)
+    try:
+        result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations,
+                           **options)
+    except SingularPoseError as exc:
+        lines = ", ".join(str(int(table.lines[i])) for i in exc.rows[:10])
+        raise InputError(f"{args.measurements}: line(s) {lines}"
+                         f"{' …' if len(exc.rows) > 10 else ''}: {exc.detail}") from None
     std = final_std_errors(result)
     doc = result_document(robot, result, std, measurements=str(args.measurements))
     if "pose_std" in options:  # the noise it was told, per coordinate (validate uses it)

@@ -37,3 +37,15 @@ class RankDeficientError(CalibrationError):
     def __init__(self, message: str, combination: dict[str, float] | None = None) -> None:
         super().__init__(message)
         self.combination = combination or {}
+
+
+class SingularPoseError(InputError):
+    """Measured poses at a singularity of the mechanism, where the formulation asked
+    for cannot use them.  ``rows`` are their indices in the arrays given;
+    ``detail`` says why and what to do (the command line puts file lines first)."""
+
+    def __init__(self, rows: list[int], detail: str) -> None:
+        shown = ", ".join(map(str, rows[:10])) + (" …" if len(rows) > 10 else "")
+        super().__init__(f"pose row(s) {shown} (counting from 0): {detail}")
+        self.rows = list(rows)
+        self.detail = detail
