@@ -22,6 +22,9 @@ class Quantity:
     ``spread`` is the half-width of the random perturbation used when the
     generator verifies closed forms at random configurations; ``reference`` is
     the centre value (parameters) or ``(lo, hi)`` is the sample range (joints).
+    ``positive`` marks a quantity only positive values of which make sense (a
+    link length): robot files are checked for it.  The symbol itself carries no
+    such assumption, so the derivation is the same either way.
     """
 
     symbol: sp.Symbol
@@ -31,6 +34,7 @@ class Quantity:
     reference: float = 0.0
     spread: float = 0.0
     sample_range: tuple[float, float] | None = None
+    positive: bool = False
 
     @property
     def name(self) -> str:
@@ -125,8 +129,9 @@ def quantity(
     reference: float = 0.0,
     spread: float = 0.0,
     sample_range: tuple[float, float] | None = None,
+    positive: bool = False,
 ) -> Quantity:
-    """Declare a real input symbol."""
+    """Declare a real input symbol (``positive``: only positive values make sense)."""
     return Quantity(
         sp.Symbol(name, real=True),
         unit,
@@ -135,6 +140,7 @@ def quantity(
         reference,
         spread,
         sample_range,
+        positive,
     )
 
 

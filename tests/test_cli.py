@@ -212,6 +212,19 @@ def test_robot_with_inverted_joint_limits(tmp_path, capsys):
                  "d1 has lo 180 > hi 0")
 
 
+@pytest.mark.parametrize("section, old, new", [
+    ("nominal", "l21 = 80.0", "l21 = -80.0"),
+    ("true", "l12 = 50.4", "l12 = 0"),
+])
+def test_robot_with_a_length_that_is_not_positive(tmp_path, capsys, section, old, new):
+    assert old in ROBOT_TEXT
+    name = new.split(" =")[0]
+    _robot_fails(tmp_path, capsys, ROBOT_TEXT.replace(old, new, 1),
+                 f"[{section}] {name} = {new.split('= ')[1].replace('.0', '')}")
+    assert all(n in pmcalib.mechanism("prrr").positive for n in ("l21", "l22", "l12"))
+    assert "P1x" not in pmcalib.mechanism("prrr").positive  # a coordinate may be negative
+
+
 def test_budget_zero_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["select", "--robot", "prrr", "--out", str(tmp_path / "p.csv"), "--budget", "0"])

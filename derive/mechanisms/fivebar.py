@@ -21,11 +21,13 @@ A1y = quantity("A1y", "mm", "base pivot of leg 1, y", "A_{1y}", reference=0.0, s
 A2x = quantity("A2x", "mm", "base pivot of leg 2, x", "A_{2x}", reference=40.0, spread=4.0)
 A2y = quantity("A2y", "mm", "base pivot of leg 2, y", "A_{2y}", reference=0.0, spread=4.0)
 a1 = quantity("a1", "mm", "proximal link (crank) A1–C1 of leg 1", "a_1", reference=70.0,
-              spread=4.0)
+              spread=4.0, positive=True)
 a2 = quantity("a2", "mm", "proximal link (crank) A2–C2 of leg 2", "a_2", reference=70.0,
-              spread=4.0)
-b1 = quantity("b1", "mm", "distal link C1–X of leg 1", "b_1", reference=100.0, spread=4.0)
-b2 = quantity("b2", "mm", "distal link C2–X of leg 2", "b_2", reference=100.0, spread=4.0)
+              spread=4.0, positive=True)
+b1 = quantity("b1", "mm", "distal link C1–X of leg 1", "b_1", reference=100.0, spread=4.0,
+              positive=True)
+b2 = quantity("b2", "mm", "distal link C2–X of leg 2", "b_2", reference=100.0, spread=4.0,
+              positive=True)
 theta1_offset = quantity("theta1_offset", "rad", "zero offset of the actuated joint of leg 1",
                          r"\theta_{1,0}", reference=0.0, spread=0.1)
 theta2_offset = quantity("theta2_offset", "rad", "zero offset of the actuated joint of leg 2",

@@ -19,11 +19,11 @@ from derive.vectors import Loop, norm2, unit
 
 # --- Parameters d (the seed's vector, in its order) --------------------------
 l21 = quantity("l21", "mm", "passive link O1–X of the prismatic leg", "l_{21}",
-               reference=80.0, spread=4.0)
+               reference=80.0, spread=4.0, positive=True)
 l22 = quantity("l22", "mm", "passive link O2–X of the revolute leg", "l_{22}",
-               reference=70.0, spread=4.0)
+               reference=70.0, spread=4.0, positive=True)
 l12 = quantity("l12", "mm", "crank P2–O2 of the revolute leg", "l_{12}",
-               reference=50.0, spread=4.0)
+               reference=50.0, spread=4.0, positive=True)
 gamma1 = quantity("gamma1", "rad", "inclination of the prismatic joint's rail", r"\gamma_1",
                   reference=1.5707963267948966, spread=0.1)
 gamma2 = quantity("gamma2", "rad", "zero offset of the revolute joint", r"\gamma_2",

@@ -67,6 +67,11 @@ class Mechanism:
         return self.module.ANGLES
 
     @property
+    def positive(self) -> tuple[str, ...]:
+        """Parameters only positive values of which make sense (link lengths)."""
+        return getattr(self.module, "POSITIVE", ())
+
+    @property
     def working_modes(self) -> tuple[str, ...]:
         return self.module.WORKING_MODES
 

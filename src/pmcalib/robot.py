@@ -188,7 +188,12 @@ def parse_robot(text: str, source: str) -> Robot:
 
     def vector(key: str) -> npt.NDArray[np.float64]:
         values = by_names(key, mech.params, "parameter")
-        return np.array([parse_number(values[n], f"{source}: [{key}] {n}") for n in mech.params])
+        out = np.array([parse_number(values[n], f"{source}: [{key}] {n}") for n in mech.params])
+        for n in mech.positive:
+            if not out[mech.params.index(n)] > 0:
+                raise InputError(f"{source}: [{key}] {n} = {out[mech.params.index(n)]:g}: "
+                                 f"{mech.descriptions[n]} must be positive")
+        return out
 
     def intervals(key: str, names: tuple[str, ...], kind: str) -> npt.NDArray[np.float64]:
         values = by_names(key, names, kind)
