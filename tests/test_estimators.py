@@ -334,3 +334,23 @@ def test_a_pose_at_a_singularity_is_named(robot, poses, tmp_path, capsys):
                  str(out)]) == 2
     assert "m.csv: line(s) 6: the measured pose is at a singularity" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_closed_form_whitening_is_the_cholesky_one():
+    """The 2 x 2 closed form the planar mechanisms use gives LAPACK's numbers, and the
+    same NaN rows for covariances that are singular, indefinite or not finite and for
+    residuals that are not finite."""
+    from pmcalib.calibration import _whiten_2, _whiten_lapack
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(500, 2, 2))
+    cov = a @ a.transpose(0, 2, 1) + 1e-3 * np.eye(2)
+    cov[5] = [[1.0, 1.0], [1.0, 1.0]]  # singular
+    cov[6] = [[-1.0, 0.0], [0.0, 1.0]]  # indefinite
+    cov[7, 0, 0] = np.nan
+    r, jac = rng.normal(size=(500, 2)), rng.normal(size=(500, 2, 9))
+    r[9, 1] = np.inf
+    fast, reference = _whiten_2(cov, r, jac), _whiten_lapack(cov, r, jac)
+    for got, want in zip(fast[:2], reference[:2], strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    assert set(np.flatnonzero(np.isnan(fast[0]).any(axis=1))) == {5, 6, 7, 9}

@@ -45,7 +45,7 @@ from pmcalib.errors import (
     RankDeficientError,
     SingularPoseError,
 )
-from pmcalib.linalg import least_squares_step
+from pmcalib.linalg import least_squares_step, normal_equations_step
 from pmcalib.mechanisms import Mechanism, mechanism
 from pmcalib.solver import MAX_ITERATIONS, STEP_TOLERANCE, gauss_newton
 from pmcalib.stats import (
@@ -365,7 +365,39 @@ def pose_condition(m: Mechanism, d: npt.NDArray[np.float64], q: npt.NDArray[np.f
 
 
 def _whiten(cov, r, jac):
-    """L⁻¹ r and L⁻¹ J for L Lᵀ = cov, per pose; NaN rows where cov is not positive."""
+    """L⁻¹ r and L⁻¹ J for L Lᵀ = cov, per pose; NaN rows where cov is not positive.
+
+    Two constraints per pose (the planar mechanisms) take the closed form of the
+    2 × 2 Cholesky factor, a dozen array operations over all poses at once; other
+    sizes the batched LAPACK routines (the same numbers, several times slower)."""
+    if r.shape[1] == 2:
+        return _whiten_2(cov, r, jac)
+    return _whiten_lapack(cov, r, jac)
+
+
+def _whiten_2(cov, r, jac):
+    c00, c01, c11 = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    out_r, out_j = np.empty_like(r), np.empty_like(jac)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        trace, det = c00 + c11, c00 * c11 - c01 * c01
+        # positive definite, and not within rounding of singular (the eigenvalue
+        # ratio, ≈ det / trace², above 1e-14, as in _whiten_lapack)
+        good = (c00 > 0) & (det > 1e-14 * trace * trace) & np.isfinite(r).all(axis=1) \
+            & np.isfinite(jac).all(axis=(1, 2)) & np.isfinite(trace)
+        inv_a = 1.0 / np.sqrt(c00)  # L = [[a, 0], [b, c]], b = c01 / a
+        b = c01 * inv_a
+        inv_c = 1.0 / np.sqrt(det / c00)
+        # y0 = v0 / a, y1 = (v1 - b y0) / c, for v = r and for every column of J
+        np.multiply(r[:, 0], inv_a, out=out_r[:, 0])
+        np.multiply(r[:, 1] - b * out_r[:, 0], inv_c, out=out_r[:, 1])
+        np.multiply(jac[:, 0], inv_a[:, None], out=out_j[:, 0])
+        np.multiply(jac[:, 1] - b[:, None] * out_j[:, 0], inv_c[:, None], out=out_j[:, 1])
+    out_r[~good] = np.nan
+    out_j[~good] = np.nan
+    return out_r, out_j, None
+
+
+def _whiten_lapack(cov, r, jac):
     n, k = r.shape
     out_r = np.full_like(r, np.nan)
     out_j = np.full_like(jac, np.nan)
@@ -613,7 +645,11 @@ def calibrate(
         cost = float(rw @ rw)
         norm = float(np.linalg.norm(r))
         try:
-            step = least_squares_step(jw, rw, names)
+            # the normal equations when well conditioned (one product over the
+            # poses), else the SVD of the whitened J itself, which names what the
+            # data cannot separate
+            jtj, jtr = jw.T @ jw, jw.T @ rw
+            step = normal_equations_step(jtj, jtr, names) or least_squares_step(jw, rw, names)
         except RankDeficientError as exc:
             raise _with_fix_hint(exc) from None
         singular = step.singular_values
@@ -641,7 +677,7 @@ def calibrate(
                     f"to λ = {LM_MAX:g}; the initial values may be too far from the robot's "
                     "geometry, or the measurements do not fit this mechanism and its modes")
             method = "levenberg-marquardt"
-            delta = _damped_step(step, jw, rw, lam)
+            delta = _damped_step(step.scale, jtj, jtr, lam)
         damping_hint = lam
         history.append(Iteration(it, norm, step_norm, method, lam, s))
         d, r, jac, cov = d_new, r_new, jac_new, cov_new
@@ -658,12 +694,12 @@ def calibrate(
                    scale_of)
 
 
-def _damped_step(step, jw, rw, lam):
-    """Levenberg-Marquardt step (JsᵀJs + λI) z = −Jsᵀ r in column-scaled coordinates."""
-    js = jw / step.scale
-    a = js.T @ js + lam * np.eye(js.shape[1])
-    z = np.linalg.solve(a, -(js.T @ rw))
-    return z / step.scale
+def _damped_step(scale, jtj, jtr, lam):
+    """Levenberg-Marquardt step (JsᵀJs + λI) z = −Jsᵀ r in column-scaled coordinates
+    Js = J D⁻¹, D = diag(scale), from JᵀJ and Jᵀr."""
+    a = jtj / np.outer(scale, scale) + lam * np.eye(len(scale))
+    z = np.linalg.solve(a, -(jtr / scale))
+    return z / scale
 
 
 def _with_fix_hint(exc: RankDeficientError) -> RankDeficientError:
