@@ -327,3 +327,22 @@ def test_calibrate_report_for_a_real_robot(tmp_path, capsys):
     assert main(["calibrate", "--robot", str(real), "--measurements", str(clash / "report.md"),
                  "--out", str(r2), "--report", str(clash)]) == 2
     assert "refusing to overwrite" in capsys.readouterr().err
+
+
+def test_run_with_d_optimal_poses(tmp_path):
+    """run --strategy d-optimal: the experiment on the budget's optimal poses (all reached
+    by the true robot, the guard on), validated on the same offset grid as the uniform
+    run; the report and result.json say which poses they were."""
+    out = tmp_path / "out"
+    assert main(["run", "--out", str(out), "--strategy", "d-optimal", "--budget", "30"]) == 0
+    doc = json.loads((out / "result.json").read_text())
+    sel = doc["selection"]
+    assert sel["strategy"] == "d-optimal" and sel["n_points"] == 30
+    assert sel["tolerance"] == [1.0, 0.02] and doc["n_poses"] == 30
+    assert doc["validation"]["after"]["rms"] < 0.1 * doc["validation"]["before"]["rms"]
+    assert "**D-optimal**: the 30 poses" in (out / "report.md").read_text()
+    assert "30 d-optimal poses" in (out / "points.csv").read_text()
+    # the strategy picks a budget of poses, not a grid step
+    assert main(["run", "--out", str(tmp_path / "o2"), "--strategy", "d-optimal",
+                 "--step", "10"]) == 2
+    assert not (tmp_path / "o2").exists()

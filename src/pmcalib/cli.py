@@ -89,7 +89,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     outcome = run(robot, args.out, budget=None if args.step else args.budget, step=args.step,
                   margin=args.margin, seed=args.seed, noise_std=args.noise,
                   max_iterations=args.max_iterations, formulation=args.formulation,
-                  loss=args.loss, fix=estimator_options(args, robot).get("fix"))
+                  loss=args.loss, fix=estimator_options(args, robot).get("fix"),
+                  strategy=args.strategy, tolerance=tolerance_option(robot, args.tolerance))
     print()
     _print_calibration(robot, outcome.result, outcome.std_errors)
     _print_uncertainty(outcome.result)
@@ -473,6 +474,18 @@ def build_parser() -> argparse.ArgumentParser:
                            help="joint reading noise, e.g. d1=0.05,theta2=0.001 (needs "
                                 "--pose-std)")
 
+    def strategy_args(p) -> None:
+        p.add_argument("--strategy", choices=("uniform", "d-optimal", "g-optimal"),
+                       default="uniform",
+                       help="uniform: the seed's grid (default); d-optimal: the --budget "
+                            "poses of a fine grid that maximise det(JᵀJ) (Fedorov "
+                            "exchange); g-optimal: those that minimise the worst predicted "
+                            "position variance over the usable workspace (minimax)")
+        p.add_argument("--tolerance", metavar="MM,RAD",
+                       help="d-optimal, g-optimal: how far the robot's parameters may be "
+                            "from nominal (lengths, angles; default 1,0.02); the poses must "
+                            "be reachable anywhere in that box; 0 turns the guard off")
+
     def budget_args(p) -> None:
         g = p.add_mutually_exclusive_group()
         g.add_argument("--budget", type=_positive_int, default=DEFAULT_BUDGET, metavar="N",
@@ -495,6 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--noise", type=_nonneg_float, metavar="SIGMA",
                      help="measurement noise in mm (default: the robot's noise_std)")
     run.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
+    strategy_args(run)
     estimator_args(run)
     run.set_defaults(func=cmd_run)
 
@@ -508,18 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
     budget_args(sel)
     sel.add_argument("--margin", type=_nonneg_float, default=DEFAULT_MARGIN,
                      help=f"singularity margin in [0, 1] (default {DEFAULT_MARGIN})")
-    sel.add_argument("--strategy", choices=("uniform", "d-optimal", "g-optimal"),
-                     default="uniform",
-                     help="uniform: the seed's grid (default); d-optimal: the --budget poses "
-                          "of a fine grid that maximise det(JᵀJ) (Fedorov exchange); "
-                          "g-optimal: those that minimise the worst predicted position "
-                          "variance over the usable workspace (minimax)")
+    strategy_args(sel)
     sel.add_argument("--formulation", choices=FORMULATIONS, default=DEFAULT_FORMULATION,
                      help="whose Jacobian the d-optimal design uses")
-    sel.add_argument("--tolerance", metavar="MM,RAD",
-                     help="d-optimal, g-optimal: how far the robot's parameters may be from "
-                          "nominal (lengths, angles; default 1,0.02); the poses must be "
-                          "reachable anywhere in that box; 0 turns the guard off")
     sel.add_argument("--replicates", action="store_true",
                      help="d-optimal, g-optimal: a pose may be chosen more than once")
     sel.set_defaults(func=cmd_select)

@@ -565,7 +565,8 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
            joint_std: npt.ArrayLike | None = None,
            fix: Iterable[str] | str | None = None,
            tolerance: float | dict[str, float] | None = None,
-           targets: Candidates | None = None) -> tuple[Array, Array]:
+           targets: Candidates | None = None,
+           pool: Candidates | None = None) -> tuple[Array, Array]:
     """Joints and poses of ``budget`` calibration poses by ``strategy``.
 
     ``uniform`` is the seed's grid (pmcalib.selection.select_uniform: the finest
@@ -576,6 +577,8 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
     ``formulation`` at the nominal parameters; ``g-optimal`` picks from the
     same candidates to minimise the worst predicted position variance over
     ``targets`` (default workspace(): the usable workspace, guard or not).
+    ``pool``: the candidates, if the caller has them already (candidates() with
+    the same step, margin and tolerance).
     """
     if strategy not in STRATEGIES:
         raise InputError(f"unknown strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
@@ -584,7 +587,7 @@ def select(robot: Robot, budget: int, strategy: str = "d-optimal", *,
 
         sel = select_uniform(robot, budget=budget, min_margin=margin)
         return sel.joints, sel.poses
-    cand = candidates(robot, step, margin, tolerance=tolerance)
+    cand = candidates(robot, step, margin, tolerance=tolerance) if pool is None else pool
     sx = max(robot.noise_std, 1e-12) if joint_std is not None else 1.0
     blocks = information_blocks(robot, cand.joints, cand.poses, formulation=formulation,
                                 pose_std=sx, joint_std=joint_std, fix=fix)

@@ -8,6 +8,7 @@ import numpy as np
 
 from pmcalib import figures, io, report
 from pmcalib.calibration import CalibrationResult, calibrate
+from pmcalib.errors import InputError
 from pmcalib.robot import Robot
 from pmcalib.selection import (
     DEFAULT_BUDGET,
@@ -15,6 +16,7 @@ from pmcalib.selection import (
     Selection,
     grid,
     select_uniform,
+    singularity_margin,
     usable,
 )
 from pmcalib.simulation import Measurements, simulate
@@ -90,11 +92,13 @@ def _region_step(robot: Robot) -> float:
     return float(np.mean(spans)) / 100
 
 
-def points_csv(robot: Robot, sel: Selection) -> str:
+def points_csv(robot: Robot, sel: Selection, strategy: str = "uniform") -> str:
     mech = robot.mechanism
+    where = (f"workspace grid step {sel.step:g} mm, {len(sel)} usable of {sel.grid_size} "
+             f"grid poses" if strategy == "uniform" else
+             f"{len(sel)} {strategy} poses of {sel.grid_size} candidates")
     comments = [f"calibration points for {robot.name} ({mech.name})",
-                f"workspace grid step {sel.step:g} mm, {len(sel)} usable of {sel.grid_size} "
-                f"grid poses, singularity margin > {sel.min_margin:g}",
+                f"{where}, singularity margin > {sel.min_margin:g}",
                 "joints from the analytic inverse kinematics at the nominal parameters"]
     return io.format_csv(mech.joints + mech.pose, np.hstack([sel.joints, sel.poses]),
                          comments)
@@ -106,7 +110,18 @@ def measurements_csv(robot: Robot, meas: Measurements, note: str) -> str:
                          [f"measurements of {robot.name} ({mech.name})", note])
 
 
-def selection_text(sel: Selection) -> str:
+def selection_text(sel: Selection, strategy: str = "uniform",
+                   tolerance: tuple[float, float] | None = None) -> str:
+    if strategy != "uniform":
+        what = ("maximise det(JᵀJ) at the nominal parameters (Fedorov exchange)"
+                if strategy == "d-optimal" else
+                "minimise the worst predicted position variance over the usable workspace")
+        guard = ("with no reachability guard" if tolerance == (0.0, 0.0) else
+                 f"reachable even with every parameter up to {tolerance[0]:g} mm / "
+                 f"{tolerance[1]:g} rad off nominal")
+        return (f"**{strategy.capitalize()}**: the {len(sel)} poses, of {sel.grid_size} "
+                f"usable candidates on a fine workspace grid ({guard}, singularity margin "
+                f"over {sel.min_margin:g}), that {what}.")
     chosen = ("chosen so that the number of usable poses is the largest not over the "
               f"budget of {sel.budget}") if sel.budget is not None else "given"
     return (f"A uniform grid over the workspace with step **{sel.step:g} mm** ({chosen}) "
@@ -114,6 +129,34 @@ def selection_text(sel: Selection) -> str:
             "inverse kinematics in the robot's working modes exists, the joints are within "
             "their limits, the forward kinematics in its assembly mode gives the pose back, "
             f"and the singularity margin exceeds {sel.min_margin:g}.")
+
+
+def _tolerance_pair(robot: Robot, tolerance: dict[str, float] | None) -> tuple[float, float]:
+    """(length, angle) of the reachability guard: the largest of each kind."""
+    from pmcalib.design import PARAMETER_TOLERANCE
+
+    if tolerance is None:
+        return PARAMETER_TOLERANCE["length"], PARAMETER_TOLERANCE["rad"]
+    mech = robot.mechanism
+    rad = [tolerance.get(n, 0.0) for n in mech.params if mech.units[n] == "rad"]
+    length = [tolerance.get(n, 0.0) for n in mech.params if mech.units[n] != "rad"]
+    return float(max(length, default=0.0)), float(max(rad, default=0.0))
+
+
+def _optimal_selection(robot: Robot, uniform: Selection, strategy: str, budget: int | None,
+                       margin: float, tolerance, formulation) -> Selection:
+    """The ``budget`` optimal poses as a Selection (step: the uniform grid's, which the
+    validation grid is offset from; grid_size: the number of candidates)."""
+    from pmcalib import design
+
+    if budget is None:
+        raise InputError(f"strategy {strategy} picks --budget poses; --step is for uniform")
+    cand = design.candidates(robot, margin=margin, tolerance=tolerance)
+    options = {} if formulation is None else {"formulation": formulation}
+    q, x = design.select(robot, budget, strategy, margin=margin, tolerance=tolerance,
+                         pool=cand, **options)
+    return Selection(uniform.step, x, q, singularity_margin(robot, q, x), len(cand), budget,
+                     margin)
 
 
 @dataclass
@@ -149,12 +192,24 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
         step: float | None = None, margin: float = DEFAULT_MARGIN, seed: int = 0,
         noise_std: float | None = None, max_iterations: int = 20,
         formulation: str | None = None, loss: str = "linear", fix=None,
+        strategy: str = "uniform", tolerance: dict[str, float] | None = None,
         log=print) -> RunOutcome:
-    """The whole experiment on a virtual robot; writes everything into ``out`` at the end."""
+    """The whole experiment on a virtual robot; writes everything into ``out`` at the end.
+
+    ``strategy`` picks the calibration poses: the seed's uniform grid, or the
+    ``budget`` d-optimal / g-optimal poses of pmcalib.design (reachable with the
+    parameters ``tolerance`` off nominal); validation is on the half-step offset
+    grid of the uniform selection either way, so the two compare.
+    """
     folder = io.OutputFolder(out)
     sel = select_uniform(robot, budget=budget, step=step, min_margin=margin)
-    log(f"selected {len(sel)} calibration poses (grid step {sel.step:g} mm, "
-        f"{sel.grid_size} grid poses)")
+    if strategy != "uniform":
+        sel = _optimal_selection(robot, sel, strategy, budget, margin, tolerance,
+                                 formulation)
+        log(f"selected {len(sel)} {strategy} calibration poses")
+    else:
+        log(f"selected {len(sel)} calibration poses (grid step {sel.step:g} mm, "
+            f"{sel.grid_size} grid poses)")
     meas = simulate(robot, sel.joints, noise_std=noise_std, seed=seed)
     sigma = robot.noise_std if noise_std is None else noise_std
     note = f"simulated on the [true] parameters, noise σ = {sigma:g} mm, seed {seed}"
@@ -169,16 +224,19 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     val = validate_virtual(robot, result.values, validation_poses(robot, sel.step))
 
     region, _, _ = usable(robot, grid(robot, sel.step / 3), margin)
-    pngs = _figures(robot, result, sel.joints, sel.poses, meas.poses, sel.step, region, val)
+    pngs = _figures(robot, result, sel.joints, sel.poses, meas.poses,
+                    sel.step if strategy == "uniform" else None, region, val)
     for key, data in pngs.items():
         folder.add(REPORT_FIGURES[key], data)
     pngs = {key: REPORT_FIGURES[key] for key in pngs}
-    folder.add("points.csv", points_csv(robot, sel))
+    folder.add("points.csv", points_csv(robot, sel, strategy))
     folder.add("measurements.csv", measurements_csv(robot, meas, note))
     doc = result_document(
         robot, result, std,
-        selection={"strategy": "uniform", "step": sel.step, "n_points": len(sel),
-                   "grid_size": sel.grid_size, "budget": sel.budget, "margin": margin},
+        selection={"strategy": strategy, "step": sel.step, "n_points": len(sel),
+                   "grid_size": sel.grid_size, "budget": sel.budget, "margin": margin,
+                   **({} if strategy == "uniform" else {"tolerance": _tolerance_pair(
+                       robot, tolerance)})},
         measurement={"noise_std": sigma, "seed": seed,
                      "dropped_rows": [int(i) for i in meas.dropped]},
         validation=val.as_dict(),
@@ -189,7 +247,8 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
                         + (f"; {meas.dropped_message('calibration pose')}."
                            if len(meas.dropped) else "; all reachable."))
     folder.add("report.md", report.report_markdown(
-        robot, result, std_errors=std, selection={"text": selection_text(sel)},
+        robot, result, std_errors=std,
+        selection={"text": selection_text(sel, strategy, _tolerance_pair(robot, tolerance))},
         measurement={"text": measurement_text}, validation=val, figures=pngs,
         uncertainty=report.uncertainty_markdown(robot, result)))
     files = folder.commit()
