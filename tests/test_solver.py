@@ -198,3 +198,29 @@ def test_solver_raises_on_divergence_and_rank_deficiency():
     x = np.repeat(meas.poses[:1], 40, axis=0)
     with pytest.raises(pmcalib.RankDeficientError):
         gauss_newton(robot.mechanism, robot.nominal, q, x)
+
+
+def test_statistics_in_chunks_equal_the_in_memory_ones(monkeypatch):
+    """Above CHUNK poses the fast path computes the covariance, σ, outliers and
+    identifiability chunk by chunk (QR of J, accumulated meat); they are those of
+    the in-memory computation."""
+    import pmcalib.calibration as cal
+
+    robot, meas = _default_measurements(step=4.0, seed=8)
+    args = (robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    monkeypatch.setattr(cal, "CHUNK", 10**9)
+    whole = pmcalib.calibrate(*args, formulation="implicit")
+    monkeypatch.setattr(cal, "CHUNK", 97)  # many chunks, the last one short
+    parts = pmcalib.calibrate(*args, formulation="implicit")
+    assert len(meas.joints) > 5 * 97
+    np.testing.assert_array_equal(parts.values, whole.values)
+    np.testing.assert_allclose(parts.covariance, whole.covariance, rtol=1e-9,
+                               atol=1e-12 * np.abs(whole.covariance).max())
+    assert parts.sigma == pytest.approx(whole.sigma, rel=1e-12)
+    assert parts.residual_norm == pytest.approx(whole.residual_norm, rel=1e-12)
+    np.testing.assert_array_equal(parts.outliers, whole.outliers)
+    a, b = parts.identifiability, whole.identifiability
+    assert a.rows == b.rows and a.rank == b.rank
+    np.testing.assert_allclose(a.singular_values, b.singular_values, rtol=1e-10)
+    np.testing.assert_allclose(a.singular_values_raw, b.singular_values_raw, rtol=1e-10)
+    np.testing.assert_allclose(a.scale, b.scale, rtol=1e-12)

@@ -45,9 +45,9 @@ from pmcalib.errors import (
     RankDeficientError,
     SingularPoseError,
 )
-from pmcalib.linalg import least_squares_step, normal_equations_step
+from pmcalib.linalg import least_squares_step, normal_equations_step, qr_reduce
 from pmcalib.mechanisms import Mechanism, mechanism
-from pmcalib.solver import MAX_ITERATIONS, STEP_TOLERANCE, gauss_newton
+from pmcalib.solver import CHUNK, MAX_ITERATIONS, STEP_TOLERANCE, gauss_newton
 from pmcalib.stats import (
     Z95,
     Identifiability,
@@ -55,6 +55,7 @@ from pmcalib.stats import (
     correlation,
     explicit_jacobians,
     identifiability,
+    identifiability_from_r,
 )
 
 #: calibrate() runs the implicit formulation with the linear loss through
@@ -308,10 +309,10 @@ class Model:
     def constraint_covariance(self, d: npt.NDArray[np.float64], x: npt.NDArray[np.float64],
                               ) -> npt.NDArray[np.float64]:
         jx = self.mech.jacobian_pose(d, self.q, x)
-        cov = np.einsum("nij,j,nkj->nik", jx, self.pose_var, jx)
+        cov = (jx * self.pose_var) @ jx.transpose(0, 2, 1)
         if self.joint_var is not None:
             jq = self.mech.jacobian_joints(d, self.q, x)
-            cov += np.einsum("nij,j,nkj->nik", jq, self.joint_var, jq)
+            cov += (jq * self.joint_var) @ jq.transpose(0, 2, 1)
         return cov
 
     def evaluate(self, d: npt.NDArray[np.float64],
@@ -333,7 +334,7 @@ class Model:
         if self.joint_var is not None:
             if d_weights is not None:
                 _, gq = explicit_jacobians(m, dw, self.q, self.predict(dw))
-            cov += np.einsum("nij,j,nkj->nik", gq, self.joint_var, gq)
+            cov += (gq * self.joint_var) @ gq.transpose(0, 2, 1)
         return _whiten(cov, x_hat - self.x, gp)
 
     def predict(self, d: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -602,6 +603,10 @@ def calibrate(
                                          sol.singular_values, formulation, loss)
             model, names, k, scale_of, _ = _setup(m, formulation, loss, loss_scale, q, x,
                                                   sx, sq, assembly, free)
+            if len(q) > CHUNK:  # the statistics in chunks too: nothing of size (N, k, P)
+                return _finish_chunked(m, model, d0, sol.values, history, sol.converged,
+                                       sol.stop_reason, free, names, k,
+                                       sol.singular_values, CHUNK)
             r, jac, cov = model.evaluate(sol.values)
             return _finish(m, formulation, loss, d0, sol.values, history, sol.converged,
                            sol.stop_reason, r, jac, cov, free, names, k, len(q),
@@ -719,9 +724,53 @@ def _finish(m, formulation, loss, d0, d, history, converged, reason, r, jac, cov
     norms = _pose_norms(r, cov)
     w = np.ones(len(r)) if s is None else _weight(norms / s, loss)
     jf = jac[:, :, free]
-    n_free = int(free.sum())
-    dof = max(r.size - n_free, 1)
     ident = identifiability(jf * np.sqrt(w)[:, None, None], names)
+    # sandwich: B⁻¹ (Jᵀ W C W J) B⁻¹ σ², B = Jᵀ W J; C = I for whitened residuals
+    jw = jf * w[:, None, None]
+    meat = _meat(jw, cov)
+    return _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s,
+                   float(np.linalg.norm(r)), r.size, ident, meat, free, k, n_poses, singular,
+                   sigma_given, loss_scale)
+
+
+def _meat(jw, cov):
+    """Σᵢ Jᵢᵀ Cᵢ Jᵢ over the poses (Σᵢ Jᵢᵀ Jᵢ when C is None), as two plain products
+    (a three-operand einsum here is ten times slower)."""
+    flat = jw.reshape(-1, jw.shape[2])
+    if cov is None:
+        return flat.T @ flat
+    return flat.T @ np.einsum("nij,njq->niq", cov, jw).reshape(-1, jw.shape[2])
+
+
+def _finish_chunked(m, model, d0, d, history, converged, reason, free, names, k, singular,
+                    chunk):
+    """_finish for the linear loss over chunks of poses (the large-N path): the norms
+    of every pose, and the R of the QR factorisation of J (its singular values are
+    J's) and the meat Σ Jᵢᵀ Cᵢ Jᵢ accumulated chunk by chunk, so that nothing of size
+    (N, k, P) is held."""
+    n = len(model.q)
+    norms, upper = np.empty(n), None
+    meat = np.zeros((int(free.sum()),) * 2)
+    rr = 0.0
+    for a in range(0, n, chunk):
+        part = Model(m, model.formulation, model.q[a:a + chunk], model.x[a:a + chunk],
+                     model.pose_var, model.joint_var, model.assembly)
+        r, jac, cov = part.evaluate(d)
+        jf = jac[:, :, free]
+        norms[a:a + chunk] = _pose_norms(r, cov)
+        rr += float(np.sum(r * r))
+        upper = qr_reduce(upper, jf.reshape(-1, jf.shape[2]))
+        meat += _meat(jf, cov)
+    ident = identifiability_from_r(upper, n * k, names)
+    return _result(m, model.formulation, "linear", d0, d, history, converged, reason, norms,
+                   np.ones(n), None, math.sqrt(rr), n * k, ident, meat, free, k, n,
+                   singular, False, None)
+
+
+def _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s, r_norm,
+            n_residuals, ident, meat, free, k, n_poses, singular, sigma_given, loss_scale):
+    n_free = int(free.sum())
+    dof = max(n_residuals - n_free, 1)
     if loss == "linear":
         variance = float(np.sum(norms**2) / dof)
     elif loss_scale is not None:
@@ -729,13 +778,7 @@ def _finish(m, formulation, loss, d0, d, history, converged, reason, r, jac, cov
     else:
         variance = s**2
     sigma2 = 1.0 if sigma_given else variance
-    # sandwich: B⁻¹ (Jᵀ W C W J) B⁻¹ σ², B = Jᵀ W J; C = I for whitened residuals
-    jw = jf * w[:, None, None]
     bread_inv = _inverse_via_svd(ident)
-    if cov is None:
-        meat = np.einsum("nip,niq->pq", jw, jw)
-    else:
-        meat = np.einsum("nip,nij,njq->pq", jw, cov, jw)
     c_free = bread_inv @ meat @ bread_inv * sigma2
     covariance = np.zeros((len(d), len(d)))
     covariance[np.ix_(free, free)] = 0.5 * (c_free + c_free.T)
@@ -745,7 +788,7 @@ def _finish(m, formulation, loss, d0, d, history, converged, reason, r, jac, cov
     outliers = np.flatnonzero(norms > cutoff * ref).astype(np.int64)
     fixed = tuple(n for n, f in zip(m.params, free, strict=True) if not f)
     return CalibrationResult(
-        m, d0, d, history, converged, reason, float(np.linalg.norm(r)), n_poses, singular,
+        m, d0, d, history, converged, reason, r_norm, n_poses, singular,
         formulation, loss, fixed, covariance, sigma if sigma_given else math.sqrt(variance),
         sigma_given, variance, outliers, w, ident)
 

@@ -154,6 +154,16 @@ def identifiability(jac: npt.ArrayLike, names: Sequence[str],
     return Identifiability(tuple(names), len(j), scale, s, raw, vt, rank)
 
 
+def identifiability_from_r(upper: npt.ArrayLike, rows: int, names: Sequence[str],
+                           rank_tolerance: float = RANK_TOLERANCE) -> Identifiability:
+    """identifiability() of J from the R (P, P) of its QR factorisation J = QR, which
+    has J's singular values and column norms (for J too tall to hold at once)."""
+    r = np.asarray(upper, dtype=np.float64)
+    out = identifiability(r, names, rank_tolerance)
+    return Identifiability(out.names, rows, out.scale, out.singular_values,
+                           out.singular_values_raw, out.vt, out.rank)
+
+
 # --- Explicit model ----------------------------------------------------------------
 
 
