@@ -224,3 +224,32 @@ def test_statistics_in_chunks_equal_the_in_memory_ones(monkeypatch):
     np.testing.assert_allclose(a.singular_values, b.singular_values, rtol=1e-10)
     np.testing.assert_allclose(a.singular_values_raw, b.singular_values_raw, rtol=1e-10)
     np.testing.assert_allclose(a.scale, b.scale, rtol=1e-12)
+
+
+@pytest.mark.parametrize("options", [
+    {"formulation": "weighted"},
+    {"formulation": "explicit", "loss": "huber"},
+    {"formulation": "weighted", "loss": "cauchy", "fix": ["gamma2"],
+     "pose_std": 0.05, "joint_std": [0.01, 0.0005]},
+])
+def test_the_general_loop_in_chunks_gives_the_in_memory_numbers(monkeypatch, options):
+    """The general loop (every formulation, robust losses, fixed parameters, joint
+    noise) walks the poses in chunks of CHUNK; many chunks give what one does."""
+    import pmcalib.calibration as cal
+
+    robot, meas = _default_measurements(step=8.0, seed=9)
+    args = (robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    options = {**options, "assembly": robot.assembly_arg}
+    monkeypatch.setattr(cal, "CHUNK", 10**9)
+    whole = pmcalib.calibrate(*args, **options)
+    monkeypatch.setattr(cal, "CHUNK", 61)
+    parts = pmcalib.calibrate(*args, **options)
+    assert len(meas.joints) > 2 * 61  # three chunks, the last one short
+    assert [it.method for it in parts.history] == [it.method for it in whole.history]
+    np.testing.assert_allclose(parts.values, whole.values, rtol=1e-11, atol=1e-10)
+    np.testing.assert_allclose(parts.covariance, whole.covariance, rtol=1e-8,
+                               atol=1e-10 * np.abs(whole.covariance).max())
+    assert parts.sigma == pytest.approx(whole.sigma, rel=1e-9)
+    np.testing.assert_array_equal(parts.outliers, whole.outliers)
+    np.testing.assert_allclose(parts.identifiability.singular_values,
+                               whole.identifiability.singular_values, rtol=1e-9)

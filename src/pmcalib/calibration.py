@@ -54,7 +54,6 @@ from pmcalib.stats import (
     chi2_quantile,
     correlation,
     explicit_jacobians,
-    identifiability,
     identifiability_from_r,
 )
 
@@ -480,34 +479,134 @@ def _pose_norms(r, cov):
     if cov is None:
         return np.sqrt(np.einsum("ni,ni->n", r, r))
     with np.errstate(invalid="ignore"):
-        sol = np.linalg.solve(cov, r[:, :, None])[:, :, 0]
+        try:
+            sol = np.linalg.solve(cov, r[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:  # a pose at a singularity: C is not invertible
+            sol = np.einsum("nij,nj->ni", np.linalg.pinv(cov), r)
     return np.sqrt(np.einsum("ni,ni->n", r, sol))
 
 
 # --- The solver --------------------------------------------------------------------
 
 
-def _setup(m, formulation, loss, loss_scale, q, x, sx, sq, assembly, free):
-    """The model of one formulation, the free names, residuals per pose, and the
-    robust scale and weights as functions of the residuals."""
+def _setup(m, formulation, q, x, sx, sq, assembly, free):
+    """The model of one formulation, the free names, and the residuals per pose."""
     model = Model(m, formulation, q, x, np.ones(len(m.pose)) if sx is None else sx**2,
                   None if sq is None or not np.any(sq > 0) else sq**2, assembly)
     names = tuple(n for n, keep in zip(m.params, free, strict=True) if keep)
     k = len(m.pose) if formulation == "explicit" else len(m.constraint_names)
+    return model, names, k
 
-    def scale_of(r_, cov_):
-        if loss == "linear":
-            return None
-        if loss_scale is not None:
-            return float(loss_scale)
-        return max(robust_scale(_pose_norms(r_, cov_), k), np.finfo(float).tiny)
 
-    def weights_of(r_, cov_, s_):
-        if s_ is None:
-            return np.ones(len(r_))
-        return _weight(_pose_norms(r_, cov_) / s_, loss)
+def _robust(norms, loss, loss_scale, k):
+    """(scale, weights) of the robust loss from the standardised pose norms;
+    (None, None) for least squares."""
+    if loss == "linear":
+        return None, None
+    s = float(loss_scale) if loss_scale is not None else \
+        max(robust_scale(norms, k), np.finfo(float).tiny)
+    return s, _weight(norms / s, loss)
 
-    return model, names, k, scale_of, weights_of
+
+@dataclass(frozen=True)
+class _Sums:
+    """One pass over the poses at some parameters: JᵀWJ and JᵀWr over the free
+    parameters (None when not asked for), Σ w‖r‖², Σ ‖r‖², the standardised norm of
+    every pose (None when not asked for) and the rows that are not finite."""
+
+    jtj: npt.NDArray[np.float64] | None
+    jtr: npt.NDArray[np.float64] | None
+    cost: float
+    rr: float
+    norms: npt.NDArray[np.float64] | None
+    bad: npt.NDArray[np.bool_]
+
+
+class _Chunks:
+    """The passes of the general loop over the poses, chunk by chunk.
+
+    Each pass evaluates the formulation's residuals r, Jacobian J and per-pose
+    covariance C on ``chunk`` poses at a time and keeps only sums over the poses
+    (and a number or two per pose), so that memory is bounded by the chunk, not
+    by N.  With a single chunk the last evaluation is kept, so a pass repeated at
+    the same parameters costs nothing.
+    """
+
+    def __init__(self, model: Model, free: npt.NDArray[np.bool_], chunk: int) -> None:
+        n = len(model.q)
+        self.n, self.free = n, free
+        self.parts = [(a, Model(model.mech, model.formulation, model.q[a:a + chunk],
+                                model.x[a:a + chunk], model.pose_var, model.joint_var,
+                                model.assembly)) for a in range(0, n, chunk)]
+        self._cache: tuple | None = None
+
+    def _evaluate(self, part: Model, d, d_weights):
+        if len(self.parts) > 1:
+            return part.evaluate(d, d_weights)
+        key = (d.tobytes(), None if d_weights is None else d_weights.tobytes())
+        if self._cache is None or self._cache[0] != key:
+            self._cache = (key, part.evaluate(d, d_weights))
+        return self._cache[1]
+
+    def _weighted(self, r, jac, w, a):
+        sw = np.ones(len(r)) if w is None else np.sqrt(w[a:a + len(r)])
+        rw = (r * sw[:, None]).reshape(-1)
+        jw = (jac[:, :, self.free] * sw[:, None, None]).reshape(len(rw), -1)
+        return rw, jw
+
+    def sums(self, d, w=None, d_weights=None, *, normal: bool = True,
+             norms: bool = False) -> _Sums:
+        p = int(self.free.sum())
+        jtj, jtr = (np.zeros((p, p)), np.zeros(p)) if normal else (None, None)
+        cost = rr = 0.0
+        out_norms = np.full(self.n, np.nan) if norms else None
+        bad = np.zeros(self.n, bool)
+        for a, part in self.parts:
+            r, jac, cov = self._evaluate(part, d, d_weights)
+            b = a + len(r)
+            bad[a:b] = ~np.isfinite(r).all(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
+            if norms:
+                good = ~bad[a:b]
+                out_norms[a:b][good] = _pose_norms(r[good], None if cov is None else cov[good])
+            rw, jw = self._weighted(r, jac, w, a)
+            with np.errstate(invalid="ignore", over="ignore"):
+                cost += float(rw @ rw)
+                rr += float(np.sum(r * r))
+                if normal:
+                    jtj += jw.T @ jw
+                    jtr += jw.T @ rw
+        return _Sums(jtj, jtr, cost, rr, out_norms, bad)
+
+    def qr(self, d, w=None):
+        """(R_J, R_r) of the QR factorisation of the weighted [J | r] at d."""
+        upper = None
+        for a, part in self.parts:
+            r, jac, _ = self._evaluate(part, d, None)
+            rw, jw = self._weighted(r, jac, w, a)
+            upper = qr_reduce(upper, np.column_stack([jw, rw]))
+        p = int(self.free.sum())
+        return upper[:p, :p], upper[:p, p]
+
+    def statistics(self, d, w=None):
+        """R of the QR of √W J (its singular values are √W J's), the meat
+        Σ Jᵢᵀ Wᵢ Cᵢ Wᵢ Jᵢ (C = I for whitened residuals), Σ ‖r‖² and the pose norms
+        at d, in one pass (W = I when ``w`` is None)."""
+        p = int(self.free.sum())
+        upper, meat, rr = None, np.zeros((p, p)), 0.0
+        norms = np.empty(self.n)
+        for a, part in self.parts:
+            r, jac, cov = self._evaluate(part, d, None)
+            jf = jac[:, :, self.free]
+            norms[a:a + len(r)] = _pose_norms(r, cov)
+            rr += float(np.sum(r * r))
+            if w is None:
+                upper = qr_reduce(upper, jf.reshape(-1, p))
+                meat += _meat(jf, cov)
+            else:
+                wa = w[a:a + len(r)]
+                upper = qr_reduce(upper, (jf * np.sqrt(wa)[:, None, None]).reshape(-1, p))
+                meat += _meat(jf * wa[:, None, None], cov)
+        return upper, meat, rr, norms
 
 
 def calibrate(
@@ -601,21 +700,16 @@ def calibrate(
                 return CalibrationResult(m, d0, sol.values, history, sol.converged,
                                          sol.stop_reason, sol.residual_norm, len(q),
                                          sol.singular_values, formulation, loss)
-            model, names, k, scale_of, _ = _setup(m, formulation, loss, loss_scale, q, x,
-                                                  sx, sq, assembly, free)
-            if len(q) > CHUNK:  # the statistics in chunks too: nothing of size (N, k, P)
-                return _finish_chunked(m, model, d0, sol.values, history, sol.converged,
-                                       sol.stop_reason, free, names, k,
-                                       sol.singular_values, CHUNK)
-            r, jac, cov = model.evaluate(sol.values)
-            return _finish(m, formulation, loss, d0, sol.values, history, sol.converged,
-                           sol.stop_reason, r, jac, cov, free, names, k, len(q),
-                           sol.singular_values, False, loss_scale, scale_of)
+            model, names, k = _setup(m, formulation, q, x, sx, sq, assembly, free)
+            return _statistics(m, _Chunks(model, free, CHUNK), formulation, loss, d0,
+                               sol.values, history, sol.converged, sol.stop_reason, names, k,
+                               sol.singular_values, False, loss_scale)
 
-    model, names, k, scale_of, weights_of = _setup(m, formulation, loss, loss_scale, q, x,
-                                                   sx, sq, assembly, free)
-    r, jac, cov = model.evaluate(d)
-    bad = ~np.isfinite(r).all(axis=1) | ~np.isfinite(jac).all(axis=(1, 2))
+    model, names, k = _setup(m, formulation, q, x, sx, sq, assembly, free)
+    chunks = _Chunks(model, free, CHUNK)
+    robust = loss != "linear"
+    cur = chunks.sums(d, normal=not robust, norms=robust)
+    bad = cur.bad
     if formulation != "implicit":  # these divide by ∂f/∂pose
         singular = ~(pose_condition(m, d, q, x) >= SINGULAR_RCOND)
         if model.joint_var is not None and formulation == "weighted":
@@ -642,19 +736,14 @@ def calibrate(
     singular = np.array([])
     damping_hint = 0.0
     for it in range(max_iterations):
-        s = scale_of(r, cov)
-        w = weights_of(r, cov, s)
-        sw = np.sqrt(w)[:, None]
-        rw = (r * sw).reshape(-1)
-        jw = (jac * sw[:, :, None])[:, :, free].reshape(len(rw), -1)
-        cost = float(rw @ rw)
-        norm = float(np.linalg.norm(r))
+        s, w = _robust(cur.norms, loss, loss_scale, k)
+        acc = chunks.sums(d, w) if robust else cur  # the normal equations at d
+        cost, norm = acc.cost, math.sqrt(cur.rr)
         try:
-            # the normal equations when well conditioned (one product over the
-            # poses), else the SVD of the whitened J itself, which names what the
-            # data cannot separate
-            jtj, jtr = jw.T @ jw, jw.T @ rw
-            step = normal_equations_step(jtj, jtr, names) or least_squares_step(jw, rw, names)
+            # the normal equations when well conditioned, else the SVD of the R of
+            # a QR of the weighted J, which names what the data cannot separate
+            step = normal_equations_step(acc.jtj, acc.jtr, names) or \
+                least_squares_step(*chunks.qr(d, w), names)
         except RankDeficientError as exc:
             raise _with_fix_hint(exc) from None
         singular = step.singular_values
@@ -668,12 +757,11 @@ def calibrate(
             small = step_norm <= step_tolerance * (step_tolerance + dnorm)
             # judge the step with this iteration's weights frozen: the step is a
             # descent direction for that cost, not for one whose weights move too
-            r_try, jac_try, _ = model.evaluate(d_new, d)
-            rw_new = (r_try * sw).reshape(-1)
-            cost_new = float(rw_new @ rw_new) if np.isfinite(rw_new).all() else math.inf
-            if np.isfinite(jac_try).all() and (cost_new <= cost * (1 + 1e-12) + 1e-300
-                                                or (small and np.isfinite(cost_new))):
-                r_new, jac_new, cov_new = model.evaluate(d_new)
+            trial = chunks.sums(d_new, w, d, normal=False)
+            cost_new = trial.cost if not trial.bad.any() and math.isfinite(trial.cost) \
+                else math.inf
+            if math.isfinite(cost_new) and (cost_new <= cost * (1 + 1e-12) + 1e-300 or small):
+                nxt = chunks.sums(d_new, normal=not robust, norms=robust)
                 break
             lam = max(LM_START, damping_hint / LM_GROWTH) if lam == 0.0 else lam * LM_GROWTH
             if lam > LM_MAX:
@@ -682,21 +770,20 @@ def calibrate(
                     f"to λ = {LM_MAX:g}; the initial values may be too far from the robot's "
                     "geometry, or the measurements do not fit this mechanism and its modes")
             method = "levenberg-marquardt"
-            delta = _damped_step(step.scale, jtj, jtr, lam)
+            delta = _damped_step(step.scale, acc.jtj, acc.jtr, lam)
         damping_hint = lam
         history.append(Iteration(it, norm, step_norm, method, lam, s))
-        d, r, jac, cov = d_new, r_new, jac_new, cov_new
+        d, cur = d_new, nxt
         if small:
             converged = True
             reason = f"step below tolerance ({step_norm:.2g} <= {step_tolerance:g}·‖d‖)"
             break
     if not statistics:
         return CalibrationResult(m, d0, d, tuple(history), converged, reason,
-                                 float(np.linalg.norm(r)), len(q), singular, formulation, loss,
+                                 math.sqrt(cur.rr), len(q), singular, formulation, loss,
                                  tuple(n for n, f in zip(m.params, free, strict=True) if not f))
-    return _finish(m, formulation, loss, d0, d, tuple(history), converged, reason, r, jac,
-                   cov, free, names, k, len(q), singular, sx is not None, loss_scale,
-                   scale_of)
+    return _statistics(m, chunks, formulation, loss, d0, d, tuple(history), converged, reason,
+                       names, k, singular, sx is not None, loss_scale)
 
 
 def _damped_step(scale, jtj, jtr, lam):
@@ -717,22 +804,6 @@ def _with_fix_hint(exc: RankDeficientError) -> RankDeficientError:
     return RankDeficientError(f"{exc}{hint}", combo)
 
 
-def _finish(m, formulation, loss, d0, d, history, converged, reason, r, jac, cov, free,
-            names, k, n_poses, singular, sigma_given, loss_scale, scale_of):
-    """The covariance of the estimate, outliers and identifiability at the solution."""
-    s = scale_of(r, cov)
-    norms = _pose_norms(r, cov)
-    w = np.ones(len(r)) if s is None else _weight(norms / s, loss)
-    jf = jac[:, :, free]
-    ident = identifiability(jf * np.sqrt(w)[:, None, None], names)
-    # sandwich: B⁻¹ (Jᵀ W C W J) B⁻¹ σ², B = Jᵀ W J; C = I for whitened residuals
-    jw = jf * w[:, None, None]
-    meat = _meat(jw, cov)
-    return _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s,
-                   float(np.linalg.norm(r)), r.size, ident, meat, free, k, n_poses, singular,
-                   sigma_given, loss_scale)
-
-
 def _meat(jw, cov):
     """Σᵢ Jᵢᵀ Cᵢ Jᵢ over the poses (Σᵢ Jᵢᵀ Jᵢ when C is None), as two plain products
     (a three-operand einsum here is ten times slower)."""
@@ -742,29 +813,20 @@ def _meat(jw, cov):
     return flat.T @ np.einsum("nij,njq->niq", cov, jw).reshape(-1, jw.shape[2])
 
 
-def _finish_chunked(m, model, d0, d, history, converged, reason, free, names, k, singular,
-                    chunk):
-    """_finish for the linear loss over chunks of poses (the large-N path): the norms
-    of every pose, and the R of the QR factorisation of J (its singular values are
-    J's) and the meat Σ Jᵢᵀ Cᵢ Jᵢ accumulated chunk by chunk, so that nothing of size
-    (N, k, P) is held."""
-    n = len(model.q)
-    norms, upper = np.empty(n), None
-    meat = np.zeros((int(free.sum()),) * 2)
-    rr = 0.0
-    for a in range(0, n, chunk):
-        part = Model(m, model.formulation, model.q[a:a + chunk], model.x[a:a + chunk],
-                     model.pose_var, model.joint_var, model.assembly)
-        r, jac, cov = part.evaluate(d)
-        jf = jac[:, :, free]
-        norms[a:a + chunk] = _pose_norms(r, cov)
-        rr += float(np.sum(r * r))
-        upper = qr_reduce(upper, jf.reshape(-1, jf.shape[2]))
-        meat += _meat(jf, cov)
-    ident = identifiability_from_r(upper, n * k, names)
-    return _result(m, model.formulation, "linear", d0, d, history, converged, reason, norms,
-                   np.ones(n), None, math.sqrt(rr), n * k, ident, meat, free, k, n,
-                   singular, False, None)
+def _statistics(m, chunks, formulation, loss, d0, d, history, converged, reason, names, k,
+                singular, sigma_given, loss_scale):
+    """The covariance of the estimate, outliers and identifiability at the solution,
+    pass by pass over the poses (nothing of size (N, k, P) is held)."""
+    if loss == "linear":  # one pass
+        s, w = None, np.ones(chunks.n)
+        upper, meat, rr, norms = chunks.statistics(d)
+    else:  # the weights need every pose's norm first
+        s, w = _robust(chunks.sums(d, normal=False, norms=True).norms, loss, loss_scale, k)
+        upper, meat, rr, norms = chunks.statistics(d, w)
+    ident = identifiability_from_r(upper, chunks.n * k, names)
+    return _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s,
+                   math.sqrt(rr), chunks.n * k, ident, meat, chunks.free, k, chunks.n,
+                   singular, sigma_given, loss_scale)
 
 
 def _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s, r_norm,
