@@ -64,6 +64,23 @@ def test_study_command_writes_json_and_figure(tmp_path, capsys):
     assert (tmp_path / "study.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_study_on_the_poses_of_a_points_file(tmp_path, capsys):
+    """--points studies any pose set (a select output, d-optimal or the user's own):
+    the CRB and the trials use exactly those poses."""
+    points = tmp_path / "p.csv"
+    assert main(["select", "--robot", "prrr", "--out", str(points), "--step", "15"]) == 0
+    rows = [line for line in points.read_text().splitlines() if line and line[0] != "#"]
+    out = tmp_path / "study"
+    assert main(["study", "--trials", "3", "--points", str(points), "--out", str(out)]) == 0
+    data = json.loads((out / "study.json").read_text())
+    assert data[0]["n_poses"] == len(rows) - 1
+    capsys.readouterr()
+    assert main(["study", "--trials", "3", "--points", str(points), "--step", "9"]) == 2
+    assert "--points gives the poses" in capsys.readouterr().err
+    assert main(["study", "--trials", "3", "--points", str(tmp_path / "none.csv")]) == 2
+    assert "none.csv" in capsys.readouterr().err
+
+
 def test_study_command_names_bad_options(capsys):
     assert main(["study", "--trials", "3", "--formulation", "magic"]) == 2
     assert "unknown 'magic'" in capsys.readouterr().err

@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, LOSSES, calibrate
 from pmcalib.errors import CalibrationError, InputError
-from pmcalib.io import OutputFolder, named_values
+from pmcalib.io import OutputFolder, named_values, read_table
 from pmcalib.robot import Robot, default_robot, load_robot
 from pmcalib.selection import select_uniform
 from pmcalib.simulation import simulate
@@ -236,10 +236,17 @@ def cmd_study(args: argparse.Namespace) -> int:
     for f in formulations:
         if f not in FORMULATIONS:
             raise InputError(f"--formulation: unknown {f!r}; choose from {', '.join(FORMULATIONS)}")
+    joints = None
+    if args.points:  # any pose set: `pmcalib select --strategy d-optimal`'s, or the user's
+        if args.step:
+            raise InputError("--points gives the poses; --step is for the seed's grid")
+        mech = robot.mechanism
+        joints = read_table(args.points, mech.joints, mech.pose, what="points").stack(
+            mech.joints)
     results = []
     for f in formulations:
         res = run_study(robot, trials=args.trials, formulation=f, loss=args.loss,
-                        step=args.step, noise_std=args.noise_std,
+                        step=args.step, joints=joints, noise_std=args.noise_std,
                         joint_noise_std=_joint_noise(args.joint_noise, robot),
                         known_noise=not args.estimate_noise, seed=args.seed,
                         progress=_progress_printer(f"study {f}"))
@@ -272,6 +279,9 @@ def register(subparsers) -> None:
     p.add_argument("--step", type=float,
                    help=f"grid step in mm (default: the finest grid with at most "
                         f"{DEFAULT_BUDGET} usable poses, as pmcalib run selects)")
+    p.add_argument("--points", metavar="FILE",
+                   help="calibration poses from a points CSV (e.g. pmcalib select --strategy "
+                        "d-optimal); default: the seed's grid")
     p.add_argument("--noise-std", type=float, help="pose noise in mm (default: the robot's)")
     p.add_argument("--joint-noise", metavar="NAME=STD[,NAME=STD]",
                    help="joint noise, e.g. d1=0.05,theta2=0.001 (default: the robot's)")
