@@ -27,6 +27,14 @@ values (``fix``).  The result carries the covariance of the estimate, the
 standard errors, 95% intervals and the correlation matrix, and what the
 singular values of J say about identifiability.  Nothing here knows any
 mechanism.
+
+The poses are walked in chunks (pmcalib.solver.CHUNK): each pass keeps only the
+normal equations JᵀWJ, JᵀWr and a number or two per pose, the step is taken from
+them when well conditioned (else from the SVD of the R of a QR of the weighted J,
+built chunk by chunk), and the statistics come from that R and accumulated sums,
+so memory is bounded by the chunk, not by the number of poses.  The implicit
+formulation with least squares and nothing fixed goes to pmcalib.solver, whose
+generated sparse kernel is faster still.
 """
 
 from __future__ import annotations
