@@ -460,14 +460,6 @@ def newton_forward_kinematics(mech: Mechanism, d: npt.ArrayLike, q: npt.ArrayLik
 # --- Robust losses -----------------------------------------------------------------
 
 
-def _rho(u: npt.NDArray[np.float64], loss: str) -> npt.NDArray[np.float64]:
-    if loss == "huber":
-        return np.where(u <= HUBER_K, 0.5 * u**2, HUBER_K * u - 0.5 * HUBER_K**2)
-    if loss == "cauchy":
-        return 0.5 * CAUCHY_C**2 * np.log1p((u / CAUCHY_C) ** 2)
-    return 0.5 * u**2
-
-
 def _weight(u: npt.NDArray[np.float64], loss: str) -> npt.NDArray[np.float64]:
     if loss == "huber":
         return np.minimum(1.0, HUBER_K / np.maximum(u, 1e-300))
