@@ -548,11 +548,16 @@ class _Chunks:
             self._cache = (key, part.evaluate(d, d_weights))
         return self._cache[1]
 
-    def _weighted(self, r, jac, w, a):
-        sw = np.ones(len(r)) if w is None else np.sqrt(w[a:a + len(r)])
+    def _weighted(self, r, jac, w, a, *, with_jacobian: bool = True):
+        """√w r and √w J (free columns) of the chunk starting at pose a, flattened."""
+        if w is None:
+            rw = r.reshape(-1)
+            return rw, jac[:, :, self.free].reshape(len(rw), -1) if with_jacobian else None
+        sw = np.sqrt(w[a:a + len(r)])
         rw = (r * sw[:, None]).reshape(-1)
-        jw = (jac[:, :, self.free] * sw[:, None, None]).reshape(len(rw), -1)
-        return rw, jw
+        if not with_jacobian:
+            return rw, None
+        return rw, (jac[:, :, self.free] * sw[:, None, None]).reshape(len(rw), -1)
 
     def sums(self, d, w=None, d_weights=None, *, normal: bool = True,
              norms: bool = False) -> _Sums:
@@ -568,7 +573,7 @@ class _Chunks:
             if norms:
                 good = ~bad[a:b]
                 out_norms[a:b][good] = _pose_norms(r[good], None if cov is None else cov[good])
-            rw, jw = self._weighted(r, jac, w, a)
+            rw, jw = self._weighted(r, jac, w, a, with_jacobian=normal)
             with np.errstate(invalid="ignore", over="ignore"):
                 cost += float(rw @ rw)
                 rr += float(np.sum(r * r))
@@ -823,16 +828,9 @@ def _statistics(m, chunks, formulation, loss, d0, d, history, converged, reason,
     else:  # the weights need every pose's norm first
         s, w = _robust(chunks.sums(d, normal=False, norms=True).norms, loss, loss_scale, k)
         upper, meat, rr, norms = chunks.statistics(d, w)
-    ident = identifiability_from_r(upper, chunks.n * k, names)
-    return _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s,
-                   math.sqrt(rr), chunks.n * k, ident, meat, chunks.free, k, chunks.n,
-                   singular, sigma_given, loss_scale)
-
-
-def _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s, r_norm,
-            n_residuals, ident, meat, free, k, n_poses, singular, sigma_given, loss_scale):
-    n_free = int(free.sum())
-    dof = max(n_residuals - n_free, 1)
+    free, n_poses = chunks.free, chunks.n
+    ident = identifiability_from_r(upper, n_poses * k, names)
+    dof = max(n_poses * k - int(free.sum()), 1)
     if loss == "linear":
         variance = float(np.sum(norms**2) / dof)
     elif loss_scale is not None:
@@ -840,6 +838,7 @@ def _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s
     else:
         variance = s**2
     sigma2 = 1.0 if sigma_given else variance
+    # sandwich: B⁻¹ (Jᵀ W C W J) B⁻¹ σ², B = Jᵀ W J; C = I for whitened residuals
     bread_inv = _inverse_via_svd(ident)
     c_free = bread_inv @ meat @ bread_inv * sigma2
     covariance = np.zeros((len(d), len(d)))
@@ -850,7 +849,7 @@ def _result(m, formulation, loss, d0, d, history, converged, reason, norms, w, s
     outliers = np.flatnonzero(norms > cutoff * ref).astype(np.int64)
     fixed = tuple(n for n, f in zip(m.params, free, strict=True) if not f)
     return CalibrationResult(
-        m, d0, d, history, converged, reason, r_norm, n_poses, singular,
+        m, d0, d, history, converged, reason, math.sqrt(rr), n_poses, singular,
         formulation, loss, fixed, covariance, sigma if sigma_given else math.sqrt(variance),
         sigma_given, variance, outliers, w, ident)
 

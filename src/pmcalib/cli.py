@@ -22,7 +22,6 @@ from pmcalib.calibration import (
     parameter_vector,
 )
 from pmcalib.errors import InputError, PmcalibError, SingularPoseError
-from pmcalib.experiment import REPORT_FIGURES
 from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
 from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, select_uniform
 from pmcalib.simulation import simulate
@@ -148,7 +147,7 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
     comments = [f"{strategy} calibration points for {robot.name} ({mech.name})",
                 f"{budget} poses {what} at the nominal parameters, from {len(cand)} usable "
                 f"poses of a fine grid (singularity margin > {args.margin:g}, "
-                f"{_guard_text(robot, tol)}); {len(np.unique(idx))} distinct",
+                f"{design.guard_text(robot, tol)}); {len(np.unique(idx))} distinct",
                 "joints from the analytic inverse kinematics at the nominal parameters"]
     io.atomic_write(args.out, io.format_csv(mech.joints + mech.pose, np.hstack([q, x]),
                                             comments))
@@ -161,8 +160,7 @@ def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
     ug = design.uniform_guarded(robot, budget, margin=args.margin, tolerance=tol)
     designs = [(uni.joints, uni.poses), (ug.joints, ug.poses), (q, x)]
     rows = []
-    region = "guarded region" if _guard_text(robot, tol) != "no reachability guard" \
-        else "candidates"
+    region = "guarded region" if any(design.tolerance_pair(robot, tol)) else "candidates"
     for label, ws in ((region, cand), ("usable workspace", usable)):
         preds = [design.predict(robot, qq, xx, ws, formulation=args.formulation,
                                 pose_std=sigma) for qq, xx in designs]
@@ -211,21 +209,6 @@ def tolerance_option(robot: Robot, text: str | None) -> dict[str, float] | None:
     return {n: values[1] if mech.units[n] == "rad" else values[0] for n in mech.params}
 
 
-def _guard_text(robot: Robot, tol: dict[str, float] | None) -> str:
-    from pmcalib import design
-
-    mech = robot.mechanism
-    if tol is None:
-        length, angle = design.PARAMETER_TOLERANCE["length"], design.PARAMETER_TOLERANCE["rad"]
-    else:
-        length = max([v for n, v in tol.items() if mech.units[n] != "rad"], default=0.0)
-        angle = max([v for n, v in tol.items() if mech.units[n] == "rad"], default=0.0)
-    if length == 0 and angle == 0:
-        return "no reachability guard"
-    return (f"reached even with every parameter off by up to {length:g} mm / {angle:g} rad "
-            "from nominal")
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
     from pmcalib.experiment import measurements_csv
 
@@ -261,7 +244,12 @@ def read_measurements(robot: Robot, path: str) -> io.Table:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import calibration_report, final_std_errors, result_document
+    from pmcalib.experiment import (
+        REPORT_FIGURES,
+        calibration_report,
+        final_std_errors,
+        result_document,
+    )
     from pmcalib.validation import noise_floor, validate_measured
 
     robot = load_robot(args.robot)

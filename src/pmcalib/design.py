@@ -130,6 +130,24 @@ def parameter_tolerance(robot: Robot, tolerance: float | dict[str, float] | None
                      for n in mech.params])
 
 
+def tolerance_pair(robot: Robot, tolerance: dict[str, float] | None = None,
+                   ) -> tuple[float, float]:
+    """(length, angle) of the reachability guard: the largest tolerance of each kind
+    (PARAMETER_TOLERANCE when ``tolerance`` is None)."""
+    tol = parameter_tolerance(robot, tolerance)
+    rad = np.array([robot.mechanism.units[n] == "rad" for n in robot.mechanism.params])
+    return float(tol[~rad].max(initial=0.0)), float(tol[rad].max(initial=0.0))
+
+
+def guard_text(robot: Robot, tolerance: dict[str, float] | None = None) -> str:
+    """The reachability guard in words, for files and reports."""
+    length, angle = tolerance_pair(robot, tolerance)
+    if length == 0 and angle == 0:
+        return "no reachability guard"
+    return (f"reachable even with every parameter off by up to {length:g} mm / {angle:g} rad "
+            "from nominal")
+
+
 def information_blocks(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike, *,
                        formulation: str = DEFAULT_FORMULATION,
                        params: npt.ArrayLike | None = None,

@@ -8,6 +8,7 @@ import numpy as np
 
 from pmcalib import figures, io, report
 from pmcalib.calibration import CalibrationResult, calibrate
+from pmcalib.design import grid_step, guard_text, tolerance_pair
 from pmcalib.errors import InputError
 from pmcalib.robot import Robot
 from pmcalib.selection import (
@@ -53,7 +54,8 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
                        outlier_lines: list[int] | None = None) -> dict[str, str | bytes]:
     """report.md and its figures for ``pmcalib calibrate --report``: a calibration from
     measurements (a real robot's, or any), validated on held-out ones if given."""
-    region, _, _ = usable(robot, grid(robot, _region_step(robot)), DEFAULT_MARGIN)
+    # the usable workspace drawn faintly behind the points: a grid of at most 2e4 poses
+    region, _, _ = usable(robot, grid(robot, grid_step(robot, 0.01, 20_000)), DEFAULT_MARGIN)
     pngs = _figures(robot, result, joints, poses, poses, None, region, validation)
     selection = {"text": f"The calibration used the {len(joints)} measured poses of "
                          f"`{measurements}` (the joints as read, the poses as measured)."}
@@ -84,14 +86,6 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
     return out
 
 
-def _region_step(robot: Robot) -> float:
-    """A grid step giving about 100 poses along each mm coordinate of the workspace."""
-    mech = robot.mechanism
-    spans = [hi - lo for (lo, hi), n in zip(robot.workspace, mech.pose, strict=True)
-             if mech.units[n] == "mm"]
-    return float(np.mean(spans)) / 100
-
-
 def points_csv(robot: Robot, sel: Selection, strategy: str = "uniform") -> str:
     mech = robot.mechanism
     where = (f"workspace grid step {sel.step:g} mm, {len(sel)} usable of {sel.grid_size} "
@@ -110,15 +104,13 @@ def measurements_csv(robot: Robot, meas: Measurements, note: str) -> str:
                          [f"measurements of {robot.name} ({mech.name})", note])
 
 
-def selection_text(sel: Selection, strategy: str = "uniform",
-                   tolerance: tuple[float, float] | None = None) -> str:
+def selection_text(sel: Selection, strategy: str = "uniform", guard: str = "") -> str:
+    """The report's words on how the poses were chosen (``guard``: the optimal
+    designs' reachability guard, design.guard_text)."""
     if strategy != "uniform":
         what = ("maximise det(JᵀJ) at the nominal parameters (Fedorov exchange)"
                 if strategy == "d-optimal" else
                 "minimise the worst predicted position variance over the usable workspace")
-        guard = ("with no reachability guard" if tolerance == (0.0, 0.0) else
-                 f"reachable even with every parameter up to {tolerance[0]:g} mm / "
-                 f"{tolerance[1]:g} rad off nominal")
         return (f"**{strategy.capitalize()}**: the {len(sel)} poses, of {sel.grid_size} "
                 f"usable candidates on a fine workspace grid ({guard}, singularity margin "
                 f"over {sel.min_margin:g}), that {what}.")
@@ -129,18 +121,6 @@ def selection_text(sel: Selection, strategy: str = "uniform",
             "inverse kinematics in the robot's working modes exists, the joints are within "
             "their limits, the forward kinematics in its assembly mode gives the pose back, "
             f"and the singularity margin exceeds {sel.min_margin:g}.")
-
-
-def _tolerance_pair(robot: Robot, tolerance: dict[str, float] | None) -> tuple[float, float]:
-    """(length, angle) of the reachability guard: the largest of each kind."""
-    from pmcalib.design import PARAMETER_TOLERANCE
-
-    if tolerance is None:
-        return PARAMETER_TOLERANCE["length"], PARAMETER_TOLERANCE["rad"]
-    mech = robot.mechanism
-    rad = [tolerance.get(n, 0.0) for n in mech.params if mech.units[n] == "rad"]
-    length = [tolerance.get(n, 0.0) for n in mech.params if mech.units[n] != "rad"]
-    return float(max(length, default=0.0)), float(max(rad, default=0.0))
 
 
 def _optimal_selection(robot: Robot, uniform: Selection, strategy: str, budget: int | None,
@@ -235,7 +215,7 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
         robot, result, std,
         selection={"strategy": strategy, "step": sel.step, "n_points": len(sel),
                    "grid_size": sel.grid_size, "budget": sel.budget, "margin": margin,
-                   **({} if strategy == "uniform" else {"tolerance": _tolerance_pair(
+                   **({} if strategy == "uniform" else {"tolerance": tolerance_pair(
                        robot, tolerance)})},
         measurement={"noise_std": sigma, "seed": seed,
                      "dropped_rows": [int(i) for i in meas.dropped]},
@@ -248,7 +228,7 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
                            if len(meas.dropped) else "; all reachable."))
     folder.add("report.md", report.report_markdown(
         robot, result, std_errors=std,
-        selection={"text": selection_text(sel, strategy, _tolerance_pair(robot, tolerance))},
+        selection={"text": selection_text(sel, strategy, guard_text(robot, tolerance))},
         measurement={"text": measurement_text}, validation=val, figures=pngs,
         uncertainty=report.uncertainty_markdown(robot, result)))
     files = folder.commit()

@@ -69,7 +69,7 @@ class Mechanism:
     @property
     def positive(self) -> tuple[str, ...]:
         """Parameters only positive values of which make sense (link lengths)."""
-        return getattr(self.module, "POSITIVE", ())
+        return self.module.POSITIVE
 
     @property
     def working_modes(self) -> tuple[str, ...]:

@@ -37,7 +37,6 @@ import numpy.typing as npt
 from pmcalib.errors import DivergedError, InputError
 from pmcalib.linalg import (
     NORMAL_CONDITION_LIMIT,
-    NormalStep,
     least_squares_step,
     normal_equations_step,
     qr_reduce,
@@ -59,9 +58,7 @@ class Solution:
     """What :func:`gauss_newton` found.
 
     ``history`` holds, per iteration k, (‖f(d_k)‖, ‖Δd_k‖); ``methods`` says how
-    each step was solved ("normal" equations or "qr").  ``last_step`` is the
-    last normal-equations step (None if it was solved by QR): its ``inverse`` is
-    (D⁻¹JᵀJD⁻¹)⁻¹ with D = diag(``scale``), the column norms of J, for covariances.
+    each step was solved ("normal" equations or "qr").
     """
 
     values: npt.NDArray[np.float64]
@@ -71,7 +68,6 @@ class Solution:
     residual_norm: float
     singular_values: npt.NDArray[np.float64] = field(repr=False)
     methods: tuple[str, ...] = ()
-    last_step: NormalStep | None = field(default=None, repr=False)
 
 
 _PICKS: dict[tuple, npt.NDArray[np.float64]] = {}
@@ -128,7 +124,6 @@ class NormalEquations:
         self._sparse = getattr(mech.module, "linearize_sparse", None)
         self._pick = _pick_matrix(mech.module.PARAMS_SPARSITY, n, self.m,
                                   getattr(mech.module, "SPARSE_ROW_SCALE", None))
-        self._rows = self.m + sum(len(c) for c in mech.module.PARAMS_SPARSITY)
 
     def accumulate(self, p: npt.NDArray[np.float64],
                    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
@@ -257,4 +252,4 @@ def gauss_newton(
             break
     if last is not None:
         singular = last.singular_values
-    return Solution(d, tuple(history), converged, reason, norm, singular, tuple(methods), last)
+    return Solution(d, tuple(history), converged, reason, norm, singular, tuple(methods))
