@@ -226,6 +226,31 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         f"_out = np.empty(({rows}, _n))", "_out",
     ))
 
+    # linearize_sparse's rows, then the nonzero partials wrt the pose and the joints
+    # (unscaled): everything a weighted (errors-in-variables) step needs per pose, the
+    # covariance of f under pose and joint noise included, from one CSE.
+    noise_rows = [
+        (g, i, j, pt) for g in ("pose", "joints")
+        for i, row in enumerate(partials[g]) for j, pt in enumerate(row) if not pt.is_zero
+    ]
+    full = stacked + [(f"_out[{rows + k}]", codegen.gather(pt.result)) for k, (_, _, _, pt) in
+                      enumerate(noise_rows)]
+    functions.append(_function(
+        "linearize_full", args_pqx,
+        [f"({rows + len(noise_rows)}, N) the rows of linearize_sparse, then the nonzero "
+         "partials of f wrt pose and joints.",
+         "",
+         f"Rows 0..{rows - 1} are linearize_sparse's (scaled by SPARSE_ROW_SCALE).  Then,",
+         "constraint by constraint, df_i/dx_k for k in POSE_SPARSITY[i], and then",
+         "df_i/dq_l for l in JOINTS_SPARSITY[i], unscaled: with them the covariance of",
+         "f under pose and joint noise, J_x Σ_x J_xᵀ + J_q Σ_q J_qᵀ, needs no other call.", "",
+         *shape_doc],
+        prelude_pqx,
+        codegen.build_shared_body(printer, full, steps, params | joints | pose,
+                                  "linearize_full", cse=cse),
+        f"_out = np.empty(({rows + len(noise_rows)}, _n))", "_out",
+    ))
+
     def closed(form: ClosedForm | None, fname: str, given, given_name, solved, mode_arg):
         if form is None:
             return None
@@ -289,6 +314,10 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     sparsity = [
         [j for j, pt in enumerate(row) if not pt.is_zero] for row in partials["params"]
     ]
+    noise_sparsity = {
+        g: [[j for j, pt in enumerate(row) if not pt.is_zero] for row in partials[g]]
+        for g in ("pose", "joints")
+    }
     by_label = {v.label: v for v in verifications}
     closed_forms = [
         (label, form, by_label[label])
@@ -306,6 +335,8 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         "partials": partials,
         "groups": groups,
         "sparsity": sparsity,
+        "pose_sparsity": noise_sparsity["pose"],
+        "joints_sparsity": noise_sparsity["joints"],
         "row_scale": row_scale,
         "verifications": verifications,
         "angles": [q.name for q in mech.inputs if q.unit == "rad"],

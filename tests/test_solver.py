@@ -253,3 +253,22 @@ def test_the_general_loop_in_chunks_gives_the_in_memory_numbers(monkeypatch, opt
     np.testing.assert_array_equal(parts.outliers, whole.outliers)
     np.testing.assert_allclose(parts.identifiability.singular_values,
                                whole.identifiability.singular_values, rtol=1e-9)
+
+
+def test_linearize_full_adds_the_nonzero_pose_and_joint_partials(mech_name):
+    rng = np.random.default_rng(8)
+    p, q, x, _ = configurations(mech_name, rng)
+    mech = pmcalib.mechanism(mech_name)
+    full = mech.linearize_full(p, q, x)
+    sparse = mech.linearize_sparse(p, q, x)
+    np.testing.assert_array_equal(full[: len(sparse)], sparse)  # the same statements
+    k = len(sparse)
+    for jac, sparsity in ((mech.jacobian_pose(p, q, x), mech.POSE_SPARSITY),
+                          (mech.jacobian_joints(p, q, x), mech.JOINTS_SPARSITY)):
+        for i, cols in enumerate(sparsity):
+            np.testing.assert_allclose(full[k:k + len(cols)].T, jac[:, i, cols], rtol=1e-12,
+                                       atol=1e-9)
+            k += len(cols)
+            others = [j for j in range(jac.shape[2]) if j not in cols]
+            assert np.all(jac[:, i, others] == 0)
+    assert k == len(full)
