@@ -186,3 +186,21 @@ def test_a_singular_reference_is_refused():
     with pytest.raises(KinematicsError, match="singular"):
         kinematics.forward_kinematics(mech, p, q, reference=Configuration(q[0], x),
                                       method="newton")
+
+
+def test_plain_newton_from_a_nearby_start_solves_both_ways(mech_name):
+    from pmcalib import kinematics
+
+    rng = np.random.default_rng(11)
+    p, q, x, _ = configurations(mech_name, rng)
+    fk = kinematics.newton(mech_name, p, "q", q, x + rng.uniform(-0.3, 0.3, x.shape))
+    assert fk.ok.all() and fk.method == "newton"
+    np.testing.assert_allclose(fk.values, x, atol=1e-9)
+    ik = kinematics.newton(mech_name, p, "x", x, q + rng.uniform(-0.01, 0.01, q.shape))
+    assert ik.ok.all()
+    np.testing.assert_allclose(ik.values, q, atol=1e-9)
+    start = x.copy()
+    start[0] = np.nan
+    bad = kinematics.newton(mech_name, p, "q", q, start)
+    assert bad.status[0] == kinematics.INVALID_INPUT and np.isnan(bad.values[0]).all()
+    assert bad.ok[1:].all()

@@ -177,6 +177,31 @@ def solve_inverse(target: Robot | Mechanism | str, p: npt.ArrayLike, x: npt.Arra
     return _continue(mech, p, "x", x, ref, max_step)
 
 
+def newton(target: Mechanism | str, p: npt.ArrayLike, known: str, given: npt.ArrayLike,
+           start: npt.ArrayLike, *, max_iterations: int = MAX_NEWTON) -> Solution:
+    """Solve f(p, q, x) = 0 row by row by Newton's method from ``start``, no continuation.
+
+    ``known`` is ``"q"`` (``given`` are joints, the poses are solved: forward
+    kinematics) or ``"x"`` (``given`` are poses, the joints are solved).  Each row
+    keeps the branch ``start`` lies in only if it is close; for a branch that must
+    hold far from the start, use :func:`solve_forward` / :func:`solve_inverse`,
+    which continue from a reference configuration.  Status per row: OK,
+    INVALID_INPUT, SINGULAR or NO_CONVERGENCE; unsolved rows are NaN.
+    """
+    mech = mechanism(target)
+    if known not in ("q", "x"):
+        raise KinematicsError(f"known must be 'q' (solve the pose) or 'x' (solve the "
+                              f"joints), not {known!r}")
+    pv = np.asarray(p, dtype=np.float64)
+    k = _rows(given, len(mech.joints if known == "q" else mech.pose), "given")
+    u0 = _rows(start, len(mech.pose if known == "q" else mech.joints), "start")
+    u, converged, singular = _newton(mech, pv, known, k, u0, max_iter=max_iterations)
+    status = np.where(converged, OK, np.where(singular, SINGULAR, NO_CONVERGENCE))
+    status[~(np.isfinite(k).all(axis=1) & np.isfinite(u0).all(axis=1))] = INVALID_INPUT
+    u[status != OK] = np.nan
+    return Solution(u, status.astype(np.int8), "newton")
+
+
 def reference_configuration(robot: Robot, params: npt.ArrayLike | None = None,
                             ) -> Configuration:
     """The robot's branch-defining configuration for parameters ``params``.
