@@ -245,7 +245,7 @@ def bench_evaluation(repeats: int, n: int = 100_000) -> None:
     where = [(i, j) for i, r in enumerate(partials) for j, pt in enumerate(r) if not pt.is_zero]
     exprs = [calculus.expand_steps(c.expr, steps) for c in model.constraints] + [
         calculus.expand_steps(partials[i][j].result, steps) for i, j in where]
-    symbols = [v.symbol for v in (*model.params, *model.joints, *model.pose)]
+    symbols = [v for v in (*model.params, *model.joints, *model.pose)]
     vector = sp.lambdify(symbols, exprs, modules="numpy", cse=True)
     scalar = sp.lambdify(symbols, exprs, modules="math", cse=True)
     m, n_par = len(model.constraints), len(model.params)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import mpmath
 import sympy as sp
 
-from derive.model import ClosedForm, Mechanism, Quantity, Step
+from derive.model import ClosedForm, Mechanism, Step, Symbol
 
 
 class GenerationError(Exception):
@@ -39,7 +39,7 @@ def check_mechanism(mech: Mechanism) -> None:
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise GenerationError(f"{mech.name}: symbol(s) declared twice: {', '.join(dupes)}")
-    inputs = {q.symbol for q in mech.inputs}
+    inputs = {q for q in mech.inputs}
     allowed = set(inputs)
     for s in mech.intermediates:
         check_declared(s.expr, allowed, f"{mech.name}: intermediate {s.symbol.name}")
@@ -50,9 +50,9 @@ def check_mechanism(mech: Mechanism) -> None:
         for name, (px, py) in mech.drawing.points.items():
             check_declared(px, allowed, f"{mech.name}: drawing point {name}")
             check_declared(py, allowed, f"{mech.name}: drawing point {name}")
-    pose = {q.symbol for q in mech.pose}
-    joints = {q.symbol for q in mech.joints}
-    params = {q.symbol for q in mech.params}
+    pose = {q for q in mech.pose}
+    joints = {q for q in mech.joints}
+    params = {q for q in mech.params}
     for label, form, given, solved in (
         ("inverse kinematics", mech.inverse_kinematics, pose, joints),
         ("forward kinematics", mech.forward_kinematics, joints, pose),
@@ -64,7 +64,7 @@ def check_mechanism(mech: Mechanism) -> None:
                 f"{mech.name}: {label} must give exactly "
                 f"{', '.join(sorted(s.name for s in solved))}"
             )
-        ok = params | given | {m.symbol for m in form.modes}
+        ok = params | given | {m for m in form.modes}
         for s in form.steps:
             check_declared(s.expr, ok, f"{mech.name}: {label} step {s.symbol.name}")
             ok.add(s.symbol)
@@ -84,7 +84,7 @@ class Partial:
     """
 
     constraint: str
-    variable: Quantity
+    variable: Symbol
     direct: sp.Expr
     chain: tuple[tuple[sp.Symbol, sp.Expr, sp.Expr], ...]
     result: sp.Expr
@@ -105,10 +105,10 @@ def total_derivatives(steps: Sequence[Step], var: sp.Symbol) -> dict[sp.Symbol, 
     return total
 
 
-def partial(mech: Mechanism, constraint_index: int, var: Quantity) -> Partial:
+def partial(mech: Mechanism, constraint_index: int, var: Symbol) -> Partial:
     c = mech.constraints[constraint_index]
-    total = total_derivatives(mech.intermediates, var.symbol)
-    direct = sp.diff(c.expr, var.symbol)
+    total = total_derivatives(mech.intermediates, var)
+    direct = sp.diff(c.expr, var)
     chain = []
     for s in mech.intermediates:
         outer = sp.diff(c.expr, s.symbol)
@@ -119,7 +119,7 @@ def partial(mech: Mechanism, constraint_index: int, var: Quantity) -> Partial:
     return Partial(c.name, var, direct, tuple(chain), sp.factor_terms(sp.expand(result)))
 
 
-def jacobian(mech: Mechanism, group: Sequence[Quantity]) -> list[list[Partial]]:
+def jacobian(mech: Mechanism, group: Sequence[Symbol]) -> list[list[Partial]]:
     """Rows per constraint, columns per variable of ``group``."""
     return [[partial(mech, i, v) for v in group] for i in range(len(mech.constraints))]
 
@@ -146,9 +146,9 @@ class Verification:
     tolerance: float
 
 
-def _mode_values(modes: Sequence[Quantity]) -> list[dict[sp.Symbol, int]]:
+def _mode_values(modes: Sequence[Symbol]) -> list[dict[sp.Symbol, int]]:
     return [
-        dict(zip((m.symbol for m in modes), signs, strict=True))
+        dict(zip((m for m in modes), signs, strict=True))
         for signs in itertools.product((1, -1), repeat=len(modes))
     ]
 
@@ -281,7 +281,7 @@ def _mode_dependence(mech: Mechanism, form: ClosedForm, constraint: str) -> set[
     """The mode symbols that reach ``constraint`` through the outputs it uses."""
     c = next(c for c in mech.constraints if c.name == constraint)
     f = expand_steps(c.expr, mech.intermediates)
-    modes = {m.symbol for m in form.modes}
+    modes = {m for m in form.modes}
     found: set[sp.Symbol] = set()
     for out, expr in form.outputs.items():
         if out in f.free_symbols:
@@ -294,9 +294,9 @@ class _Numeric:
 
     def __init__(self, mech: Mechanism) -> None:
         self.mech = mech
-        params = [q.symbol for q in mech.params]
-        joints = [q.symbol for q in mech.joints]
-        pose = [q.symbol for q in mech.pose]
+        params = [q for q in mech.params]
+        joints = [q for q in mech.joints]
+        pose = [q for q in mech.pose]
         f = [expand_steps(c.expr, mech.intermediates) for c in mech.constraints]
         self.f = sp.lambdify(params + joints + pose, f, modules="mpmath")
         self.ik = self._closed(mech.inverse_kinematics, params + pose, joints)
@@ -307,7 +307,7 @@ class _Numeric:
         if form is None:
             return None
         exprs = [expand_steps(form.outputs[o], form.steps) for o in outputs]
-        return sp.lambdify(args + [m.symbol for m in form.modes], exprs, modules="mpmath")
+        return sp.lambdify(args + [m for m in form.modes], exprs, modules="mpmath")
 
 
 def _real(values: Sequence) -> list[mpmath.mpf] | None:
@@ -454,7 +454,7 @@ class Difference:
     latex: str
 
 
-def differences(constraint: sp.Expr, latex_names: dict[sp.Symbol, str]) -> list[Difference]:
+def differences(constraint: sp.Expr) -> list[Difference]:
     """The differences squared in ``constraint`` (``(x - O1x)**2`` gives ``x - O1x``)."""
     bases = sorted({p.base for p in sp.preorder_traversal(constraint)
                     if isinstance(p, sp.Pow) and p.exp == 2 and isinstance(p.base, sp.Add)},
@@ -469,7 +469,7 @@ def differences(constraint: sp.Expr, latex_names: dict[sp.Symbol, str]) -> list[
             mag = -t if neg else t
             sign = (" - " if neg else " + ") if i else ("-" if neg else "")
             text += sign + sp.sstr(mag)
-            tex += sign + sp.latex(mag, symbol_names=latex_names)
+            tex += sign + sp.latex(mag)
         found.append(Difference(sp.Symbol(f"({text})", real=True), b, rf"\left({tex}\right)"))
     return found
 
@@ -519,11 +519,11 @@ class Unseparable:
     """
 
     constants: tuple[sp.Symbol, ...]
-    params: tuple[Quantity, ...]
+    params: tuple[Symbol, ...]
     directions: tuple[dict[sp.Symbol, sp.Expr], ...]
 
 
-def unseparable(mech: Mechanism, fixed: Sequence[Quantity]) -> Unseparable | None:
+def unseparable(mech: Mechanism, fixed: Sequence[Symbol]) -> Unseparable | None:
     """The parameter moves invisible to the constraints when the ``fixed`` joints never move.
 
     Pose coordinates and the other joints vary from pose to pose; an
@@ -532,8 +532,8 @@ def unseparable(mech: Mechanism, fixed: Sequence[Quantity]) -> Unseparable | Non
     can move along the null space of ∂(constants)/∂(parameters) unnoticed.
     Returns None when there is no such move.
     """
-    params = {q.symbol for q in mech.params}
-    still = params | {q.symbol for q in fixed}
+    params = {q for q in mech.params}
+    still = params | {q for q in fixed}
     constants, others = [], []
     for s in mech.intermediates:
         full = expand_steps(s.expr, mech.intermediates)
@@ -547,7 +547,7 @@ def unseparable(mech: Mechanism, fixed: Sequence[Quantity]) -> Unseparable | Non
     for c in mech.constraints:
         direct |= expand_steps(c.expr, others).free_symbols
     hidden = [q for q in mech.params
-              if q.symbol not in direct and any(q.symbol in f.free_symbols
+              if q not in direct and any(q in f.free_symbols
                                                 for _, f in constants)]
     if not hidden:
         return None
@@ -555,13 +555,13 @@ def unseparable(mech: Mechanism, fixed: Sequence[Quantity]) -> Unseparable | Non
     # set to 1 in turn) are the earliest parameters (lengths, angles) and the later ones
     # (base points) absorb them
     order = hidden[::-1]
-    jac = sp.Matrix([[sp.diff(f, q.symbol) for q in order] for _, f in constants])
+    jac = sp.Matrix([[sp.diff(f, q) for q in order] for _, f in constants])
     null = jac.nullspace(simplify=True)
     if not null:
         return None
     directions = tuple(
-        {q.symbol: e for q, e in ((q, sp.simplify(v[order.index(q)])) for q in hidden) if e != 0}
+        {q: e for q, e in ((q, sp.simplify(v[order.index(q)])) for q in hidden) if e != 0}
         for v in reversed(null)
     )
-    used = [s.symbol for s, f in constants if any(q.symbol in f.free_symbols for q in hidden)]
+    used = [s.symbol for s, f in constants if any(q in f.free_symbols for q in hidden)]
     return Unseparable(tuple(used), tuple(hidden), directions)

@@ -28,7 +28,7 @@ import numpy as np
 import sympy as sp
 
 from derive import calculus
-from derive.model import Mechanism, Quantity
+from derive.model import Mechanism, Symbol
 from derive.sampling import Sampler
 
 RANK_TOLERANCE = 1e-8  # singular values below this (relative) count as zero
@@ -149,7 +149,7 @@ def derivations(mech: Mechanism, tex, partials: dict[str, list[list[calculus.Par
                 ) -> dict[str, list[dict]]:
     """The LaTeX lines of each partial derivative, and its check comment, per group."""
     names = {c.name: c.latex for c in mech.constraints}
-    diffs = {c.name: calculus.differences(c.expr, tex.names) for c in mech.constraints}
+    diffs = {c.name: calculus.differences(c.expr) for c in mech.constraints}
     for ds in diffs.values():
         for d in ds:
             tex.names[d.symbol] = d.latex
@@ -197,13 +197,12 @@ def worked_example(mech: Mechanism, tex) -> str | None:
     """The outer factor of the chain rule, worked out once: d(u²)/do = 2u·du/do."""
     inter = {st.symbol for st in mech.intermediates}
     for c in mech.constraints:
-        for d in calculus.differences(c.expr, tex.names):
+        for d in calculus.differences(c.expr):
             for o in sorted(d.expr.free_symbols & inter, key=lambda s_: s_.name):
                 inner = d.expr.coeff(o)
                 if inner not in (1, -1):
                     continue
-                outer = calculus.readable(sp.diff(c.expr, o), calculus.differences(
-                    c.expr, tex.names))
+                outer = calculus.readable(sp.diff(c.expr, o), calculus.differences(c.expr))
                 return (rf"\frac{{\partial {c.latex}}}{{\partial {tex(o)}}} = 2 {d.latex} \cdot "
                         rf"\frac{{\partial {d.latex}}}{{\partial {tex(o)}}} = 2 {d.latex} "
                         rf"\cdot ({tex(inner)}) = {tex(outer)}")
@@ -246,7 +245,7 @@ def identifiability(mech: Mechanism, tex) -> list[dict]:
     sampler = Sampler(mech)
     rng = np.random.default_rng(IDENTIFIABILITY_SEED)
     n = len(mech.params)
-    patterns: list[tuple[str, tuple[Quantity, ...]]] = [("every joint moves", ())]
+    patterns: list[tuple[str, tuple[Symbol, ...]]] = [("every joint moves", ())]
     patterns += [(f"${j.latex}$ never moves ({j.description})", (j,)) for j in mech.joints]
     out = []
     for label, fixed_joints in patterns:
@@ -268,11 +267,11 @@ def identifiability(mech: Mechanism, tex) -> list[dict]:
             ranks.append(rank)
             if lost is not None:
                 # the symbolic moves, at this configuration, must change no residual
-                values = {s.symbol: v for s, v in zip(mech.params, p, strict=True)}
-                values.update({mech.joints[i].symbol: v for i, v in fixed.items()})
+                values = {s: v for s, v in zip(mech.params, p, strict=True)}
+                values.update({mech.joints[i]: v for i, v in fixed.items()})
                 for direction in lost.directions:
-                    vec = np.array([float(direction.get(s.symbol, 0).subs(values))
-                                    if direction.get(s.symbol, 0) != 0 else 0.0
+                    vec = np.array([float(direction.get(s, 0).subs(values))
+                                    if direction.get(s, 0) != 0 else 0.0
                                     for s in mech.params])
                     change = np.linalg.norm(jac @ vec) / (np.linalg.norm(jac) *
                                                           np.linalg.norm(vec))
@@ -287,10 +286,10 @@ def identifiability(mech: Mechanism, tex) -> list[dict]:
                 item["constants"] = [tex(s) for s in lost.constants]
                 item["params"] = [q.latex for q in lost.params]
                 for direction in lost.directions:
-                    names = [q for q in lost.params if q.symbol in direction]
+                    names = [q for q in lost.params if q in direction]
                     item["directions"].append({
                         "deltas": [rf"\delta {q.latex}" for q in names],
-                        "rates": [tex(direction[q.symbol]) for q in names],
+                        "rates": [tex(direction[q]) for q in names],
                     })
             else:
                 item["unexplained"] = n - rank
@@ -309,7 +308,7 @@ def context(mech: Mechanism, tex, partials, sparsity: list[list[int]]) -> dict:
         "identifiability": identifiability(mech, tex),
         "figure": f"{mech.name}.png" if mech.drawing is not None else None,
         "example_difference": next((d.latex for c in mech.constraints
-                                    for d in calculus.differences(c.expr, tex.names)), None),
+                                    for d in calculus.differences(c.expr)), None),
         "define": define,
         "check": check,
     }

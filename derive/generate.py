@@ -89,7 +89,7 @@ class Latex:
     """LaTeX for one mechanism, with its declared symbol names."""
 
     def __init__(self, mech: Mechanism) -> None:
-        self.names = mech.latex_names()
+        self.names: dict[sp.Symbol, str] = {}  # extra names; declared symbols print their own
 
     def __call__(self, expr: sp.Expr) -> str:
         return sp.latex(expr, symbol_names=self.names, order="old")
@@ -124,9 +124,9 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     printer = codegen.Printer()
     P, J, X, C = mech.params, mech.joints, mech.pose, mech.constraints
     m = len(C)
-    params = {q.symbol for q in P}
-    joints = {q.symbol for q in J}
-    pose = {q.symbol for q in X}
+    params = {q for q in P}
+    joints = {q for q in J}
+    pose = {q for q in X}
     steps = mech.intermediates
 
     unpack_p = [f"{q.name} = _p[{i}]" for i, q in enumerate(P)]
@@ -254,8 +254,8 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     def closed(form: ClosedForm | None, fname: str, given, given_name, solved, mode_arg):
         if form is None:
             return None
-        given_symbols = {q.symbol for q in given}
-        modes = [mq.symbol for mq in form.modes]
+        given_symbols = {q for q in given}
+        modes = [mq for mq in form.modes]
         if not modes:
             unpack_m = []  # a single branch: the argument is accepted and ignored
         elif len(modes) == 1:
@@ -267,9 +267,9 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
         arr = "_x" if given_name == "x" else "_q"
         prelude = [conv["p"], conv[given_name], f"_n = {arr}.shape[0]", *unpack_p,
                    *(unpack_x if given_name == "x" else unpack_q), *unpack_m]
-        outs = [(f"_out[:, {i}]", form.outputs[o.symbol]) for i, o in enumerate(solved)]
+        outs = [(f"_out[:, {i}]", form.outputs[o]) for i, o in enumerate(solved)]
         post = [f"_out[:, {i}] = _wrap(_out[:, {i}])" for i, o in enumerate(solved)
-                if o.symbol in form.wrap]
+                if o in form.wrap]
         post.append("_out[~np.isfinite(_out).all(axis=1)] = np.nan")
         body = codegen.build_body(printer, outs, form.steps,
                                   params | given_symbols | set(modes), fname, cse=cse)

@@ -3,9 +3,10 @@
 A mechanism file in ``derive/mechanisms/`` builds one :class:`Mechanism`: its
 declared inputs (parameters, joints, pose coordinates), the named intermediate
 points of its vector loop, the loop-closure constraints, and optionally the
-closed-form inverse and forward kinematics.  Nothing here knows any particular
-mechanism; :mod:`derive.pipeline` turns the description into code and a
-document.
+closed-form inverse and forward kinematics.  A declared input *is* a SymPy
+symbol (:class:`Symbol`) that carries its unit and meaning, so a mechanism file
+writes ``l21**2``.  Nothing here knows any particular mechanism;
+:mod:`derive.generate` turns the description into code and a document.
 """
 
 from __future__ import annotations
@@ -15,40 +16,86 @@ from dataclasses import dataclass, field
 import sympy as sp
 
 
-@dataclass(frozen=True)
-class Quantity:
-    """A declared input symbol with its unit and meaning.
+class GenerationError(Exception):
+    """The mechanism description cannot be turned into code."""
 
-    ``spread`` is the half-width of the random perturbation used when the
-    generator verifies closed forms at random configurations; ``reference`` is
-    the centre value (parameters) or ``(lo, hi)`` is the sample range (joints).
-    ``positive`` marks a quantity only positive values of which make sense (a
-    link length): robot files are checked for it.  The symbol itself carries no
-    such assumption, so the derivation is the same either way.
+
+class Symbol(sp.Symbol):
+    """A real SymPy symbol that carries its declaration: unit, meaning, LaTeX.
+
+    ``reference`` is the centre value of a parameter and ``spread`` the
+    half-width of the random perturbation the generator uses when it verifies
+    closed forms at random configurations; ``sample_range`` is the ``(lo, hi)``
+    range joints (or poses) are drawn in.  ``positive`` marks a quantity only
+    positive values of which make sense (a link length): robot files are checked
+    for it.  The SymPy assumptions do not include it, so the derivation is the
+    same either way.
+
+    Two design points keep this a plain symbol to SymPy:
+
+    * it is built uncached (``Symbol.__xnew__``) and its declaration is part of
+      its hashable content, so two mechanisms that both declare ``x`` with
+      different meanings get two unequal symbols, and no SymPy cache can hand
+      one mechanism's ``x`` (and its description) to the other;
+    * the class is named ``Symbol`` on purpose: SymPy orders the terms of sums
+      and products by class name, so under any other name every formula would
+      print in another order.  Among themselves declared symbols sort by name,
+      as plain symbols do.
     """
 
-    symbol: sp.Symbol
+    __slots__ = ("unit", "description", "latex", "reference", "spread", "sample_range",
+                 "positive", "_declaration")
+
     unit: str
     description: str
     latex: str
-    reference: float = 0.0
-    spread: float = 0.0
-    sample_range: tuple[float, float] | None = None
-    positive: bool = False
+    reference: float
+    spread: float
+    sample_range: tuple[float, float] | None
+    positive: bool
 
-    @property
-    def name(self) -> str:
-        return self.symbol.name
+    def __new__(cls, name: str, unit: str = "", description: str = "",
+                latex: str | None = None, *, reference: float = 0.0, spread: float = 0.0,
+                sample_range: tuple[float, float] | None = None,
+                positive: bool = False) -> Symbol:
+        obj = sp.Symbol.__xnew__(cls, name, real=True)  # uncached: see the class docstring
+        obj.unit = unit
+        obj.description = description
+        obj.latex = latex if latex is not None else sp.latex(sp.Symbol(name))
+        obj.reference = float(reference)
+        obj.spread = float(spread)
+        obj.sample_range = None if sample_range is None else tuple(map(float, sample_range))
+        obj.positive = bool(positive)
+        obj._declaration = repr((unit, description, obj.latex, obj.reference, obj.spread,
+                                 obj.sample_range, obj.positive))
+        return obj
+
+    def __getnewargs_ex__(self):
+        return ((self.name, self.unit, self.description, self.latex),
+                {"reference": self.reference, "spread": self.spread,
+                 "sample_range": self.sample_range, "positive": self.positive})
+
+    def _hashable_content(self):
+        return (*super()._hashable_content(), self._declaration)
+
+    def _latex(self, printer) -> str:
+        return self.latex
 
 
 @dataclass(frozen=True)
 class Step:
-    """One named equation ``symbol = expr`` with a comment, in evaluation order."""
+    """One named equation ``symbol = expr`` in evaluation order; the symbol says what it is."""
 
-    symbol: sp.Symbol
+    symbol: Symbol
     expr: sp.Expr
-    comment: str
-    latex: str
+
+    @property
+    def comment(self) -> str:
+        return self.symbol.description
+
+    @property
+    def latex(self) -> str:
+        return self.symbol.latex
 
 
 @dataclass(frozen=True)
@@ -70,10 +117,10 @@ class ClosedForm:
     """
 
     steps: tuple[Step, ...]
-    outputs: dict[sp.Symbol, sp.Expr]
-    modes: tuple[Quantity, ...]
+    outputs: dict[Symbol, sp.Expr]
+    modes: tuple[Symbol, ...]
     explanation: str
-    wrap: tuple[sp.Symbol, ...] = ()
+    wrap: tuple[Symbol, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -91,9 +138,9 @@ class Mechanism:
     name: str
     title: str
     summary: str
-    params: tuple[Quantity, ...]
-    joints: tuple[Quantity, ...]
-    pose: tuple[Quantity, ...]
+    params: tuple[Symbol, ...]
+    joints: tuple[Symbol, ...]
+    pose: tuple[Symbol, ...]
     intermediates: tuple[Step, ...]
     constraints: tuple[Constraint, ...]
     inverse_kinematics: ClosedForm | None = None
@@ -102,22 +149,8 @@ class Mechanism:
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     @property
-    def inputs(self) -> tuple[Quantity, ...]:
+    def inputs(self) -> tuple[Symbol, ...]:
         return self.params + self.joints + self.pose
-
-    def latex_names(self) -> dict[sp.Symbol, str]:
-        names: dict[sp.Symbol, str] = {}
-        for q in self.inputs:
-            names[q.symbol] = q.latex
-        for form in (self.inverse_kinematics, self.forward_kinematics):
-            if form is not None:
-                for m in form.modes:
-                    names[m.symbol] = m.latex
-                for s in form.steps:
-                    names[s.symbol] = s.latex
-        for s in self.intermediates:
-            names[s.symbol] = s.latex
-        return names
 
 
 def quantity(
@@ -130,26 +163,17 @@ def quantity(
     spread: float = 0.0,
     sample_range: tuple[float, float] | None = None,
     positive: bool = False,
-) -> Quantity:
+) -> Symbol:
     """Declare a real input symbol (``positive``: only positive values make sense)."""
-    return Quantity(
-        sp.Symbol(name, real=True),
-        unit,
-        description,
-        latex if latex is not None else sp.latex(sp.Symbol(name)),
-        reference,
-        spread,
-        sample_range,
-        positive,
-    )
+    return Symbol(name, unit, description, latex, reference=reference, spread=spread,
+                  sample_range=sample_range, positive=positive)
 
 
-def sign(name: str, description: str, latex: str | None = None) -> Quantity:
+def sign(name: str, description: str, latex: str | None = None) -> Symbol:
     """Declare a branch-selecting sign symbol (+1 or -1)."""
-    return quantity(name, "±1", description, latex)
+    return Symbol(name, "±1", description, latex)
 
 
 def step(name: str, expr: sp.Expr, comment: str, latex: str | None = None) -> Step:
     """Declare a named intermediate ``name = expr``."""
-    return Step(sp.Symbol(name, real=True), sp.sympify(expr), comment,
-                latex if latex is not None else sp.latex(sp.Symbol(name)))
+    return Step(Symbol(name, "", comment, latex), sp.sympify(expr))

@@ -5,7 +5,7 @@ loop-closure constraint vanishes, away from type-II singularities.  The
 document (structural identifiability, the figure) and ``pmcalib audit``
 (counterexamples) use these; nothing here knows any particular mechanism.
 
-Parameters are drawn near their references (``Quantity.reference`` ±
+Parameters are drawn near their references (``Symbol.reference`` ±
 ``spread``), joints in their ``sample_range``; the pose comes from the closed
 forward kinematics where there is one, otherwise from damped Newton steps on
 the constraints started at random poses.
@@ -43,9 +43,9 @@ class Sampler:
 
     def __init__(self, mech: Mechanism) -> None:
         self.mech = mech
-        self.params = [q.symbol for q in mech.params]
-        self.joints = [q.symbol for q in mech.joints]
-        self.pose = [q.symbol for q in mech.pose]
+        self.params = [q for q in mech.params]
+        self.joints = [q for q in mech.joints]
+        self.pose = [q for q in mech.pose]
         args = self.params + self.joints + self.pose
         f = [expand_steps(c.expr, mech.intermediates) for c in mech.constraints]
         self.m = len(f)
@@ -58,14 +58,14 @@ class Sampler:
         form = mech.forward_kinematics
         if form is not None:
             outs = [expand_steps(form.outputs[s], form.steps) for s in self.pose]
-            modes = [m.symbol for m in form.modes]
+            modes = [m for m in form.modes]
             self._fk = sp.lambdify(self.params + self.joints + modes, outs, modules="numpy")
             self._fk_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
         self._ik = None
         form = mech.inverse_kinematics
         if form is not None and all(v.sample_range is not None for v in mech.pose):
             outs = [expand_steps(form.outputs[s], form.steps) for s in self.joints]
-            modes = [m.symbol for m in form.modes]
+            modes = [m for m in form.modes]
             self._ik = sp.lambdify(self.params + self.pose + modes, outs, modules="numpy")
             self._ik_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
 

@@ -155,18 +155,18 @@ def _five_bar():
     ta = quantity("ta", "rad", "crank a", r"\theta_a", sample_range=(1.2, 2.8))
     tb = quantity("tb", "rad", "crank b", r"\theta_b", sample_range=(0.3, 1.9))
     x, y = quantity("x", "mm", "x"), quantity("y", "mm", "y")
-    A = sp.Matrix([Ax.symbol, Ay.symbol])
-    B = sp.Matrix([Bx.symbol, By.symbol])
-    X = sp.Matrix([x.symbol, y.symbol])
+    A = sp.Matrix([Ax, Ay])
+    B = sp.Matrix([Bx, By])
+    X = sp.Matrix([x, y])
     loop = Loop()
-    Ea = loop.point("Ea", A + la.symbol * unit(ta.symbol + ga.symbol), "elbow a")
-    Eb = loop.point("Eb", B + lb.symbol * unit(tb.symbol + gb.symbol), "elbow b")
+    Ea = loop.point("Ea", A + la * unit(ta + ga), "elbow a")
+    Eb = loop.point("Eb", B + lb * unit(tb + gb), "elbow b")
     return Mechanism(
         name="fivebarmock", title="Five-bar (test)", summary="A test mechanism.",
         params=(la, lb, ra, rb, ga, gb, Ax, Ay, Bx, By), joints=(ta, tb), pose=(x, y),
         intermediates=loop.steps,
-        constraints=(Constraint("fa", norm2(X - Ea) - ra.symbol**2, "link a", "f_a"),
-                     Constraint("fb", norm2(X - Eb) - rb.symbol**2, "link b", "f_b")),
+        constraints=(Constraint("fa", norm2(X - Ea) - ra**2, "link a", "f_a"),
+                     Constraint("fb", norm2(X - Eb) - rb**2, "link b", "f_b")),
         drawing=Drawing(points={"A": tuple(A), "Ea": tuple(Ea), "B": tuple(B), "Eb": tuple(Eb),
                                 "X": tuple(X)},
                         links=(("A", "Ea", "link"), ("Ea", "X", "link"), ("B", "Eb", "link"),

@@ -76,7 +76,7 @@ def test_undeclared_symbol_is_refused(tmp_path):
 def test_wrong_closed_form_is_caught(tmp_path):
     mech = _prrr()
     good = mech.inverse_kinematics
-    d1 = next(q.symbol for q in mech.joints if q.name == "d1")
+    d1 = next(q for q in mech.joints if q.name == "d1")
     outputs = dict(good.outputs)
     outputs[d1] = outputs[d1] + sp.Rational(1, 1000)  # a 1 µm error
     mech.inverse_kinematics = ClosedForm(good.steps, outputs, good.modes, good.explanation,
@@ -94,3 +94,27 @@ def test_symbolic_check_proves_true_and_rejects_false_identities():
     assert calculus._is_zero_symbolically(sp.sqrt(x**2 + 1) ** 2 - x**2 - 1)
     assert not calculus._is_zero_symbolically(sp.cos(g) ** 2 - 1)
     assert not calculus._is_zero_symbolically(sp.sqrt(x**2) - x)
+
+
+def test_a_declared_quantity_is_a_symbol_that_keeps_its_declaration():
+    import pickle
+
+    from derive.mechanisms import prrr
+    from derive.model import quantity
+
+    assert isinstance(prrr.l21, sp.Symbol) and prrr.l21.is_real
+    assert (prrr.l21**2).free_symbols == {prrr.l21}
+    assert sp.latex(prrr.l21**2) == "l_{21}^{2}" and prrr.l21.positive
+    # two mechanisms may declare the same name with another meaning: unequal symbols,
+    # so no SymPy cache hands one's symbol (and its description) to the other
+    a = quantity("x", "mm", "end effector, x")
+    b = quantity("x", "mm", "platform origin, x")
+    assert a != b and a == quantity("x", "mm", "end effector, x")
+    assert a is not quantity("x", "mm", "end effector, x")  # built uncached
+    assert [s.description for s in (sp.cos(a) ** 2).free_symbols] == ["end effector, x"]
+    assert [s.description for s in (sp.cos(b) ** 2).free_symbols] == ["platform origin, x"]
+    # what forked or spawned workers receive
+    d1 = pickle.loads(pickle.dumps(prrr.d1))
+    assert d1 == prrr.d1 and d1.sample_range == prrr.d1.sample_range
+    f1 = prrr.MECHANISM.constraints[0].expr
+    assert pickle.loads(pickle.dumps(f1)) == f1

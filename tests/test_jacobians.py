@@ -72,9 +72,9 @@ def _sympy_reference(name):
     from derive.generate import discover
 
     m = next(mm for mm in discover() if mm.name == name)
-    syms = [q.symbol for q in m.params + m.joints + m.pose]
+    syms = [q for q in m.params + m.joints + m.pose]
     f = sp.Matrix([expand_steps(c.expr, m.intermediates) for c in m.constraints])
-    groups = {g: [q.symbol for q in qs] for g, qs in
+    groups = {g: [q for q in qs] for g, qs in
               (("params", m.params), ("joints", m.joints), ("pose", m.pose))}
     funs = {g: sp.lambdify(syms, f.jacobian(v), modules="numpy") for g, v in groups.items()}
     funs["f"] = sp.lambdify(syms, f, modules="numpy")

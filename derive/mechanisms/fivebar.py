@@ -46,24 +46,24 @@ s2 = sign("s2", "working mode of leg 2: elbow C2 on the left (+1) or right (-1) 
 sigma = sign("sigma", "assembly mode: sign of the z-component of (C2 − C1) × (X − C1)",
              r"\sigma")
 
-A1 = Matrix([A1x.symbol, A1y.symbol])
-A2 = Matrix([A2x.symbol, A2y.symbol])
-X = Matrix([x.symbol, y.symbol])
+A1 = Matrix([A1x, A1y])
+A2 = Matrix([A2x, A2y])
+X = Matrix([x, y])
 
 # --- The vector loop ---------------------------------------------------------
 loop = Loop()
 # elbow of leg 1: the crank a1 turned to θ1 + θ1,0 about A1
-C1 = loop.point("C1", A1 + a1.symbol * unit(theta1.symbol + theta1_offset.symbol),
+C1 = loop.point("C1", A1 + a1 * unit(theta1 + theta1_offset),
                 "elbow of leg 1: the crank a1 turned to θ1 + θ1,0 about A1")
 # elbow of leg 2: the crank a2 turned to θ2 + θ2,0 about A2
-C2 = loop.point("C2", A2 + a2.symbol * unit(theta2.symbol + theta2_offset.symbol),
+C2 = loop.point("C2", A2 + a2 * unit(theta2 + theta2_offset),
                 "elbow of leg 2: the crank a2 turned to θ2 + θ2,0 about A2")
 
 # --- Loop closure: each distal link keeps its length -------------------------
 # f1: X is b1 away from the elbow C1
-f1 = norm2(X - C1) - b1.symbol**2
+f1 = norm2(X - C1) - b1**2
 # f2: X is b2 away from the elbow C2
-f2 = norm2(X - C2) - b2.symbol**2
+f2 = norm2(X - C2) - b2**2
 
 # --- Inverse kinematics: each leg is a two-link arm reaching X ----------------
 ik = Loop()
@@ -73,11 +73,11 @@ r1 = ik.scalar("r1", sqrt(norm2(v1)), "distance from the base pivot A1 to X", "r
 r2 = ik.scalar("r2", sqrt(norm2(v2)), "distance from the base pivot A2 to X", "r_2")
 # law of cosines in the triangle A_i, C_i, X, then remove the zero offset
 theta1_ik = (atan2(v1[1], v1[0])
-             + s1.symbol * acos((a1.symbol**2 + r1**2 - b1.symbol**2) / (2 * a1.symbol * r1))
-             - theta1_offset.symbol)
+             + s1 * acos((a1**2 + r1**2 - b1**2) / (2 * a1 * r1))
+             - theta1_offset)
 theta2_ik = (atan2(v2[1], v2[0])
-             + s2.symbol * acos((a2.symbol**2 + r2**2 - b2.symbol**2) / (2 * a2.symbol * r2))
-             - theta2_offset.symbol)
+             + s2 * acos((a2**2 + r2**2 - b2**2) / (2 * a2 * r2))
+             - theta2_offset)
 
 # --- Forward kinematics: intersect circle(C1, b1) with circle(C2, b2) --------
 fk = Loop(reuse=loop)
@@ -85,12 +85,12 @@ dx = fk.scalar("dx", C2[0] - C1[0], "C1→C2, x", r"\Delta_x")
 dy = fk.scalar("dy", C2[1] - C1[1], "C1→C2, y", r"\Delta_y")
 D = fk.scalar("D", sqrt(dx**2 + dy**2), "distance between the elbows C1, C2")
 # foot of X on the line C1→C2, measured from C1 (law of cosines)
-e = fk.scalar("e", (b1.symbol**2 - b2.symbol**2 + D**2) / (2 * D),
+e = fk.scalar("e", (b1**2 - b2**2 + D**2) / (2 * D),
               "distance from C1 to the foot of X on the line C1C2")
-h = fk.scalar("h", sqrt(b1.symbol**2 - e**2), "height of X above the line C1C2")
+h = fk.scalar("h", sqrt(b1**2 - e**2), "height of X above the line C1C2")
 # X = C1 + e·(C2 − C1)/D + σ·h·perp(C2 − C1)/D,  perp(u) = (−u_y, u_x)
-x_fk = C1[0] + (e * dx - sigma.symbol * h * dy) / D
-y_fk = C1[1] + (e * dy + sigma.symbol * h * dx) / D
+x_fk = C1[0] + (e * dx - sigma * h * dy) / D
+y_fk = C1[1] + (e * dy + sigma * h * dx) / D
 
 MECHANISM = Mechanism(
     name="fivebar",
@@ -113,9 +113,9 @@ MECHANISM = Mechanism(
     ),
     inverse_kinematics=ClosedForm(
         steps=ik.steps,
-        outputs={theta1.symbol: theta1_ik, theta2.symbol: theta2_ik},
+        outputs={theta1: theta1_ik, theta2: theta2_ik},
         modes=(s1, s2),
-        wrap=(theta1.symbol, theta2.symbol),
+        wrap=(theta1, theta2),
         explanation=(
             "Each leg is a two-link arm that must reach X on its own. In the triangle "
             "A_i, C_i, X the sides are a_i, b_i and r_i = |X − A_i|, so the law of cosines "
@@ -127,7 +127,7 @@ MECHANISM = Mechanism(
     ),
     forward_kinematics=ClosedForm(
         steps=fk.steps,
-        outputs={x.symbol: x_fk, y.symbol: y_fk},
+        outputs={x: x_fk, y: y_fk},
         modes=(sigma,),
         explanation=(
             "The joints place the elbows C1 and C2; X lies on the circle of radius b1 about "

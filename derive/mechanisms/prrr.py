@@ -45,40 +45,40 @@ s2 = sign("s2", "working mode of the revolute leg: elbow on the left (+1) or rig
           "s_2")
 sigma = sign("sigma", "assembly mode: sign of the z-component of (O2 − O1) × (X − O1)", r"\sigma")
 
-P1 = Matrix([P1x.symbol, P1y.symbol])
-P2 = Matrix([P2x.symbol, P2y.symbol])
-X = Matrix([x.symbol, y.symbol])
+P1 = Matrix([P1x, P1y])
+P2 = Matrix([P2x, P2y])
+X = Matrix([x, y])
 
 # --- The vector loop ---------------------------------------------------------
 loop = Loop()
 # slider of the prismatic leg: P1 moved d1 along the rail direction (cos γ1, sin γ1)
-O1 = loop.point("O1", P1 + d1.symbol * unit(gamma1.symbol),
+O1 = loop.point("O1", P1 + d1 * unit(gamma1),
                 "slider: P1 moved d1 along the rail")
 # elbow of the revolute leg: P2 plus the crank l12 at the angle θ2 + γ2
-O2 = loop.point("O2", P2 + l12.symbol * unit(theta2.symbol + gamma2.symbol),
+O2 = loop.point("O2", P2 + l12 * unit(theta2 + gamma2),
                 "elbow: the crank l12 turned to θ2 + γ2 about P2")
 
 # --- Loop closure: each passive link keeps its length ------------------------
 # f1: X is l21 away from the slider O1
-f1 = norm2(X - O1) - l21.symbol**2
+f1 = norm2(X - O1) - l21**2
 # f2: X is l22 away from the elbow O2
-f2 = norm2(X - O2) - l22.symbol**2
+f2 = norm2(X - O2) - l22**2
 
 # --- Inverse kinematics: each leg on its own ---------------------------------
 ik = Loop()
 w = X - P1
 # t: how far along the rail the foot of the perpendicular from X lies
-t = ik.scalar("t", w.dot(unit(gamma1.symbol)), "distance along the rail to the foot of the "
+t = ik.scalar("t", w.dot(unit(gamma1)), "distance along the rail to the foot of the "
               "perpendicular from X")
 # the slider sits on the rail where the circle of radius l21 about X crosses it
-d1_ik = t + s1.symbol * sqrt(l21.symbol**2 - (norm2(w) - t**2))
+d1_ik = t + s1 * sqrt(l21**2 - (norm2(w) - t**2))
 v = X - P2
 # r: distance from the crank pivot to X
 r = ik.scalar("r", sqrt(norm2(v)), "distance from the crank pivot P2 to X")
 # law of cosines in the triangle P2, O2, X, then remove the zero offset γ2
 theta2_ik = (atan2(v[1], v[0])
-             + s2.symbol * acos((l12.symbol**2 + r**2 - l22.symbol**2) / (2 * l12.symbol * r))
-             - gamma2.symbol)
+             + s2 * acos((l12**2 + r**2 - l22**2) / (2 * l12 * r))
+             - gamma2)
 
 # --- Forward kinematics: intersect circle(O1, l21) with circle(O2, l22) ------
 fk = Loop(reuse=loop)
@@ -86,12 +86,12 @@ dx = fk.scalar("dx", O2[0] - O1[0], "O1→O2, x", r"\Delta_x")
 dy = fk.scalar("dy", O2[1] - O1[1], "O1→O2, y", r"\Delta_y")
 D = fk.scalar("D", sqrt(dx**2 + dy**2), "distance between the two link ends O1, O2")
 # foot of X on the line O1→O2, measured from O1 (law of cosines)
-a_ = fk.scalar("b", (l21.symbol**2 - l22.symbol**2 + D**2) / (2 * D),
+a_ = fk.scalar("b", (l21**2 - l22**2 + D**2) / (2 * D),
                "distance from O1 to the foot of X on the line O1O2")
-h = fk.scalar("h", sqrt(l21.symbol**2 - a_**2), "height of X above the line O1O2")
+h = fk.scalar("h", sqrt(l21**2 - a_**2), "height of X above the line O1O2")
 # X = O1 + b·(O2 − O1)/D + σ·h·perp(O2 − O1)/D,  perp(u) = (−u_y, u_x)
-x_fk = O1[0] + (a_ * dx - sigma.symbol * h * dy) / D
-y_fk = O1[1] + (a_ * dy + sigma.symbol * h * dx) / D
+x_fk = O1[0] + (a_ * dx - sigma * h * dy) / D
+y_fk = O1[1] + (a_ * dy + sigma * h * dx) / D
 
 MECHANISM = Mechanism(
     name="prrr",
@@ -115,9 +115,9 @@ MECHANISM = Mechanism(
     ),
     inverse_kinematics=ClosedForm(
         steps=ik.steps,
-        outputs={d1.symbol: d1_ik, theta2.symbol: theta2_ik},
+        outputs={d1: d1_ik, theta2: theta2_ik},
         modes=(s1, s2),
-        wrap=(theta2.symbol,),
+        wrap=(theta2,),
         explanation=(
             "Each leg is solved on its own. The slider must lie on the rail at distance "
             "l21 from X: projecting X − P1 on the rail direction gives t, and the two "
@@ -130,7 +130,7 @@ MECHANISM = Mechanism(
     ),
     forward_kinematics=ClosedForm(
         steps=fk.steps,
-        outputs={x.symbol: x_fk, y.symbol: y_fk},
+        outputs={x: x_fk, y: y_fk},
         modes=(sigma,),
         explanation=(
             "The joints place O1 and O2; X lies on the circle of radius l21 about O1 and "

@@ -53,26 +53,26 @@ x = quantity("x", "mm", "platform frame origin P, x", "x", sample_range=(-60.0, 
 y = quantity("y", "mm", "platform frame origin P, y", "y", sample_range=(-60.0, 60.0))
 phi = quantity("phi", "rad", "platform orientation", r"\varphi", sample_range=(-0.6, 0.6))
 
-P = Matrix([x.symbol, y.symbol])
-A = {i: Matrix([A_q[i][0].symbol, A_q[i][1].symbol]) for i in (1, 2, 3)}
-B = {i: Matrix([B_q[i][0].symbol, B_q[i][1].symbol]) for i in (1, 2, 3)}
+P = Matrix([x, y])
+A = {i: Matrix([A_q[i][0], A_q[i][1]]) for i in (1, 2, 3)}
+B = {i: Matrix([B_q[i][0], B_q[i][1]]) for i in (1, 2, 3)}
 
 # --- The vector loop ---------------------------------------------------------
 loop = Loop()
 # platform pivot i in the base frame: P plus B_i turned by phi
 Bw = {
-    i: loop.point(f"B{i}w", P + rotate(phi.symbol, B[i]),
+    i: loop.point(f"B{i}w", P + rotate(phi, B[i]),
                   f"platform pivot {i} in the base frame: P + R(φ)·B{i}", f"{{}}^{{0}}B_{{{i}}}")
     for i in (1, 2, 3)
 }
 
 # --- Loop closure: each leg is as long as its reading says -------------------
 # f_i: the pivots A_i and B_i are rho_i + rho_i,0 apart
-f = {i: norm2(Bw[i] - A[i]) - (rho[i].symbol + offset_q[i].symbol) ** 2 for i in (1, 2, 3)}
+f = {i: norm2(Bw[i] - A[i]) - (rho[i] + offset_q[i]) ** 2 for i in (1, 2, 3)}
 
 # --- Inverse kinematics: each leg's length is the distance of its pivots ------
 ik = Loop(reuse=loop)
-rho_ik = {i: sqrt(norm2(Bw[i] - A[i])) - offset_q[i].symbol for i in (1, 2, 3)}
+rho_ik = {i: sqrt(norm2(Bw[i] - A[i])) - offset_q[i] for i in (1, 2, 3)}
 
 params = (*A_q[1], *A_q[2], *A_q[3], *B_q[1], *B_q[2], *B_q[3],
           offset_q[1], offset_q[2], offset_q[3])
@@ -103,7 +103,7 @@ MECHANISM = Mechanism(
     ),
     inverse_kinematics=ClosedForm(
         steps=ik.steps,
-        outputs={rho[i].symbol: rho_ik[i] for i in (1, 2, 3)},
+        outputs={rho[i]: rho_ik[i] for i in (1, 2, 3)},
         modes=(),
         explanation=(
             "Each leg's reading is the distance between its pivots less the length at the "

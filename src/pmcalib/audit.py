@@ -273,19 +273,18 @@ class Derivation:
         self.variables = {q.name: q for q in mech.inputs}
         self.intermediates = {s.symbol.name: s for s in mech.intermediates}
         self.constraints = {c.name: i for i, c in enumerate(mech.constraints)}
-        self.symbols = {n: q.symbol for n, q in self.variables.items()}
+        self.symbols = {n: q for n, q in self.variables.items()}
         self.symbols.update({n: s.symbol for n, s in self.intermediates.items()})
-        latex = mech.latex_names()
-        self.diffs = {c.name: calculus.differences(c.expr, latex) for c in mech.constraints}
+        self.diffs = {c.name: calculus.differences(c.expr) for c in mech.constraints}
         self._total: dict[str, dict] = {}
         # the configurations: valid ones (rounded as printed) first, then arbitrary ones
         sampler = Sampler(mech)
         rng = np.random.default_rng(20211209)
         self.configurations: list[tuple[str, dict, bool]] = []
         letters = iter("ABCDEFGHIJKLMNOPQRSTUVWXYZ")
-        ordered = [q.symbol for q in mech.inputs]
+        ordered = [q for q in mech.inputs]
         # the loop is closed to 30 digits: Newton steps on the pose in exact arithmetic
-        pose = [q.symbol for q in mech.pose]
+        pose = [q for q in mech.pose]
         f = sp.Matrix([calculus.expand_steps(c.expr, mech.intermediates)
                        for c in mech.constraints])
         jx = f.jacobian(pose)
@@ -363,7 +362,7 @@ class Derivation:
             return self.calculus.partial(self.mech, self.constraints[of], var).result
         if wrt not in self._total:
             self._total[wrt] = self.calculus.total_derivatives(self.mech.intermediates,
-                                                               var.symbol)
+                                                               var)
         return self._total[wrt][self.intermediates[of].symbol]
 
     def readable(self, side: Side) -> Any:
