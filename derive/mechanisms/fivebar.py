@@ -10,10 +10,10 @@ Two revolute legs carry the end effector X = (x, y):
 Closing the loop A1 -> C1 -> X <- C2 <- A2 gives one equation per distal link.
 """
 
-from sympy import Matrix, acos, atan2, sqrt
+from sympy import Matrix
 
 from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
-from derive.vectors import Loop, norm2, unit
+from derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 
 # --- Parameters --------------------------------------------------------------
 A1x = quantity("A1x", "mm", "base pivot of leg 1, x", "A_{1x}", reference=-40.0, spread=4.0)
@@ -67,30 +67,13 @@ f2 = norm2(X - C2) - b2**2
 
 # --- Inverse kinematics: each leg is a two-link arm reaching X ----------------
 ik = Loop()
-v1 = X - A1
-v2 = X - A2
-r1 = ik.scalar("r1", sqrt(norm2(v1)), "distance from the base pivot A1 to X", "r_1")
-r2 = ik.scalar("r2", sqrt(norm2(v2)), "distance from the base pivot A2 to X", "r_2")
-# law of cosines in the triangle A_i, C_i, X, then remove the zero offset
-theta1_ik = (atan2(v1[1], v1[0])
-             + s1 * acos((a1**2 + r1**2 - b1**2) / (2 * a1 * r1))
-             - theta1_offset)
-theta2_ik = (atan2(v2[1], v2[0])
-             + s2 * acos((a2**2 + r2**2 - b2**2) / (2 * a2 * r2))
-             - theta2_offset)
+# the angle of each crank from the law of cosines, less its zero offset
+theta1_ik = two_link_angle(ik, A1, X, a1, b1, s1, distance="r1", latex="r_1") - theta1_offset
+theta2_ik = two_link_angle(ik, A2, X, a2, b2, s2, distance="r2", latex="r_2") - theta2_offset
 
 # --- Forward kinematics: intersect circle(C1, b1) with circle(C2, b2) --------
 fk = Loop(reuse=loop)
-dx = fk.scalar("dx", C2[0] - C1[0], "C1→C2, x", r"\Delta_x")
-dy = fk.scalar("dy", C2[1] - C1[1], "C1→C2, y", r"\Delta_y")
-D = fk.scalar("D", sqrt(dx**2 + dy**2), "distance between the elbows C1, C2")
-# foot of X on the line C1→C2, measured from C1 (law of cosines)
-e = fk.scalar("e", (b1**2 - b2**2 + D**2) / (2 * D),
-              "distance from C1 to the foot of X on the line C1C2")
-h = fk.scalar("h", sqrt(b1**2 - e**2), "height of X above the line C1C2")
-# X = C1 + e·(C2 − C1)/D + σ·h·perp(C2 − C1)/D,  perp(u) = (−u_y, u_x)
-x_fk = C1[0] + (e * dx - sigma * h * dy) / D
-y_fk = C1[1] + (e * dy + sigma * h * dx) / D
+X_fk = circle_intersection(fk, C1, b1, C2, b2, sigma)
 
 MECHANISM = Mechanism(
     name="fivebar",
@@ -127,7 +110,7 @@ MECHANISM = Mechanism(
     ),
     forward_kinematics=ClosedForm(
         steps=fk.steps,
-        outputs={x: x_fk, y: y_fk},
+        outputs={x: X_fk[0], y: X_fk[1]},
         modes=(sigma,),
         explanation=(
             "The joints place the elbows C1 and C2; X lies on the circle of radius b1 about "

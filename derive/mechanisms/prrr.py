@@ -12,10 +12,10 @@ Two legs carry the end effector X = (x, y):
 Closing the loop P1 -> O1 -> X <- O2 <- P2 gives one equation per passive link.
 """
 
-from sympy import Matrix, acos, atan2, sqrt
+from sympy import Matrix, sqrt
 
 from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
-from derive.vectors import Loop, norm2, unit
+from derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 
 # --- Parameters d (the seed's vector, in its order) --------------------------
 l21 = quantity("l21", "mm", "passive link O1–X of the prismatic leg", "l_{21}",
@@ -72,26 +72,13 @@ t = ik.scalar("t", w.dot(unit(gamma1)), "distance along the rail to the foot of 
               "perpendicular from X")
 # the slider sits on the rail where the circle of radius l21 about X crosses it
 d1_ik = t + s1 * sqrt(l21**2 - (norm2(w) - t**2))
-v = X - P2
-# r: distance from the crank pivot to X
-r = ik.scalar("r", sqrt(norm2(v)), "distance from the crank pivot P2 to X")
-# law of cosines in the triangle P2, O2, X, then remove the zero offset γ2
-theta2_ik = (atan2(v[1], v[0])
-             + s2 * acos((l12**2 + r**2 - l22**2) / (2 * l12 * r))
-             - gamma2)
+# the crank angle: the revolute leg is a two-link arm (crank l12, link l22) from P2
+# reaching X, less the zero offset γ2
+theta2_ik = two_link_angle(ik, P2, X, l12, l22, s2) - gamma2
 
 # --- Forward kinematics: intersect circle(O1, l21) with circle(O2, l22) ------
 fk = Loop(reuse=loop)
-dx = fk.scalar("dx", O2[0] - O1[0], "O1→O2, x", r"\Delta_x")
-dy = fk.scalar("dy", O2[1] - O1[1], "O1→O2, y", r"\Delta_y")
-D = fk.scalar("D", sqrt(dx**2 + dy**2), "distance between the two link ends O1, O2")
-# foot of X on the line O1→O2, measured from O1 (law of cosines)
-a_ = fk.scalar("b", (l21**2 - l22**2 + D**2) / (2 * D),
-               "distance from O1 to the foot of X on the line O1O2")
-h = fk.scalar("h", sqrt(l21**2 - a_**2), "height of X above the line O1O2")
-# X = O1 + b·(O2 − O1)/D + σ·h·perp(O2 − O1)/D,  perp(u) = (−u_y, u_x)
-x_fk = O1[0] + (a_ * dx - sigma * h * dy) / D
-y_fk = O1[1] + (a_ * dy + sigma * h * dx) / D
+X_fk = circle_intersection(fk, O1, l21, O2, l22, sigma)
 
 MECHANISM = Mechanism(
     name="prrr",
@@ -130,12 +117,12 @@ MECHANISM = Mechanism(
     ),
     forward_kinematics=ClosedForm(
         steps=fk.steps,
-        outputs={x: x_fk, y: y_fk},
+        outputs={x: X_fk[0], y: X_fk[1]},
         modes=(sigma,),
         explanation=(
             "The joints place O1 and O2; X lies on the circle of radius l21 about O1 and "
             "on the circle of radius l22 about O2. With D = |O2 − O1|, the foot of X on the "
-            "line O1O2 is b = (l21² − l22² + D²)/(2D) from O1 and X is h = sqrt(l21² − b²) "
+            "line O1O2 is e = (l21² − l22² + D²)/(2D) from O1 and X is h = sqrt(l21² − e²) "
             "off that line, on the side σ: σ is the sign of the z-component of "
             "(O2 − O1) × (X − O1), which equals σ·h·D. When the circles do not meet "
             "(h imaginary) the row is NaN."
