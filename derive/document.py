@@ -24,17 +24,12 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
-import numpy as np
 import sympy as sp
 
 from derive import calculus
-from derive.model import Mechanism, Symbol
-from derive.sampling import Sampler
-
-RANK_TOLERANCE = 1e-8  # singular values below this (relative) count as zero
-IDENTIFIABILITY_SEED = 20211209
-PARAMETER_SETS = 3  # random parameter sets per data pattern
-POSES = 30  # random poses per parameter set
+from derive.identifiability import PARAMETER_SETS, POSES, generic_ranks
+from derive.model import Mechanism
+from derive.readable import differences, readable
 
 
 def check(target: str, expr: sp.Expr) -> str:
@@ -149,7 +144,7 @@ def derivations(mech: Mechanism, tex, partials: dict[str, list[list[calculus.Par
                 ) -> dict[str, list[dict]]:
     """The LaTeX lines of each partial derivative, and its check comment, per group."""
     names = {c.name: c.latex for c in mech.constraints}
-    diffs = {c.name: calculus.differences(c.expr) for c in mech.constraints}
+    diffs = {c.name: differences(c.expr) for c in mech.constraints}
     for ds in diffs.values():
         for d in ds:
             tex.names[d.symbol] = d.latex
@@ -168,7 +163,7 @@ def derivations(mech: Mechanism, tex, partials: dict[str, list[list[calculus.Par
                 ds = diffs[pt.constraint]
                 f = names[pt.constraint]
                 lhs = rf"\frac{{\partial {f}}}{{\partial {var}}}"
-                final = calculus.readable(pt.result, ds)
+                final = readable(pt.result, ds)
                 lines = []
                 if pt.chain:
                     symbolic = [rf"\frac{{\partial {f}}}{{\partial {tex(o)}}}"
@@ -176,11 +171,11 @@ def derivations(mech: Mechanism, tex, partials: dict[str, list[list[calculus.Par
                                 for o, _, _ in pt.chain]
                     values = []
                     for _, outer, inner in pt.chain:
-                        o = tex.factor(calculus.readable(outer, ds))
+                        o = tex.factor(readable(outer, ds))
                         values.append(o if inner == 1 else rf"{o} \cdot {tex.factor(inner)}")
                     if pt.direct != 0:
                         symbolic.insert(0, rf"\left.{lhs}\right|_{{\text{{direct}}}}")
-                        values.insert(0, tex.factor(calculus.readable(pt.direct, ds)))
+                        values.insert(0, tex.factor(readable(pt.direct, ds)))
                     lines.append(f"{lhs} &= " + " + ".join(symbolic))
                     if len(pt.chain) > 1 or pt.direct != 0 or pt.chain[0][2] != 1:
                         lines.append("&= " + " + ".join(values))
@@ -197,12 +192,12 @@ def worked_example(mech: Mechanism, tex) -> str | None:
     """The outer factor of the chain rule, worked out once: d(u²)/do = 2u·du/do."""
     inter = {st.symbol for st in mech.intermediates}
     for c in mech.constraints:
-        for d in calculus.differences(c.expr):
+        for d in differences(c.expr):
             for o in sorted(d.expr.free_symbols & inter, key=lambda s_: s_.name):
                 inner = d.expr.coeff(o)
                 if inner not in (1, -1):
                     continue
-                outer = calculus.readable(sp.diff(c.expr, o), calculus.differences(c.expr))
+                outer = readable(sp.diff(c.expr, o), differences(c.expr))
                 return (rf"\frac{{\partial {c.latex}}}{{\partial {tex(o)}}} = 2 {d.latex} \cdot "
                         rf"\frac{{\partial {d.latex}}}{{\partial {tex(o)}}} = 2 {d.latex} "
                         rf"\cdot ({tex(inner)}) = {tex(outer)}")
@@ -230,69 +225,28 @@ def blocks(mech: Mechanism, sparsity: list[list[int]]) -> list[dict]:
 # --- Structural identifiability ----------------------------------------------------------
 
 
-def _rank(sampler: Sampler, rng: np.random.Generator, fixed: dict[int, float] | None,
-          p: np.ndarray):
-    q, x = sampler.poses(p, POSES, rng, fixed=fixed)
-    jac = sampler.jacobian_params(p, q, x).reshape(-1, len(p))
-    norms = np.linalg.norm(jac, axis=0)
-    scaled = jac / np.where(norms > 0, norms, 1.0)
-    s = np.linalg.svd(scaled, compute_uv=False)
-    return int((s > RANK_TOLERANCE * s[0]).sum()), jac, q
-
-
 def identifiability(mech: Mechanism, tex) -> list[dict]:
     """Generic rank of the identification Jacobian per data pattern, and what it cannot see."""
-    sampler = Sampler(mech)
-    rng = np.random.default_rng(IDENTIFIABILITY_SEED)
-    n = len(mech.params)
-    patterns: list[tuple[str, tuple[Symbol, ...]]] = [("every joint moves", ())]
-    patterns += [(f"${j.latex}$ never moves ({j.description})", (j,)) for j in mech.joints]
     out = []
-    for label, fixed_joints in patterns:
-        ranks, residual = [], 0.0
-        lost = calculus.unseparable(mech, fixed_joints) if fixed_joints else None
-        if lost is None and not fixed_joints:
-            lost = calculus.unseparable(mech, ())
-        for _ in range(PARAMETER_SETS):
-            p = sampler.random_params(rng)
-            for attempt in range(20):  # a held joint may leave too few reachable poses
-                fixed = {mech.joints.index(j): float(rng.uniform(*j.sample_range))
-                         for j in fixed_joints}
-                try:
-                    rank, jac, q = _rank(sampler, rng, fixed, p)
-                    break
-                except calculus.GenerationError:
-                    if attempt == 19:
-                        raise
-            ranks.append(rank)
-            if lost is not None:
-                # the symbolic moves, at this configuration, must change no residual
-                values = {s: v for s, v in zip(mech.params, p, strict=True)}
-                values.update({mech.joints[i]: v for i, v in fixed.items()})
-                for direction in lost.directions:
-                    vec = np.array([float(direction.get(s, 0).subs(values))
-                                    if direction.get(s, 0) != 0 else 0.0
-                                    for s in mech.params])
-                    change = np.linalg.norm(jac @ vec) / (np.linalg.norm(jac) *
-                                                          np.linalg.norm(vec))
-                    residual = max(residual, change)
-        rank = max(ranks)
-        item = {"label": label, "rank": rank, "n": n, "sets": PARAMETER_SETS, "poses": POSES,
-                "explained": False, "constants": [], "params": [], "directions": [],
-                "unexplained": []}
-        if rank < n:
-            if lost is not None and len(lost.directions) == n - rank and residual < 1e-9:
-                item["explained"] = True
-                item["constants"] = [tex(s) for s in lost.constants]
-                item["params"] = [q.latex for q in lost.params]
-                for direction in lost.directions:
-                    names = [q for q in lost.params if q in direction]
-                    item["directions"].append({
-                        "deltas": [rf"\delta {q.latex}" for q in names],
-                        "rates": [tex(direction[q]) for q in names],
-                    })
-            else:
-                item["unexplained"] = n - rank
+    for pattern in generic_ranks(mech):
+        if pattern.held:
+            (j,) = pattern.held
+            label = f"${j.latex}$ never moves ({j.description})"
+        else:
+            label = "every joint moves"
+        item = {"label": label, "rank": pattern.rank, "n": pattern.n, "sets": PARAMETER_SETS,
+                "poses": POSES, "explained": pattern.lost is not None, "constants": [],
+                "params": [], "directions": [], "unexplained": pattern.unexplained}
+        lost = pattern.lost
+        if lost is not None:
+            item["constants"] = [tex(s) for s in lost.constants]
+            item["params"] = [q.latex for q in lost.params]
+            for direction in lost.directions:
+                names = [q for q in lost.params if q in direction]
+                item["directions"].append({
+                    "deltas": [rf"\delta {q.latex}" for q in names],
+                    "rates": [tex(direction[q]) for q in names],
+                })
         out.append(item)
     return out
 
@@ -308,7 +262,7 @@ def context(mech: Mechanism, tex, partials, sparsity: list[list[int]]) -> dict:
         "identifiability": identifiability(mech, tex),
         "figure": f"{mech.name}.png" if mech.drawing is not None else None,
         "example_difference": next((d.latex for c in mech.constraints
-                                    for d in calculus.differences(c.expr)), None),
+                                    for d in differences(c.expr)), None),
         "define": define,
         "check": check,
     }

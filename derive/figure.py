@@ -47,9 +47,9 @@ def _configuration(mech: Mechanism) -> dict[sp.Symbol, float]:
     jx = jx / np.linalg.norm(jx, axis=2, keepdims=True)
     s = np.linalg.svd(jx, compute_uv=False)
     best = int(np.argmax(s[:, -1] / s[:, 0] - centred))
-    values = dict(zip((v for v in mech.params), p, strict=True))
-    values.update(zip((v for v in mech.joints), q[best], strict=True))
-    values.update(zip((v for v in mech.pose), x[best], strict=True))
+    values = dict(zip(mech.params, p, strict=True))
+    values.update(zip(mech.joints, q[best], strict=True))
+    values.update(zip(mech.pose, x[best], strict=True))
     return values
 
 
@@ -88,8 +88,8 @@ def draw(mech: Mechanism, tex) -> bytes:
             names = [n for n, xy in drawing.points.items() if tuple(xy) in (a, b)]
             if len(names) == 2:
                 lengths[frozenset(names)] = length
-    params = {q for q in mech.params}
-    pose = tuple(q for q in mech.pose)
+    params = set(mech.params)
+    pose = tuple(mech.pose)
 
     with matplotlib.rc_context({"font.family": "DejaVu Sans", "mathtext.fontset": "dejavusans",
                                 "font.size": 11, "svg.hashsalt": "pmcalib"}):

@@ -25,9 +25,8 @@ from pathlib import Path
 import jinja2
 import sympy as sp
 
-from derive import calculus, codegen, document, figure
-from derive.calculus import GenerationError
-from derive.model import ClosedForm, Mechanism
+from derive import calculus, codegen, declarations, document, figure, verification
+from derive.model import ClosedForm, GenerationError, Mechanism
 
 ROOT = Path(__file__).resolve().parent
 TEMPLATES = ROOT / "templates"
@@ -118,15 +117,15 @@ def _function(name, args, doc, prelude, body, alloc, result, *, guarded=False, p
 
 def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     """Everything the templates need for one mechanism."""
-    calculus.check_mechanism(mech)
-    verifications = calculus.verify(mech) if verify else []
+    declarations.check_mechanism(mech)
+    verifications = verification.verify(mech) if verify else []
     tex = Latex(mech)
     printer = codegen.Printer()
     P, J, X, C = mech.params, mech.joints, mech.pose, mech.constraints
     m = len(C)
-    params = {q for q in P}
-    joints = {q for q in J}
-    pose = {q for q in X}
+    params = set(P)
+    joints = set(J)
+    pose = set(X)
     steps = mech.intermediates
 
     unpack_p = [f"{q.name} = _p[{i}]" for i, q in enumerate(P)]
@@ -254,8 +253,8 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True) -> dict:
     def closed(form: ClosedForm | None, fname: str, given, given_name, solved, mode_arg):
         if form is None:
             return None
-        given_symbols = {q for q in given}
-        modes = [mq for mq in form.modes]
+        given_symbols = set(given)
+        modes = list(form.modes)
         if not modes:
             unpack_m = []  # a single branch: the argument is accepted and ignored
         elif len(modes) == 1:

@@ -20,8 +20,8 @@ import numpy as np
 import numpy.typing as npt
 import sympy as sp
 
-from derive.calculus import GenerationError, expand_steps
-from derive.model import Mechanism
+from derive.calculus import expand_steps
+from derive.model import GenerationError, Mechanism
 
 Array = npt.NDArray[np.float64]
 
@@ -43,9 +43,9 @@ class Sampler:
 
     def __init__(self, mech: Mechanism) -> None:
         self.mech = mech
-        self.params = [q for q in mech.params]
-        self.joints = [q for q in mech.joints]
-        self.pose = [q for q in mech.pose]
+        self.params = list(mech.params)
+        self.joints = list(mech.joints)
+        self.pose = list(mech.pose)
         args = self.params + self.joints + self.pose
         f = [expand_steps(c.expr, mech.intermediates) for c in mech.constraints]
         self.m = len(f)
@@ -58,14 +58,14 @@ class Sampler:
         form = mech.forward_kinematics
         if form is not None:
             outs = [expand_steps(form.outputs[s], form.steps) for s in self.pose]
-            modes = [m for m in form.modes]
+            modes = list(form.modes)
             self._fk = sp.lambdify(self.params + self.joints + modes, outs, modules="numpy")
             self._fk_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
         self._ik = None
         form = mech.inverse_kinematics
         if form is not None and all(v.sample_range is not None for v in mech.pose):
             outs = [expand_steps(form.outputs[s], form.steps) for s in self.joints]
-            modes = [m for m in form.modes]
+            modes = list(form.modes)
             self._ik = sp.lambdify(self.params + self.pose + modes, outs, modules="numpy")
             self._ik_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
 

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import sympy as sp
 
-from derive import calculus
+from derive import verification
 from derive.generate import check, discover, render
-from derive.model import ClosedForm, Constraint
+from derive.model import ClosedForm, Constraint, GenerationError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,7 @@ def test_undeclared_symbol_is_refused(tmp_path):
     bad = Constraint("f3", mech.constraints[0].expr + stray, "bad", "f_3")
     mech.constraints = (*mech.constraints, bad)
     try:
-        with pytest.raises(calculus.GenerationError, match="undeclared symbol.*l99"):
+        with pytest.raises(GenerationError, match="undeclared symbol.*l99"):
             render([mech], tmp_path)
     finally:
         mech.constraints = mech.constraints[:-1]
@@ -82,7 +82,7 @@ def test_wrong_closed_form_is_caught(tmp_path):
     mech.inverse_kinematics = ClosedForm(good.steps, outputs, good.modes, good.explanation,
                                          good.wrap)
     try:
-        with pytest.raises(calculus.GenerationError, match="does not satisfy the constraints"):
+        with pytest.raises(GenerationError, match="does not satisfy the constraints"):
             render([mech], tmp_path)
     finally:
         mech.inverse_kinematics = good
@@ -90,10 +90,10 @@ def test_wrong_closed_form_is_caught(tmp_path):
 
 def test_symbolic_check_proves_true_and_rejects_false_identities():
     x, g = sp.symbols("x g", real=True)
-    assert calculus._is_zero_symbolically(sp.cos(g) ** 2 + sp.sin(g) ** 2 - 1)
-    assert calculus._is_zero_symbolically(sp.sqrt(x**2 + 1) ** 2 - x**2 - 1)
-    assert not calculus._is_zero_symbolically(sp.cos(g) ** 2 - 1)
-    assert not calculus._is_zero_symbolically(sp.sqrt(x**2) - x)
+    assert verification._is_zero_symbolically(sp.cos(g) ** 2 + sp.sin(g) ** 2 - 1)
+    assert verification._is_zero_symbolically(sp.sqrt(x**2 + 1) ** 2 - x**2 - 1)
+    assert not verification._is_zero_symbolically(sp.cos(g) ** 2 - 1)
+    assert not verification._is_zero_symbolically(sp.sqrt(x**2) - x)
 
 
 def test_a_declared_quantity_is_a_symbol_that_keeps_its_declaration():

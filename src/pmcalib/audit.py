@@ -257,7 +257,7 @@ class Derivation:
         import numpy as np
         import sympy as sp
 
-        from derive import calculus
+        from derive import calculus, readable
         from derive.sampling import Sampler
 
         if isinstance(name, str):
@@ -269,13 +269,13 @@ class Derivation:
         else:
             mech = name
         self.mech = mech
-        self.calculus = calculus
+        self.calculus, self.forms = calculus, readable
         self.variables = {q.name: q for q in mech.inputs}
         self.intermediates = {s.symbol.name: s for s in mech.intermediates}
         self.constraints = {c.name: i for i, c in enumerate(mech.constraints)}
         self.symbols = {n: q for n, q in self.variables.items()}
         self.symbols.update({n: s.symbol for n, s in self.intermediates.items()})
-        self.diffs = {c.name: calculus.differences(c.expr) for c in mech.constraints}
+        self.diffs = {c.name: readable.differences(c.expr) for c in mech.constraints}
         self._total: dict[str, dict] = {}
         # the configurations: valid ones (rounded as printed) first, then arbitrary ones
         sampler = Sampler(mech)
@@ -369,7 +369,7 @@ class Derivation:
         """The truth of a target, rewritten in its constraint's squared differences."""
         label = side.label or ""
         name = label.split("/")[0][1:] if "/" in label else label
-        return self.calculus.readable(side.truth, self.diffs.get(name, []))
+        return self.forms.readable(side.truth, self.diffs.get(name, []))
 
     def full(self, expr: Any) -> Any:
         return self.calculus.expand_steps(expr, self.mech.intermediates)

@@ -1,0 +1,58 @@
+"""Declaration checks: every equation uses only declared symbols.
+
+As PyDy's generators do, generation stops when an expression uses a symbol
+that is neither a declared input (parameter, joint, pose coordinate, branch
+sign) nor an intermediate step defined before it.
+"""
+
+from __future__ import annotations
+
+import sympy as sp
+
+from derive.model import GenerationError, Mechanism
+
+
+def check_declared(expr: sp.Expr, allowed: set[sp.Symbol], where: str) -> None:
+    """Refuse an expression that uses a symbol that is not a declared input."""
+    unknown = sorted(s.name for s in expr.free_symbols - allowed)
+    if unknown:
+        raise GenerationError(
+            f"{where} uses undeclared symbol(s) {', '.join(unknown)}; declare them as "
+            "parameters, joints, pose coordinates or intermediate steps"
+        )
+
+
+def check_mechanism(mech: Mechanism) -> None:
+    """Every equation may use only declared inputs and the steps defined before it."""
+    names = [q.name for q in mech.inputs] + [s.symbol.name for s in mech.intermediates]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise GenerationError(f"{mech.name}: symbol(s) declared twice: {', '.join(dupes)}")
+    allowed = set(mech.inputs)
+    for s in mech.intermediates:
+        check_declared(s.expr, allowed, f"{mech.name}: intermediate {s.symbol.name}")
+        allowed.add(s.symbol)
+    for c in mech.constraints:
+        check_declared(c.expr, allowed, f"{mech.name}: constraint {c.name}")
+    if mech.drawing is not None:
+        for name, (px, py) in mech.drawing.points.items():
+            check_declared(px, allowed, f"{mech.name}: drawing point {name}")
+            check_declared(py, allowed, f"{mech.name}: drawing point {name}")
+    params, joints, pose = set(mech.params), set(mech.joints), set(mech.pose)
+    for label, form, given, solved in (
+        ("inverse kinematics", mech.inverse_kinematics, pose, joints),
+        ("forward kinematics", mech.forward_kinematics, joints, pose),
+    ):
+        if form is None:
+            continue
+        if set(form.outputs) != solved:
+            raise GenerationError(
+                f"{mech.name}: {label} must give exactly "
+                f"{', '.join(sorted(s.name for s in solved))}"
+            )
+        ok = params | given | set(form.modes)
+        for s in form.steps:
+            check_declared(s.expr, ok, f"{mech.name}: {label} step {s.symbol.name}")
+            ok.add(s.symbol)
+        for out, expr in form.outputs.items():
+            check_declared(expr, ok, f"{mech.name}: {label} of {out.name}")

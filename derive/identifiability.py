@@ -1,0 +1,153 @@
+"""Structural identifiability: which parameter moves no data pattern can see.
+
+Under a data pattern (some joints never move) an intermediate that depends on
+parameters and held joints only is one constant for every pose; parameters
+that reach the constraints only through such constants can move along the
+null space of ∂(constants)/∂(parameters) unnoticed (:func:`unseparable`,
+symbolic).  :func:`generic_rank` measures the rank of the identification
+Jacobian at random valid configurations, and checks the symbolic moves there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import sympy as sp
+
+from derive.calculus import expand_steps
+from derive.model import GenerationError, Mechanism, Symbol
+from derive.sampling import Sampler
+
+RANK_TOLERANCE = 1e-8  # singular values below this (relative) count as zero
+SEED = 20211209
+PARAMETER_SETS = 3  # random parameter sets per data pattern
+POSES = 30  # random poses per parameter set
+
+
+
+@dataclass(frozen=True)
+class Unseparable:
+    """Parameters that enter the constraints only through fewer derived constants.
+
+    Under a data pattern (some joints never move), the intermediates in
+    ``constants`` take one value for every pose; the parameters ``params``
+    reach the constraints only through them, so the moves ``directions`` (each
+    a parameter → rate mapping, symbolic) change no residual.
+    """
+
+    constants: tuple[sp.Symbol, ...]
+    params: tuple[Symbol, ...]
+    directions: tuple[dict[sp.Symbol, sp.Expr], ...]
+
+
+def unseparable(mech: Mechanism, fixed: Sequence[Symbol]) -> Unseparable | None:
+    """The parameter moves invisible to the constraints when the ``fixed`` joints never move.
+
+    Pose coordinates and the other joints vary from pose to pose; an
+    intermediate that depends on parameters and fixed joints only is then a
+    constant.  Parameters seen by the constraints only through such constants
+    can move along the null space of ∂(constants)/∂(parameters) unnoticed.
+    Returns None when there is no such move.
+    """
+    params = set(mech.params)
+    still = params | set(fixed)
+    constants, others = [], []
+    for s in mech.intermediates:
+        full = expand_steps(s.expr, mech.intermediates)
+        if full.free_symbols <= still and full.free_symbols & params:
+            constants.append((s, full))
+        else:
+            others.append(s)
+    if not constants:
+        return None
+    direct = set()
+    for c in mech.constraints:
+        direct |= expand_steps(c.expr, others).free_symbols
+    hidden = [q for q in mech.params
+              if q not in direct and any(q in f.free_symbols
+                                                for _, f in constants)]
+    if not hidden:
+        return None
+    # columns last parameter first, so that the free variables of the null space (each
+    # set to 1 in turn) are the earliest parameters (lengths, angles) and the later ones
+    # (base points) absorb them
+    order = hidden[::-1]
+    jac = sp.Matrix([[sp.diff(f, q) for q in order] for _, f in constants])
+    null = jac.nullspace(simplify=True)
+    if not null:
+        return None
+    directions = tuple(
+        {q: e for q, e in ((q, sp.simplify(v[order.index(q)])) for q in hidden) if e != 0}
+        for v in reversed(null)
+    )
+    used = [s.symbol for s, f in constants if any(q in f.free_symbols for q in hidden)]
+    return Unseparable(tuple(used), tuple(hidden), directions)
+
+
+@dataclass(frozen=True)
+class Pattern:
+    """The generic rank of the identification Jacobian under one data pattern.
+
+    ``held`` are the joints that never move (none: every joint moves).  When
+    the rank is deficient, ``lost`` holds the symbolic moves if they account for
+    the whole deficiency (and change no residual at the random configurations);
+    otherwise ``unexplained`` counts the combinations no intermediate explains.
+    """
+
+    held: tuple[Symbol, ...]
+    rank: int
+    n: int
+    lost: Unseparable | None
+    unexplained: int
+
+
+def _rank(sampler: Sampler, rng: np.random.Generator, fixed: dict[int, float] | None,
+          p: np.ndarray):
+    q, x = sampler.poses(p, POSES, rng, fixed=fixed)
+    jac = sampler.jacobian_params(p, q, x).reshape(-1, len(p))
+    norms = np.linalg.norm(jac, axis=0)
+    scaled = jac / np.where(norms > 0, norms, 1.0)
+    s = np.linalg.svd(scaled, compute_uv=False)
+    return int((s > RANK_TOLERANCE * s[0]).sum()), jac
+
+
+def generic_ranks(mech: Mechanism) -> list[Pattern]:
+    """Every joint moving, then each joint held still: the largest rank of the scaled
+    identification Jacobian at PARAMETER_SETS random parameter sets of POSES poses."""
+    sampler = Sampler(mech)
+    rng = np.random.default_rng(SEED)
+    n = len(mech.params)
+    out = []
+    for held in [(), *((j,) for j in mech.joints)]:
+        ranks, residual = [], 0.0
+        lost = unseparable(mech, held)
+        for _ in range(PARAMETER_SETS):
+            p = sampler.random_params(rng)
+            for attempt in range(20):  # a held joint may leave too few reachable poses
+                fixed = {mech.joints.index(j): float(rng.uniform(*j.sample_range))
+                         for j in held}
+                try:
+                    rank, jac = _rank(sampler, rng, fixed, p)
+                    break
+                except GenerationError:
+                    if attempt == 19:
+                        raise
+            ranks.append(rank)
+            if lost is not None:
+                # the symbolic moves, at this configuration, must change no residual
+                values = dict(zip(mech.params, p, strict=True))
+                values.update({mech.joints[i]: v for i, v in fixed.items()})
+                for direction in lost.directions:
+                    vec = np.array([float(direction[s].subs(values)) if s in direction
+                                    else 0.0 for s in mech.params])
+                    change = np.linalg.norm(jac @ vec) / (np.linalg.norm(jac) *
+                                                          np.linalg.norm(vec))
+                    residual = max(residual, change)
+        rank = max(ranks)
+        explained = (rank < n and lost is not None and len(lost.directions) == n - rank
+                     and residual < 1e-9)
+        out.append(Pattern(held, rank, n, lost if explained else None,
+                           0 if rank == n or explained else n - rank))
+    return out
