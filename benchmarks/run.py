@@ -144,7 +144,7 @@ def bench_default(repeats: int) -> None:
 
     robot, meas = default_problem()
     mech = robot.mechanism
-    gen = mech.module
+    gen = mech
     p0, q, x = robot.nominal, meas.joints, meas.poses
     n = f"{len(q)} poses"
 
@@ -235,8 +235,8 @@ def bench_evaluation(repeats: int, n: int = 100_000) -> None:
     from derive.generate import discover
 
     robot = pmcalib.default_robot()
-    gen = robot.mechanism.module
-    (model,) = [m for m in discover() if m.name == gen.NAME]
+    gen = robot.mechanism
+    (model,) = [m for m in discover() if m.name == gen.name]
     q, x = random_poses(robot, n)
     p = robot.nominal
     # the same expressions, from derive/: residuals, then the nonzero partials

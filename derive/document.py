@@ -1,6 +1,7 @@
 """The teaching parts of the derivation document, for any mechanism.
 
-:func:`context` adds to the template context of ``mechanism.md.jinja``:
+:func:`spec` gives what ``mechanism.md.jinja`` prints (a
+:class:`derive.specs.DocumentSpec`):
 
 * ``points``: the vector loop grouped into points (``O1 = (O1x, O1y)``);
 * ``lessons``: per constraint, how it follows from the loop (a distance
@@ -10,6 +11,8 @@
   better;
 * ``blocks``: the independent groups of constraints and parameters (why the
   identification Jacobian is sparse);
+* ``closed_forms``: each closed form's steps and outputs, and how it was
+  verified;
 * ``identifiability``: the generic rank of the identification Jacobian at
   random configurations, for all joints moving and for each joint held still,
   with the parameter moves the data cannot see, in words.
@@ -30,6 +33,24 @@ from derive import calculus
 from derive.identifiability import PARAMETER_SETS, POSES, generic_ranks
 from derive.model import Mechanism
 from derive.readable import differences, readable
+from derive.specs import ClosedFormSection, DocumentSpec, Equation
+
+
+class Latex:
+    """LaTeX of expressions; declared symbols print their own, ``names`` adds others."""
+
+    def __init__(self) -> None:
+        self.names: dict[sp.Symbol, str] = {}
+
+    def __call__(self, expr: sp.Expr) -> str:
+        return sp.latex(expr, symbol_names=self.names, order="old")
+
+    def factor(self, expr: sp.Expr) -> str:
+        """LaTeX of ``expr`` as a factor of a product, parenthesised where needed."""
+        text = self(expr)
+        if isinstance(expr, sp.Add) or expr.could_extract_minus_sign():
+            return rf"\left({text}\right)"
+        return text
 
 
 def check(target: str, expr: sp.Expr) -> str:
@@ -118,7 +139,7 @@ def lessons(mech: Mechanism, tex) -> list[dict]:
     out = []
     for i, c in enumerate(mech.constraints):
         form = distance_form(mech, c.expr)
-        item = {"constraint": c, "distance": None,
+        item = {"constraint": c, "distance": None, "latex": tex(c.expr),
                 "expanded": tex(calculus.expand_steps(c.expr, mech.intermediates)),
                 "check": check(f"constraints[{i}]", c.expr)}
         if form is not None:
@@ -251,18 +272,42 @@ def identifiability(mech: Mechanism, tex) -> list[dict]:
     return out
 
 
-def context(mech: Mechanism, tex, partials, sparsity: list[list[int]]) -> dict:
-    """Everything the document template needs beyond the code's context."""
-    return {
-        "points": points(mech, tex),
-        "lessons": lessons(mech, tex),
-        "derivations": derivations(mech, tex, partials),
-        "blocks": blocks(mech, sparsity),
-        "worked_example": worked_example(mech, tex),
-        "identifiability": identifiability(mech, tex),
-        "figure": f"{mech.name}.png" if mech.drawing is not None else None,
-        "example_difference": next((d.latex for c in mech.constraints
-                                    for d in differences(c.expr)), None),
-        "define": define,
-        "check": check,
-    }
+def closed_form_sections(mech: Mechanism, tex, verifications) -> tuple[ClosedFormSection, ...]:
+    """The sections on the closed forms (those that were verified), with their equations."""
+    by_label = {v.label: v for v in verifications}
+    out = []
+    for label, form, target in (
+            ("inverse kinematics", mech.inverse_kinematics, "inverse_kinematics"),
+            ("forward kinematics", mech.forward_kinematics, "forward_kinematics")):
+        if form is None or label not in by_label:
+            continue
+        steps = tuple(Equation(define(s.symbol, s.expr), s.latex, tex(s.expr), s.comment)
+                      for s in form.steps)
+        outputs = tuple(Equation(check(f"{target}[{i}]", expr), tex(out), tex(expr))
+                        for i, (out, expr) in enumerate(form.outputs.items()))
+        out.append(ClosedFormSection(
+            label, form.explanation, steps, outputs,
+            tuple((q.latex, q.description) for q in form.modes),
+            tuple(tex(w) for w in form.wrap), by_label[label]))
+    return tuple(out)
+
+
+def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = ""
+         ) -> DocumentSpec:
+    """The derivation document of ``mech``: every section's items, already LaTeX."""
+    sparsity = [[j for j, pt in enumerate(row) if not pt.is_zero] for row in partials["params"]]
+    return DocumentSpec(
+        mech=mech,
+        input_hash=input_hash,
+        figure=f"{mech.name}.png" if mech.drawing is not None else None,
+        points=points(mech, tex),
+        lessons=lessons(mech, tex),
+        derivations=derivations(mech, tex, partials),
+        sparsity=sparsity,
+        blocks=blocks(mech, sparsity),
+        worked_example=worked_example(mech, tex),
+        example_difference=next((d.latex for c in mech.constraints
+                                 for d in differences(c.expr)), None),
+        closed_forms=closed_form_sections(mech, tex, verifications),
+        identifiability=identifiability(mech, tex),
+    )

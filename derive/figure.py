@@ -24,7 +24,7 @@ import numpy as np
 import sympy as sp
 
 from derive.calculus import expand_steps
-from derive.document import distance_form, point_latex
+from derive.document import Latex, distance_form, point_latex
 from derive.model import Mechanism
 from derive.sampling import Sampler
 
@@ -182,6 +182,6 @@ def draw(mech: Mechanism, tex) -> bytes:
     return buffer.getvalue()
 
 
-def write(mech: Mechanism, tex, path: Path) -> Path:
-    path.write_bytes(draw(mech, tex))
+def write(mech: Mechanism, path: Path) -> Path:
+    path.write_bytes(draw(mech, Latex()))
     return path

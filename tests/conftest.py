@@ -15,7 +15,7 @@ MECHANISMS = pmcalib.available()
 def perturbed(robot: pmcalib.Robot, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
     """The robot's nominal parameters moved by up to ~1 mm / 0.02 rad."""
     mech = robot.mechanism
-    spread = np.array([0.02 if mech.units[n] == "rad" else 1.0 for n in mech.params])
+    spread = np.where(mech.angle_mask(mech.params), 0.02, 1.0)
     return robot.nominal + scale * spread * rng.uniform(-1, 1, size=len(spread))
 
 

@@ -31,7 +31,7 @@ def test_recovers_true_parameters_from_noisy_data():
     result = pmcalib.calibrate("prrr", robot.by_name(robot.nominal), meas.joints, meas.poses)
     assert result.converged and 2 <= result.iterations <= 6
     err = result.values - robot.true
-    rad = np.array([robot.mechanism.units[n] == "rad" for n in robot.mechanism.params])
+    rad = robot.mechanism.angle_mask(robot.mechanism.params)
     assert np.all(np.abs(err[~rad]) < 0.2), dict(zip(robot.mechanism.params, err, strict=True))
     assert np.all(np.abs(err[rad]) < 0.005)
     # the residual norms fall monotonically and the steps shrink (the weighted
@@ -75,7 +75,7 @@ def test_every_builtin_mechanism_absorbs_a_moved_measurement_frame(name):
     robot = pmcalib.load_robot(name)
     mech = robot.mechanism
     meas = pmcalib.simulate(robot, select_uniform(robot).joints, seed=6)
-    angle = np.array([mech.units[n] == "rad" for n in mech.pose])
+    angle = mech.angle_mask(mech.pose)
     std = np.where(angle, 0.0005, 0.05)
     base = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses, pose_std=std)
     a, t = 0.03, np.array([2.0, -1.5])

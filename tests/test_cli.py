@@ -57,7 +57,7 @@ def test_run_result_meets_the_issue_targets(full_run):
     assert doc["converged"] and 2 <= len(doc["iterations"]) <= 5
     assert 200 <= doc["n_poses"] <= 250
     for name, true in robot.by_name(robot.true).items():
-        tol = 0.005 if robot.mechanism.units[name] == "rad" else 0.2
+        tol = 0.005 if name in robot.mechanism.angles else 0.2
         assert abs(doc["parameters"][name] - true) < tol, name
     v = doc["validation"]
     assert v["before"]["rms"] > 1.0 and v["after"]["rms"] < 0.05

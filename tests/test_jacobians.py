@@ -31,7 +31,7 @@ def central_difference(fun, arg_index, args, h):
 
 
 def _steps(mech, names):
-    return np.array([1e-6 if mech.units[n] == "rad" else 1e-5 for n in names])
+    return np.where(mech.angle_mask(names), 1e-6, 1e-5)
 
 
 @pytest.mark.parametrize("name", MECHANISMS)

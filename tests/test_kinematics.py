@@ -141,7 +141,7 @@ def test_prrr_assembly_mode_is_the_sign_of_the_cross_product():
     _, q, _, _ = configurations("prrr", np.random.default_rng(5))
     for sigma in (1.0, -1.0):
         x = mech.forward_kinematics(robot.nominal, q, sigma)
-        pts = dict(zip(mech.DRAWING_POINTS,
+        pts = dict(zip(mech.drawing_point_names,
                        np.moveaxis(mech.drawing_points(robot.nominal, q, x), 1, 0), strict=True))
         a, b = pts["O2"] - pts["O1"], pts["X"] - pts["O1"]
         cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]

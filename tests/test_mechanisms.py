@@ -44,7 +44,7 @@ def test_every_mechanism_has_a_built_in_robot():
 def test_built_in_robot_is_a_few_tenths_off_nominal(name):
     robot = pmcalib.load_robot(ROBOTS[name])
     mech = robot.mechanism
-    rad = np.array([mech.units[n] == "rad" for n in mech.params])
+    rad = mech.angle_mask(mech.params)
     off = np.abs(robot.true - robot.nominal)
     assert np.all(off[~rad] <= 1.0) and np.any(off[~rad] >= 0.1)
     assert np.all(off[rad] <= 0.05)
@@ -68,7 +68,7 @@ def test_noisy_calibration_comes_within_a_few_tenths(name):
     result = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses)
     assert result.converged and result.iterations <= 8
     err = result.values - robot.true
-    rad = np.array([mech.units[n] == "rad" for n in mech.params])
+    rad = mech.angle_mask(mech.params)
     assert np.abs(err[~rad]).max() < 0.3, dict(zip(mech.params, err, strict=True))
     assert np.abs(err[rad]).max(initial=0.0) < 0.005
     # and much closer than the nominal values were
@@ -82,9 +82,9 @@ def test_drawing_metadata_names_points_and_links(name):
     q = _poses(robot, n=5)
     x = kinematics.forward_kinematics(robot, robot.nominal, q)
     pts = mech.drawing_points(robot.nominal, q, x)
-    assert pts.shape == (5, len(mech.DRAWING_POINTS), 2) and np.isfinite(pts).all()
-    for a, b, style in mech.DRAWING_LINKS:
-        assert a in mech.DRAWING_POINTS and b in mech.DRAWING_POINTS
+    assert pts.shape == (5, len(mech.drawing_point_names), 2) and np.isfinite(pts).all()
+    for a, b, style in mech.drawing_links:
+        assert a in mech.drawing_point_names and b in mech.drawing_point_names
         assert style in ("rail", "link", "ground")
 
 
@@ -158,3 +158,93 @@ def test_the_name_check_catches_a_parameter_in_code_but_not_in_prose():
     assert used == {"l21", "a1"}
     prose = 'def f(p):\n    """l21 and a1."""\n    raise ValueError("bad l21 here")\n'
     assert not _code_names(ast.parse(prose)) & set(_all_params())
+
+
+# --- The generated-module contract -------------------------------------------------
+
+ROOT = SRC.parents[1]
+
+
+def test_readme_section_is_the_contract_table():
+    from pmcalib import contract
+
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    start, stop = text.index(contract.BEGIN), text.index(contract.END) + len(contract.END)
+    assert text[start:stop] == contract.markdown(), (
+        "README.md's contract section is stale: run `python -m derive --contract README.md`")
+
+
+def test_mechanism_holds_every_contract_entry_under_its_attribute():
+    from dataclasses import fields
+
+    from pmcalib import contract
+
+    assert [f.name for f in fields(pmcalib.Mechanism)] == [e.attribute for e in contract.ENTRIES]
+    assert not hasattr(pmcalib.Mechanism, "__getattr__")
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+def test_generated_module_follows_the_contract_with_the_shapes_it_states(name):
+    from pmcalib import contract
+
+    module = importlib.import_module(f"pmcalib.generated.{name}")
+    assert contract.problems(module) == []
+    mech = pmcalib.mechanism(name)
+    dims = {**contract.dimensions(module), "N": 4}
+    rng = np.random.default_rng(0)
+    args = {"p": pmcalib.load_robot(ROBOTS[name]).nominal,
+            "q": rng.uniform(0.1, 1.0, (4, len(mech.joints))),
+            "x": rng.uniform(0.1, 1.0, (4, len(mech.pose))),
+            "working": np.ones(dims["W"]), "assembly": np.ones(dims["A"])}
+    for e in contract.ENTRIES:
+        value = getattr(mech, e.attribute)
+        if e.optional and value is None:
+            assert not hasattr(module, e.name)
+            continue
+        assert value is getattr(module, e.name) or value == getattr(module, e.name)
+        if e.kind == "function":
+            with np.errstate(invalid="ignore", divide="ignore"):
+                out = value(*(args[a] for a in e.args))
+            shapes = [o.shape for o in (out if isinstance(out, tuple) else (out,))]
+            assert ", ".join(map(str, shapes)) == contract.shape(e.shape, dims), e.name
+    assert mech.angle_mask(mech.params).tolist() == [n in mech.angles for n in mech.params]
+    assert (mech.length_mask(mech.pose) == ~mech.angle_mask(mech.pose)).all()
+
+
+def test_a_module_breaking_the_contract_is_refused_naming_what_is_wrong():
+    from types import SimpleNamespace
+
+    module = importlib.import_module("pmcalib.generated.prrr")
+    every = {k: getattr(module, k) for k in dir(module) if not k.startswith("__")}
+    every.pop("linearize_sparse")
+    with pytest.raises(pmcalib.InputError, match=r"pmcalib\.generated\.prrr.*linearize_sparse "
+                                                  r"missing.*make generate"):
+        pmcalib.Mechanism.from_module(SimpleNamespace(__name__="pmcalib.generated.prrr", **every))
+    for broken, why in ((dict(PARAMS_SPARSITY=((0, 3, 5, 6),)), "PARAMS_SPARSITY not one sorted"),
+                        (dict(ANGLES=("gamma1",)), "ANGLES not the names whose unit is 'rad'"),
+                        (dict(UNITS={**module.UNITS, "d1": "inch"}), "unknown unit"),
+                        (dict(SPARSE_ROW_SCALE=(1, 1)), "SPARSE_ROW_SCALE not 11 nonzero"),
+                        (dict(DRAWING_LINKS=(("P1", "Q", "rail"),)), "DRAWING_LINKS not"),
+                        (dict(drawing_points=None, DRAWING_POINTS=None), "not callable")):
+        fake = SimpleNamespace(**{**every, "linearize_sparse": module.linearize_sparse, **broken})
+        with pytest.raises(pmcalib.InputError, match=why):
+            pmcalib.Mechanism.from_module(fake)
+    partial = {k: v for k, v in every.items() if k != "DRAWING_LINKS"}
+    with pytest.raises(pmcalib.InputError, match="DRAWING_LINKS missing .it comes with"):
+        pmcalib.Mechanism.from_module(SimpleNamespace(**partial,
+                                                      linearize_sparse=module.linearize_sparse))
+
+
+def test_the_contract_imports_without_numpy():
+    import subprocess
+    import sys
+
+    code = "\n".join([
+        "import importlib.util, sys",
+        f"spec = importlib.util.spec_from_file_location('contract', {str(SRC / 'contract.py')!r})",
+        "m = sys.modules['contract'] = importlib.util.module_from_spec(spec)",
+        "spec.loader.exec_module(m)",
+        "assert 'numpy' not in sys.modules",
+        "print(len(m.ENTRIES))"])
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    assert int(out.stdout) >= 29

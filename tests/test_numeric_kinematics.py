@@ -174,7 +174,7 @@ def test_a_singular_reference_is_refused():
     mech = robot.mechanism
     p = robot.nominal
     q = np.array([[60.0, 0.3]])
-    pts = dict(zip(mech.DRAWING_POINTS, mech.drawing_points(p, q, np.zeros((1, 2)))[0],
+    pts = dict(zip(mech.drawing_point_names, mech.drawing_points(p, q, np.zeros((1, 2)))[0],
                    strict=True))
     o1, o2 = pts["O1"], pts["O2"]
     u = (o2 - o1) / np.linalg.norm(o2 - o1)

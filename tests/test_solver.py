@@ -99,10 +99,10 @@ def test_linearize_sparse_holds_the_residuals_and_nonzero_partials(mech_name):
     rng = np.random.default_rng(6)
     p, q, x, _ = configurations(mech_name, rng)
     mech = pmcalib.mechanism(mech_name)
-    scale = np.asarray(mech.SPARSE_ROW_SCALE, dtype=float)
+    scale = np.asarray(mech.sparse_row_scale, dtype=float)
     rows = mech.linearize_sparse(p, q, x) * scale[:, None]  # the factors put back
     f, jac = mech.linearize(p, q, x)
-    sparsity = mech.PARAMS_SPARSITY
+    sparsity = mech.params_sparsity
     m = len(mech.constraint_names)
     assert rows.shape == (m + sum(map(len, sparsity)), len(q))
     np.testing.assert_allclose(rows[:m].T, f, rtol=1e-12, atol=1e-9)
@@ -127,10 +127,6 @@ def test_chunked_normal_equations_equal_the_unchunked_ones(mech_name):
         parts = NormalEquations(mech, q, x, chunk=chunk).accumulate(p)
         for a, b in zip(parts, whole, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
-    dense = NormalEquations(mech, q, x, chunk=64)
-    dense._sparse = None  # as for a module generated before linearize_sparse
-    for a, b in zip(dense.accumulate(p), whole, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(whole[0], jm.T @ jm, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(whole[1], jm.T @ r, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(whole[2], r @ r, rtol=1e-12)
@@ -263,8 +259,8 @@ def test_linearize_full_adds_the_nonzero_pose_and_joint_partials(mech_name):
     sparse = mech.linearize_sparse(p, q, x)
     np.testing.assert_array_equal(full[: len(sparse)], sparse)  # the same statements
     k = len(sparse)
-    for jac, sparsity in ((mech.jacobian_pose(p, q, x), mech.POSE_SPARSITY),
-                          (mech.jacobian_joints(p, q, x), mech.JOINTS_SPARSITY)):
+    for jac, sparsity in ((mech.jacobian_pose(p, q, x), mech.pose_sparsity),
+                          (mech.jacobian_joints(p, q, x), mech.joints_sparsity)):
         for i, cols in enumerate(sparsity):
             np.testing.assert_allclose(full[k:k + len(cols)].T, jac[:, i, cols], rtol=1e-12,
                                        atol=1e-9)

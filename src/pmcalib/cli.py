@@ -206,7 +206,7 @@ def tolerance_option(robot: Robot, text: str | None) -> dict[str, float] | None:
                          f"e.g. {design.PARAMETER_TOLERANCE['length']:g},"
                          f"{design.PARAMETER_TOLERANCE['rad']:g} (mm, rad), or 0 for no guard")
     mech = robot.mechanism
-    return {n: values[1] if mech.units[n] == "rad" else values[0] for n in mech.params}
+    return {n: values[1] if n in mech.angles else values[0] for n in mech.params}
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -356,7 +356,7 @@ def pose_std_option(robot: Robot, text: str) -> dict[str, float] | float:
         sigma = _positive_float(text)
     except argparse.ArgumentTypeError as exc:
         raise InputError(f"--pose-std: {exc} (give SIGMA, or NAME=STD[,NAME=STD])") from None
-    angles = [n for n in mech.pose if mech.units[n] == "rad"]
+    angles = [n for n in mech.pose if n in mech.angles]
     if angles:
         example = ",".join(f"{n}={'0.001' if n in angles else text}" for n in mech.pose)
         raise InputError(f"--pose-std: the pose of {mech.name} has the angle(s) "

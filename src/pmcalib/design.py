@@ -109,7 +109,7 @@ def grid_step(robot: Robot, share: float, max_points: int | None = None) -> floa
     ``max_points`` (default MAX_CANDIDATES) points."""
     mech = robot.mechanism
     ranges = robot.workspace[:, 1] - robot.workspace[:, 0]
-    mm = np.array([mech.units[n] == "mm" for n in mech.pose])
+    mm = mech.length_mask(mech.pose)
     reference = float(np.mean(ranges[mm])) if mm.any() else 1.0
     cap = MAX_CANDIDATES if max_points is None else max_points
     return max(share * reference, reference / cap ** (1.0 / len(ranges)))
@@ -126,7 +126,7 @@ def parameter_tolerance(robot: Robot, tolerance: float | dict[str, float] | None
         return np.array([float(tolerance.get(n, 0.0)) for n in mech.params])
     if tolerance is not None:
         return np.full(len(mech.params), float(tolerance))
-    return np.array([PARAMETER_TOLERANCE["rad" if mech.units[n] == "rad" else "length"]
+    return np.array([PARAMETER_TOLERANCE["rad" if n in mech.angles else "length"]
                      for n in mech.params])
 
 
@@ -135,7 +135,7 @@ def tolerance_pair(robot: Robot, tolerance: dict[str, float] | None = None,
     """(length, angle) of the reachability guard: the largest tolerance of each kind
     (PARAMETER_TOLERANCE when ``tolerance`` is None)."""
     tol = parameter_tolerance(robot, tolerance)
-    rad = np.array([robot.mechanism.units[n] == "rad" for n in robot.mechanism.params])
+    rad = robot.mechanism.angle_mask(robot.mechanism.params)
     return float(tol[~rad].max(initial=0.0)), float(tol[rad].max(initial=0.0))
 
 

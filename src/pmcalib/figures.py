@@ -38,7 +38,7 @@ def _label(robot: Robot, name: str) -> str:
 
 def _planar_axes(robot: Robot) -> tuple[int, int]:
     """The first two pose coordinates measured in mm (the plane the robot moves in)."""
-    mm = [i for i, n in enumerate(robot.mechanism.pose) if robot.mechanism.units[n] == "mm"]
+    mm = [int(i) for i in np.flatnonzero(robot.mechanism.length_mask(robot.mechanism.pose))]
     if len(mm) < 2:
         mm = list(range(min(2, len(robot.mechanism.pose))))
     return mm[0], mm[1] if len(mm) > 1 else mm[0]
@@ -48,11 +48,11 @@ def draw_robot(ax, robot: Robot, params: npt.ArrayLike, q: npt.ArrayLike, x: npt
                ) -> None:
     """The mechanism in one pose: its drawing points and links (from the generated module)."""
     mech = robot.mechanism
-    if not hasattr(mech.module, "drawing_points"):
+    if not mech.has_drawing:
         return
     pts = mech.drawing_points(params, np.atleast_2d(q), np.atleast_2d(x))[0]
-    where = dict(zip(mech.DRAWING_POINTS, pts, strict=True))
-    for a, b, style in mech.DRAWING_LINKS:
+    where = dict(zip(mech.drawing_point_names, pts, strict=True))
+    for a, b, style in mech.drawing_links:
         pa, pb = where[a], where[b]
         ax.plot([pa[0], pb[0]], [pa[1], pb[1]], **LINK_STYLES.get(style, LINK_STYLES["link"]),
                 zorder=3)

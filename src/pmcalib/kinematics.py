@@ -275,7 +275,7 @@ def _rows(a: npt.ArrayLike, k: int, name: str) -> npt.NDArray[np.float64]:
 def _use_closed(mech: Mechanism, fn: str, method: str) -> bool:
     if method not in ("auto", "closed", "newton"):
         raise KinematicsError(f"method must be 'auto', 'closed' or 'newton', not {method!r}")
-    has = hasattr(mech.module, fn)
+    has = getattr(mech, fn) is not None
     if method == "closed" and not has:
         raise KinematicsError(f"mechanism {mech.name} has no closed-form {fn}")
     return has and method != "newton"

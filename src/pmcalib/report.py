@@ -13,11 +13,11 @@ def fmt(robot: Robot, name: str, value: float) -> str:
     """A parameter value in its unit's natural precision."""
     if value is None or not math.isfinite(value):
         return "—"
-    return f"{value:.6f}" if robot.mechanism.units[name] == "rad" else f"{value:.4f}"
+    return f"{value:.6f}" if name in robot.mechanism.angles else f"{value:.4f}"
 
 
 def fmt_change(robot: Robot, name: str, value: float) -> str:
-    if robot.mechanism.units[name] == "rad":
+    if name in robot.mechanism.angles:
         return f"{value:+.6f}"
     return f"{value:+.4f}"
 

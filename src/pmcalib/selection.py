@@ -25,7 +25,7 @@ def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float
         raise InputError(f"grid step must be positive, got {step}")
     mech = robot.mechanism
     ranges = robot.workspace[:, 1] - robot.workspace[:, 0]
-    mm = np.array([mech.units[n] == "mm" for n in mech.pose])
+    mm = mech.length_mask(mech.pose)
     reference = float(np.mean(ranges[mm])) if mm.any() and np.mean(ranges[mm]) > 0 else 1.0
     axes = []
     for (lo, hi), span, is_mm in zip(robot.workspace, ranges, mm, strict=True):

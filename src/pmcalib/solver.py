@@ -74,7 +74,7 @@ _PICKS: dict[tuple, npt.NDArray[np.float64]] = {}
 
 
 def _pick_matrix(sparsity: tuple[tuple[int, ...], ...], n: int, m: int,
-                 row_scale: tuple[float, ...] | None = None) -> npt.NDArray[np.float64]:
+                 row_scale: tuple[float, ...]) -> npt.NDArray[np.float64]:
     """The matrix taking M Mᵀ (flattened) to [JᵀJ (flattened), Jᵀf, fᵀf].
 
     M is the output of linearize_sparse: rows f_0..f_{m-1}, then one row per
@@ -87,7 +87,7 @@ def _pick_matrix(sparsity: tuple[tuple[int, ...], ...], n: int, m: int,
         owner = [i for i, cols in enumerate(sparsity) for _ in cols]
         param = [j for cols in sparsity for j in cols]
         rows = m + len(param)
-        c = np.ones(rows) if row_scale is None else np.array(row_scale, dtype=np.float64)
+        c = np.array(row_scale, dtype=np.float64)
         pick = np.zeros((n * n + n + 1, rows * rows))
         for a, (ia, ja) in enumerate(zip(owner, param, strict=True)):
             for b, (ib, jb) in enumerate(zip(owner, param, strict=True)):
@@ -121,16 +121,13 @@ class NormalEquations:
         self.chunks = [(q[a:a + chunk], x[a:a + chunk]) for a in range(0, len(q), chunk)]
         self.n_params = n = len(mech.params)
         self.m = len(mech.constraint_names)
-        self._sparse = getattr(mech.module, "linearize_sparse", None)
-        self._pick = _pick_matrix(mech.module.PARAMS_SPARSITY, n, self.m,
-                                  getattr(mech.module, "SPARSE_ROW_SCALE", None))
+        self._sparse = mech.linearize_sparse
+        self._pick = _pick_matrix(mech.params_sparsity, n, self.m, mech.sparse_row_scale)
 
     def accumulate(self, p: npt.NDArray[np.float64],
                    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
         """(JᵀJ, Jᵀf, fᵀf) at parameters ``p`` over every pose."""
         n = self.n_params
-        if self._sparse is None:  # a module generated before linearize_sparse existed
-            return self._accumulate_dense(p)
         products = None
         for q, x in self.chunks:
             rows = self._sparse(p, q, x)
@@ -140,18 +137,6 @@ class NormalEquations:
                 products += rows @ rows.T
         sums = self._pick @ products.reshape(-1)
         return sums[: n * n].reshape(n, n), sums[n * n: n * n + n], float(sums[-1])
-
-    def _accumulate_dense(self, p: npt.NDArray[np.float64],
-                          ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
-        n = self.n_params
-        jtj, jtf, ftf = np.zeros((n, n)), np.zeros(n), 0.0
-        for q, x in self.chunks:
-            f, jac = self.mech.linearize(p, q, x)
-            jm, r = jac.reshape(-1, n), f.reshape(-1)
-            jtj += jm.T @ jm
-            jtf += jm.T @ r
-            ftf += float(r @ r)
-        return jtj, jtf, ftf
 
     def qr(self, p: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64],
                                                        npt.NDArray[np.float64], float]:

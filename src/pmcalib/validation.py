@@ -71,7 +71,7 @@ class Validation:
 
 def _length_columns(robot: Robot) -> npt.NDArray[np.bool_]:
     mech = robot.mechanism
-    return np.array([mech.units[n] == "mm" for n in mech.pose])
+    return mech.length_mask(mech.pose)
 
 
 def validation_poses(robot: Robot, step: float) -> npt.NDArray[np.float64]:
@@ -127,7 +127,7 @@ def noise_floor(robot: Robot, doc: dict) -> tuple[float, str] | None:
     (result ``pose_std``) or estimated it (``sigma``, mm per coordinate); None if the
     result says neither."""
     mech = robot.mechanism
-    mm = [n for n in mech.pose if mech.units[n] == "mm"]
+    mm = [n for n, length in zip(mech.pose, mech.length_mask(mech.pose), strict=True) if length]
     given = doc.get("pose_std")
     if isinstance(given, dict) and all(isinstance(given.get(n), (int, float)) for n in mm):
         return (math.sqrt(sum(float(given[n]) ** 2 for n in mm)),

@@ -1,0 +1,257 @@
+"""The spec of one generated NumPy module: constants and functions, worded by the contract.
+
+Every constant and function is an entry of :data:`pmcalib.contract.ENTRIES`;
+its comment or the first lines of its docstring are the entry's meaning, with
+this mechanism's numbers in the shapes.  The bodies come from the derivation
+(:mod:`derive.calculus`) through :mod:`derive.codegen`.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from collections.abc import Sequence
+
+from derive import codegen
+from derive.calculus import Partial
+from derive.model import ClosedForm, Mechanism, Symbol
+from derive.specs import Constant, Function, ModuleSpec
+from pmcalib import contract
+
+COMMENT_WIDTH = 100
+
+
+def _str(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _tuple(items: Sequence[str]) -> str:
+    """``("a", "b",)``: every item followed by a comma, as the generated files always had."""
+    return "(" + " ".join(f"{i}," for i in items) + ")"
+
+
+def _rows(items: Sequence[str], opening: str = "(", closing: str = ")") -> str:
+    return "\n".join([opening, *(f"    {i}," for i in items), closing])
+
+
+def literal(value: object) -> str:
+    """The Python text of a constant: strings, names, index tuples, mappings, links."""
+    if isinstance(value, str):
+        return _str(value)
+    if isinstance(value, dict):
+        return _rows([f"{_str(k)}: {_str(v)}" for k, v in value.items()], "{", "}")
+    if isinstance(value, tuple) and value and all(isinstance(v, tuple) for v in value):
+        if all(len(v) == 3 and all(isinstance(s, str) for s in v) for v in value):
+            return _rows(["(" + ", ".join(map(_str, v)) + ")" for v in value])  # links
+        return _rows([literal(v) for v in value])
+    if isinstance(value, tuple):
+        return _tuple([_str(v) if isinstance(v, str) else str(v) for v in value])
+    raise TypeError(f"no literal for {value!r}")  # pragma: no cover
+
+
+def _comment(entry: contract.Entry) -> tuple[str, ...]:
+    text = entry.meaning[0].upper() + entry.meaning[1:] + "."
+    return tuple(textwrap.wrap(text, COMMENT_WIDTH - 3))
+
+
+def _nonzero(rows: list[list[Partial]]) -> tuple[tuple[int, ...], ...]:
+    return tuple(tuple(j for j, pt in enumerate(row) if not pt.is_zero) for row in rows)
+
+
+class _Builder:
+    """Collects the functions of one module, worded by the contract."""
+
+    def __init__(self, mech: Mechanism, partials: dict[str, list[list[Partial]]],
+                 defining: Sequence[str], dims: dict[str, int], cse: bool) -> None:
+        self.mech, self.partials, self.defining, self.dims, self.cse = (
+            mech, partials, list(defining), dims, cse)
+        self.printer = codegen.Printer()
+        self.functions: list[Function] = []
+        P, J, X = mech.params, mech.joints, mech.pose
+        self.unpack = {
+            "p": [f"{q.name} = _p[{i}]" for i, q in enumerate(P)],
+            "q": [f"{q.name} = _q[:, {i}]" for i, q in enumerate(J)],
+            "x": [f"{q.name} = _x[:, {i}]" for i, q in enumerate(X)],
+        }
+        self.allowed = set(P) | set(J) | set(X)
+
+    def convert(self, arg: str) -> str:
+        return f"_{arg} = np.asarray({arg}, dtype=np.float64)"
+
+    def doc(self, entry: contract.Entry, extra: Sequence[str] = (),
+            args: dict[str, str] | None = None) -> tuple[str, ...]:
+        """First line: shape and meaning; then the entry's details, ``extra``, the arguments."""
+        lines = [f"{contract.shape(entry.shape, self.dims)} {entry.meaning}.", ""]
+        if entry.details:
+            lines += [*(contract.fill(d, self.dims) for d in entry.details), ""]
+        if extra:
+            lines += [*extra, ""]
+        for a in entry.args:
+            shape, meaning = contract.ARGUMENTS[a]
+            text = (args or {}).get(a, f"{contract.shape(shape, self.dims)} {meaning}")
+            lines.append(f"{a} : {text}")
+        return tuple(lines)
+
+    def add(self, name: str, body: codegen.Body, alloc: str, result: str, *,
+            extra: Sequence[str] = (), prelude: Sequence[str] | None = None,
+            args: dict[str, str] | None = None, guarded: bool = False,
+            post: Sequence[str] = ()) -> None:
+        entry = contract.BY_NAME[name]
+        if prelude is None:
+            prelude = [self.convert("p"), self.convert("q"), self.convert("x"),
+                       "_n = _q.shape[0]", *self.unpack["p"], *self.unpack["q"],
+                       *self.unpack["x"]]
+        returns = ("tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]"
+                   if entry.type.startswith("(") else "npt.NDArray[np.float64]")
+        self.functions.append(Function(
+            name, entry.args, returns, self.doc(entry, extra, args), tuple(prelude), body,
+            tuple(alloc.split("\n")), result, guarded, tuple(post)))
+
+    def body(self, outputs, where: str, *, shared: bool = False, steps=None, allowed=None,
+             emit=None) -> codegen.Body:
+        steps = self.mech.intermediates if steps is None else steps
+        allowed = self.allowed if allowed is None else allowed
+        if shared:
+            return codegen.build_shared_body(self.printer, outputs, steps, allowed, where,
+                                             cse=self.cse, emit=emit)
+        return codegen.build_body(self.printer, outputs, steps, allowed, where, cse=self.cse)
+
+
+def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
+         cse: bool = True, input_hash: str = "") -> ModuleSpec:
+    """The constants and functions of ``generated/<mech.name>.py``."""
+    P, C = mech.params, mech.constraints
+    m = len(C)
+    sparsity = {g: _nonzero(partials[g]) for g in ("params", "pose", "joints")}
+    dims = {"m": m, "P": len(P), "J": len(mech.joints), "X": len(mech.pose),
+            "W": len(mech.inverse_kinematics.modes) if mech.inverse_kinematics else 0,
+            "A": len(mech.forward_kinematics.modes) if mech.forward_kinematics else 0,
+            **{f"nnz_{k}": sum(map(len, sparsity[g]))
+               for k, g in (("p", "params"), ("x", "pose"), ("q", "joints"))}}
+    if mech.drawing is not None:
+        dims["D"] = len(mech.drawing.points)
+    defining = [f"{c.name}: ${tex(c.expr)} = 0$ ({c.comment})" for c in C]
+    b = _Builder(mech, partials, defining, dims, cse)
+
+    # linearize: residuals and the nonzero partials, each partial regrouped on its
+    # function calls, one CSE over them and the points; constraints is cut from it
+    # (the same statements, so the same bits).
+    lin = [(f"_f[:, {i}]", c.expr) for i, c in enumerate(C)] + [
+        (f"_jac[:, {i}, {j}]", codegen.gather(pt.result))
+        for i, row in enumerate(partials["params"]) for j, pt in enumerate(row) if not pt.is_zero
+    ]
+    b.add("constraints",
+          b.body(lin, "constraints", shared=True,
+                 emit=[(i, f"_out[:, {i}]") for i in range(m)]),
+          f"_out = np.empty((_n, {m}))", "_out", extra=defining)
+
+    for g, qs in (("params", P), ("pose", mech.pose), ("joints", mech.joints)):
+        entries = [(f"_out[:, {i}, {j}]", pt.result)
+                   for i, row in enumerate(partials[g]) for j, pt in enumerate(row)
+                   if not pt.is_zero]
+        b.add(f"jacobian_{g}", b.body(entries, f"jacobian_{g}"),
+              f"_out = np.zeros((_n, {m}, {len(qs)}))", "_out",
+              extra=[f"Nonzero entries only ({len(entries)} of {m * len(qs)}); see "
+                     f"{mech.name}.md for each formula.", "", *defining])
+
+    b.add("linearize", b.body(lin, "linearize", shared=True),
+          f"_f = np.empty((_n, {m}))\n_jac = np.zeros((_n, {m}, {len(P)}))", "_f, _jac",
+          extra=["This is what the Gauss-Newton runner calls."])
+
+    # The same numbers laid out for speed (what pmcalib.solver calls): one array with
+    # poses along the last axis, the residuals and then only the nonzero partials,
+    # each regrouped on its function calls, and one CSE over them and the points.
+    # A numeric factor common to a whole partial (the 2 of d|v|²) is left out of its
+    # row and listed in SPARSE_ROW_SCALE: the solver puts it back in the 0/1 matrix
+    # that picks the normal equations out of M Mᵀ, for free, and the row costs one
+    # array operation less.
+    nonzero = [pt for row in partials["params"] for pt in row if not pt.is_zero]
+    rows = m + len(nonzero)
+    factored = [codegen.gather(pt.result).as_content_primitive() for pt in nonzero]
+    stacked = [(f"_out[{i}]", c.expr) for i, c in enumerate(C)] + [
+        (f"_out[{m + k}]", rest) for k, (_, rest) in enumerate(factored)
+    ]
+    row_scale = tuple([1] * m + [factor for factor, _ in factored])
+    b.add("linearize_sparse", b.body(stacked, "linearize_sparse", shared=True),
+          f"_out = np.empty(({rows}, _n))", "_out")
+
+    # linearize_sparse's rows, then the nonzero partials wrt the pose and the joints
+    # (unscaled): everything a weighted (errors-in-variables) step needs per pose, the
+    # covariance of f under pose and joint noise included, from one CSE.
+    noise = [pt for g in ("pose", "joints") for row in partials[g] for pt in row
+             if not pt.is_zero]
+    full = stacked + [(f"_out[{rows + k}]", codegen.gather(pt.result))
+                      for k, pt in enumerate(noise)]
+    b.add("linearize_full", b.body(full, "linearize_full", shared=True),
+          f"_out = np.empty(({rows + len(noise)}, _n))", "_out")
+
+    for name, form, given, solved, mode_arg in (
+        ("inverse_kinematics", mech.inverse_kinematics, "x", mech.joints, "working"),
+        ("forward_kinematics", mech.forward_kinematics, "q", mech.pose, "assembly"),
+    ):
+        if form is not None:
+            _closed(b, name, form, given, solved, mode_arg)
+
+    if mech.drawing is not None:
+        names = list(mech.drawing.points)
+        outs = []
+        for i, n in enumerate(names):
+            px, py = mech.drawing.points[n]
+            outs += [(f"_out[:, {i}, 0]", px), (f"_out[:, {i}, 1]", py)]
+        b.add("drawing_points", b.body(outs, "drawing_points"),
+              f"_out = np.empty((_n, {len(names)}, 2))", "_out")
+
+    values = {
+        "NAME": mech.name, "TITLE": mech.title, "INPUT_HASH": input_hash,
+        "PARAMS": tuple(q.name for q in P), "JOINTS": tuple(q.name for q in mech.joints),
+        "POSE": tuple(q.name for q in mech.pose), "CONSTRAINTS": tuple(c.name for c in C),
+        "UNITS": {q.name: q.unit for q in mech.inputs},
+        "DESCRIPTIONS": {q.name: q.description for q in mech.inputs},
+        "POSITIVE": tuple(q.name for q in P if q.positive),
+        "ANGLES": tuple(q.name for q in mech.inputs if q.unit == contract.ANGLE_UNIT),
+        "WORKING_MODES": tuple(q.name for q in mech.inverse_kinematics.modes)
+        if mech.inverse_kinematics else (),
+        "ASSEMBLY_MODES": tuple(q.name for q in mech.forward_kinematics.modes)
+        if mech.forward_kinematics else (),
+        "PARAMS_SPARSITY": sparsity["params"], "POSE_SPARSITY": sparsity["pose"],
+        "JOINTS_SPARSITY": sparsity["joints"], "SPARSE_ROW_SCALE": row_scale,
+    }
+    if mech.drawing is not None:
+        values["DRAWING_POINTS"] = tuple(mech.drawing.points)
+        values["DRAWING_LINKS"] = tuple(mech.drawing.links)
+    constants = tuple(Constant(e.name, _comment(e), literal(values[e.name]))
+                      for e in contract.ENTRIES if e.name in values)
+    return ModuleSpec(
+        mech.name, mech.title, input_hash,
+        (f"{mech.title} ({mech.name}): loop-closure constraints, their jacobians and "
+         "closed-form kinematics.", "",
+         "Vectorised over N poses; NumPy only.  The derivation of every formula is in",
+         f"{mech.name}.md beside this file.  The constants and functions are pmcalib's",
+         "generated-module contract (pmcalib.contract, listed in the README)."),
+        tuple(b.printer.used()), constants, tuple(b.functions))
+
+
+def _closed(b: _Builder, name: str, form: ClosedForm, given: str, solved: Sequence[Symbol],
+            mode_arg: str) -> None:
+    """inverse_kinematics or forward_kinematics from the closed form ``form``."""
+    modes = list(form.modes)
+    if not modes:
+        unpack_m = []  # a single branch: the argument is accepted and ignored
+        about = "ignored (a single branch; accepted so every mechanism is called alike)"
+    elif len(modes) == 1:
+        unpack_m = [f"{modes[0].name} = np.asarray({mode_arg}, dtype=np.float64)"]
+        about = f"scalar or (N,) the branch sign {modes[0].name}, +1 or -1"
+    else:
+        unpack_m = [f"_m = np.asarray({mode_arg}, dtype=np.float64)"] + [
+            f"{s.name} = _m[..., {i}]" for i, s in enumerate(modes)]
+        about = (f"({len(modes)},) or (N, {len(modes)}) the branch signs "
+                 f"({', '.join(s.name for s in modes)}), each +1 or -1")
+    prelude = [b.convert("p"), b.convert(given), f"_n = _{given}.shape[0]", *b.unpack["p"],
+               *b.unpack[given], *unpack_m]
+    outs = [(f"_out[:, {i}]", form.outputs[o]) for i, o in enumerate(solved)]
+    post = [f"_out[:, {i}] = _wrap(_out[:, {i}])" for i, o in enumerate(solved)
+            if o in form.wrap]
+    post.append("_out[~np.isfinite(_out).all(axis=1)] = np.nan")
+    inputs = set(b.mech.params) | set(b.mech.pose if given == "x" else b.mech.joints)
+    body = b.body(outs, name, steps=form.steps, allowed=inputs | set(modes))
+    b.add(name, body, f"_out = np.empty((_n, {len(solved)}))", "_out", prelude=prelude,
+          args={mode_arg: about}, guarded=True, post=post)

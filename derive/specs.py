@@ -1,0 +1,104 @@
+"""What the templates print: small typed specs that :func:`derive.generate.build` returns.
+
+Python decides *what* to emit (every name, literal, docstring line and
+statement is here, already text); the templates in ``derive/templates/`` decide
+only *how* it is laid out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from derive.codegen import Body
+
+
+@dataclass(frozen=True)
+class Constant:
+    """``name = value`` at module level, after its ``#:`` comment lines."""
+
+    name: str
+    comment: tuple[str, ...]
+    value: str  # a Python literal, possibly over several lines
+
+
+@dataclass(frozen=True)
+class Function:
+    """One generated function: signature, docstring, inputs, body, outputs.
+
+    ``guarded`` runs the body under ``np.errstate`` (closed forms, where NaN
+    marks an unreachable row); ``post`` are statements after the outputs.
+    """
+
+    name: str
+    args: tuple[str, ...]
+    returns: str  # the return annotation
+    doc: tuple[str, ...]
+    prelude: tuple[str, ...]
+    body: Body
+    alloc: tuple[str, ...]
+    result: str
+    guarded: bool = False
+    post: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ModuleSpec:
+    """One generated NumPy module (``generated/<name>.py``)."""
+
+    name: str
+    title: str
+    input_hash: str
+    docstring: tuple[str, ...]
+    imports: tuple[str, ...]  # names imported from numpy
+    constants: tuple[Constant, ...]
+    functions: tuple[Function, ...]
+
+
+@dataclass(frozen=True)
+class Equation:
+    """A displayed equation of the document, with the comment a test reads beside it."""
+
+    comment: str  # <!-- define: ... --> or <!-- check: ... -->
+    lhs: str
+    rhs: str
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class ClosedFormSection:
+    """The document's section on one closed form and how it was verified."""
+
+    kind: str  # "inverse kinematics" or "forward kinematics"
+    explanation: str
+    steps: tuple[Equation, ...]
+    outputs: tuple[Equation, ...]
+    modes: tuple[tuple[str, str], ...]  # (latex, description) of each branch sign
+    wrapped: tuple[str, ...]  # latex of the outputs wrapped to (-pi, pi]
+    verification: Any  # derive.verification.Verification
+
+
+@dataclass(frozen=True)
+class DocumentSpec:
+    """The derivation document (``generated/<name>.md``); item lists from derive.document."""
+
+    mech: Any  # derive.model.Mechanism: names, LaTeX, units, descriptions
+    input_hash: str
+    figure: str | None
+    points: list[dict]
+    lessons: list[dict]
+    derivations: dict[str, list[dict]]
+    sparsity: list[list[int]]
+    blocks: list[dict]
+    worked_example: str | None
+    example_difference: str | None
+    closed_forms: tuple[ClosedFormSection, ...]
+    identifiability: list[dict]
+
+
+@dataclass(frozen=True)
+class Spec:
+    """Everything rendered for one mechanism."""
+
+    module: ModuleSpec
+    document: DocumentSpec
