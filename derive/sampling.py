@@ -7,8 +7,10 @@ document (structural identifiability, the figure) and ``pmcalib audit``
 
 Parameters are drawn near their references (``Symbol.reference`` ±
 ``spread``), joints in their ``sample_range``; the pose comes from the closed
-forward kinematics where there is one, otherwise from damped Newton steps on
-the constraints started at random poses.
+forward kinematics where there is one, otherwise from Newton's method on the
+constraints started at random poses.  That Newton is the runtime's
+(:func:`pmcalib.kinematics.newton`): a :class:`Sampler` has what it needs (the
+:class:`pmcalib.kinematics.LoopClosure` protocol).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import sympy as sp
 
 from derive.calculus import expand_steps
 from derive.model import GenerationError, Mechanism
+from pmcalib import kinematics
 
 Array = npt.NDArray[np.float64]
 
@@ -39,41 +42,46 @@ def _columns(fn, args: Sequence[Array], n: int, shape: tuple[int, ...]) -> Array
 
 
 class Sampler:
-    """Numerical versions of one mechanism's constraints, Jacobians and kinematics."""
+    """Numerical versions of one mechanism's constraints, Jacobians and kinematics.
+
+    ``name``, ``joints``, ``pose`` and ``constraint_names`` are names, as on a
+    generated mechanism, so that :func:`pmcalib.kinematics.newton` can solve it.
+    """
 
     def __init__(self, mech: Mechanism) -> None:
         self.mech = mech
-        self.params = list(mech.params)
-        self.joints = list(mech.joints)
-        self.pose = list(mech.pose)
-        args = self.params + self.joints + self.pose
+        self.name = mech.name
+        self.joints = tuple(q.name for q in mech.joints)
+        self.pose = tuple(q.name for q in mech.pose)
+        self.constraint_names = tuple(c.name for c in mech.constraints)
+        P, J, X = list(mech.params), list(mech.joints), list(mech.pose)
         f = [expand_steps(c.expr, mech.intermediates) for c in mech.constraints]
         self.m = len(f)
-        self._f = sp.lambdify(args, f, modules="numpy")
-        self._jx = sp.lambdify(args, [[sp.diff(e, s) for s in self.pose] for e in f],
-                               modules="numpy")
-        self._jp = sp.lambdify(args, [[sp.diff(e, s) for s in self.params] for e in f],
-                               modules="numpy")
+        self._f = sp.lambdify(P + J + X, f, modules="numpy")
+        self._jacobians = {
+            name: sp.lambdify(P + J + X, [[sp.diff(e, s) for s in wrt] for e in f],
+                              modules="numpy")
+            for name, wrt in (("pose", X), ("joints", J), ("params", P))}
         self._fk = None
         form = mech.forward_kinematics
         if form is not None:
-            outs = [expand_steps(form.outputs[s], form.steps) for s in self.pose]
+            outs = [expand_steps(form.outputs[s], form.steps) for s in X]
             modes = list(form.modes)
-            self._fk = sp.lambdify(self.params + self.joints + modes, outs, modules="numpy")
+            self._fk = sp.lambdify(P + J + modes, outs, modules="numpy")
             self._fk_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
         self._ik = None
         form = mech.inverse_kinematics
         if form is not None and all(v.sample_range is not None for v in mech.pose):
-            outs = [expand_steps(form.outputs[s], form.steps) for s in self.joints]
+            outs = [expand_steps(form.outputs[s], form.steps) for s in J]
             modes = list(form.modes)
-            self._ik = sp.lambdify(self.params + self.pose + modes, outs, modules="numpy")
+            self._ik = sp.lambdify(P + X + modes, outs, modules="numpy")
             self._ik_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
 
     # --- evaluation (rows are configurations) ---------------------------------------
 
     def _args(self, p: Array, q: Array, x: Array) -> list[Array]:
         n = len(q)
-        p = np.broadcast_to(p, (n, len(self.params)))
+        p = np.broadcast_to(p, (n, len(self.mech.params)))
         return [p[:, i] for i in range(p.shape[1])] + [q[:, i] for i in range(q.shape[1])] + [
             x[:, i] for i in range(x.shape[1])]
 
@@ -81,10 +89,16 @@ class Sampler:
         return _columns(self._f, self._args(p, q, x), len(q), (self.m,))
 
     def jacobian_pose(self, p: Array, q: Array, x: Array) -> Array:
-        return _columns(self._jx, self._args(p, q, x), len(q), (self.m, len(self.pose)))
+        return _columns(self._jacobians["pose"], self._args(p, q, x), len(q),
+                        (self.m, len(self.pose)))
+
+    def jacobian_joints(self, p: Array, q: Array, x: Array) -> Array:
+        return _columns(self._jacobians["joints"], self._args(p, q, x), len(q),
+                        (self.m, len(self.joints)))
 
     def jacobian_params(self, p: Array, q: Array, x: Array) -> Array:
-        return _columns(self._jp, self._args(p, q, x), len(q), (self.m, len(self.params)))
+        return _columns(self._jacobians["params"], self._args(p, q, x), len(q),
+                        (self.m, len(self.mech.params)))
 
     # --- drawing configurations -----------------------------------------------------
 
@@ -106,12 +120,14 @@ class Sampler:
         return np.stack(cols, axis=1)
 
     def _solve_pose(self, p: Array, q: Array, rng: np.random.Generator) -> Array:
-        """Poses closing the loop for joints ``q``: closed FK, else Newton from random starts."""
+        """Poses closing the loop for joints ``q``: closed FK, else Newton from random starts
+        (NaN rows where it does not converge)."""
         n = len(q)
         if self._fk is not None:
             candidates = []
+            nargs = len(self.mech.params) + len(self.mech.joints)
             for modes in self._fk_modes:
-                args = self._args(p, q, np.zeros((n, 0)))[: len(self.params) + len(self.joints)]
+                args = self._args(p, q, np.zeros((n, 0)))[:nargs]
                 with np.errstate(invalid="ignore", divide="ignore"):
                     candidates.append(_columns(self._fk, [*args, *modes], n,
                                                (len(self.pose),)))
@@ -122,19 +138,7 @@ class Sampler:
         x = np.stack([rng.uniform(*v.sample_range, n) if v.sample_range is not None
                       else rng.uniform(-np.pi, np.pi, n) if v.unit == "rad"
                       else rng.uniform(-scale, scale, n) for v in self.mech.pose], axis=1)
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            for _ in range(60):
-                f = self.constraints(p, q, x)
-                jx = self.jacobian_pose(p, q, x)
-                dx = np.full_like(x, np.nan)
-                ok = np.isfinite(f).all(axis=1) & np.isfinite(jx).all(axis=(1, 2))
-                if ok.any():
-                    dx[ok] = -(np.linalg.pinv(jx[ok]) @ f[ok][..., None])[..., 0]
-                x = x + np.clip(dx, -0.2 * scale, 0.2 * scale)
-                moving = np.abs(dx[np.isfinite(dx)])
-                if not (moving > 1e-11 * scale).any():
-                    break
-        return x
+        return self.refine(p, q, x, steps=60)
 
     def _from_poses(self, p: Array, n: int, rng: np.random.Generator) -> tuple[Array, Array]:
         """Poses in their sample ranges and joints from the closed inverse kinematics."""
@@ -146,19 +150,15 @@ class Sampler:
         return q, x
 
     def refine(self, p: Array, q: Array, x: Array, steps: int = 8) -> Array:
-        """Newton steps on the pose so that the constraints vanish for ``q`` (e.g. rounded)."""
+        """Poses near ``x`` that close the loop for joints ``q`` (e.g. rounded): at most
+        ``steps`` Newton iterations (pmcalib.kinematics.newton); NaN rows where they do not
+        converge."""
         x = np.array(x, dtype=np.float64)
         if len(x) == 0:
             return x
-        for _ in range(steps):
-            f = self.constraints(p, q, x)
-            jx = self.jacobian_pose(p, q, x)
-            ok = np.isfinite(f).all(axis=1) & np.isfinite(jx).all(axis=(1, 2))
-            step = np.full_like(x, np.nan)
-            if ok.any():
-                step[ok] = (np.linalg.pinv(jx[ok]) @ f[ok][..., None])[..., 0]
-            x = x - step
-        return x
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            return kinematics.newton(self, p, "q", np.asarray(q, dtype=np.float64), x,
+                                     max_iterations=steps).values
 
     def poses(self, p: Array, n: int, rng: np.random.Generator, *,
               fixed: dict[int, float] | None = None, margin: float = 0.05,
@@ -183,8 +183,7 @@ class Sampler:
                     q, x = q[near], x[near]
                     for i, v in fixed.items():
                         q[:, i] = v
-                    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-                        x = self.refine(p, q, x, steps=12)
+                    x = self.refine(p, q, x, steps=12)
             else:
                 q = self.random_joints(rng, 8 * n, fixed)
                 x = self._solve_pose(p, q, rng)

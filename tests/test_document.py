@@ -185,3 +185,21 @@ def test_document_is_generic_for_a_mechanism_without_closed_forms(tmp_path):
     assert r"| $\theta_a$ never moves (crank a) | 8 of 10 |" in text
     assert r"(\delta l_a,\ \delta A_x,\ \delta A_y)" in text
     assert (tmp_path / "fivebarmock.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_sampler_closes_loops_with_the_runtimes_newton():
+    """derive/sampling.py has no Newton of its own: pmcalib.kinematics.newton solves it,
+    with the same status codes as for a generated mechanism."""
+    from pmcalib import kinematics
+
+    mech, p, q, x = _configurations("rpr3", seed=6)
+    sampler = Sampler(mech)
+    start = x + np.random.default_rng(1).normal(0.0, [1.0, 1.0, 0.01], x.shape)
+    ours = kinematics.newton(sampler, p, "q", q, start)
+    theirs = kinematics.newton("rpr3", p, "q", q, start)
+    assert (ours.status == kinematics.OK).all() and (theirs.status == kinematics.OK).all()
+    np.testing.assert_allclose(ours.values, x, atol=1e-9)
+    np.testing.assert_allclose(ours.values, theirs.values, atol=1e-10)
+    np.testing.assert_allclose(sampler.refine(p, q, start), x, atol=1e-9)
+    bad = kinematics.newton(sampler, p, "q", q[:1], np.full((1, 3), np.nan))
+    assert bad.status.tolist() == [kinematics.INVALID_INPUT]

@@ -23,6 +23,7 @@ knows any mechanism: units decide the default step lengths (mm, rad).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -62,6 +63,28 @@ SINGULAR_TOLERANCE = 1e-9
 #: Each retry of failing rows uses this many times more continuation steps.
 REFINE = 4
 RETRIES = 1
+
+
+class LoopClosure(Protocol):
+    """What Newton's method needs of a mechanism: its names, f(p, q, x) and two Jacobians.
+
+    A :class:`~pmcalib.mechanisms.Mechanism` is one; so is the derivation's own
+    numeric model (``derive.sampling.Sampler``), which solves with the same Newton.
+    """
+
+    name: str
+    joints: tuple[str, ...]
+    pose: tuple[str, ...]
+    constraint_names: tuple[str, ...]
+
+    def constraints(self, p: npt.ArrayLike, q: npt.ArrayLike, x: npt.ArrayLike,
+                    ) -> npt.NDArray[np.float64]: ...
+
+    def jacobian_pose(self, p: npt.ArrayLike, q: npt.ArrayLike, x: npt.ArrayLike,
+                      ) -> npt.NDArray[np.float64]: ...
+
+    def jacobian_joints(self, p: npt.ArrayLike, q: npt.ArrayLike, x: npt.ArrayLike,
+                        ) -> npt.NDArray[np.float64]: ...
 
 
 class KinematicsError(PmcalibError):
@@ -177,7 +200,7 @@ def solve_inverse(target: Robot | Mechanism | str, p: npt.ArrayLike, x: npt.Arra
     return _continue(mech, p, "x", x, ref, max_step)
 
 
-def newton(target: Mechanism | str, p: npt.ArrayLike, known: str, given: npt.ArrayLike,
+def newton(target: LoopClosure | str, p: npt.ArrayLike, known: str, given: npt.ArrayLike,
            start: npt.ArrayLike, *, max_iterations: int = MAX_NEWTON) -> Solution:
     """Solve f(p, q, x) = 0 row by row by Newton's method from ``start``, no continuation.
 
@@ -186,9 +209,10 @@ def newton(target: Mechanism | str, p: npt.ArrayLike, known: str, given: npt.Arr
     keeps the branch ``start`` lies in only if it is close; for a branch that must
     hold far from the start, use :func:`solve_forward` / :func:`solve_inverse`,
     which continue from a reference configuration.  Status per row: OK,
-    INVALID_INPUT, SINGULAR or NO_CONVERGENCE; unsolved rows are NaN.
+    INVALID_INPUT, SINGULAR or NO_CONVERGENCE; unsolved rows are NaN.  ``target`` is
+    a mechanism, its name, or anything else with its :class:`LoopClosure`.
     """
-    mech = mechanism(target)
+    mech = mechanism(target) if isinstance(target, str) else target
     if known not in ("q", "x"):
         raise KinematicsError(f"known must be 'q' (solve the pose) or 'x' (solve the "
                               f"joints), not {known!r}")
@@ -290,7 +314,7 @@ def _closed(values: npt.NDArray[np.float64], given: npt.NDArray[np.float64]) -> 
 class _System:
     """f and its Jacobians with the unknown u and the driving variable k named."""
 
-    def __init__(self, mech: Mechanism, p: npt.NDArray[np.float64], known: str) -> None:
+    def __init__(self, mech: LoopClosure, p: npt.NDArray[np.float64], known: str) -> None:
         self.mech, self.p, self.known = mech, p, known
         if known == "q":  # forward kinematics: unknown pose
             self.jac_u, self.jac_k = mech.jacobian_pose, mech.jacobian_joints
@@ -352,7 +376,7 @@ def _solve(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]
     return out, ok
 
 
-def _newton(mech: Mechanism, p, known: str, k, u0, system: _System | None = None,
+def _newton(mech: LoopClosure, p, known: str, k, u0, system: _System | None = None,
             max_iter: int = MAX_NEWTON):
     """Newton on u at fixed k for every row; returns (u, converged, singular).
 
