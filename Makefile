@@ -21,7 +21,9 @@ generate: $(STAMP)
 check-generated: $(STAMP)
 	$(PY) -m derive --check generated
 
-test: check-generated
+# The tests regenerate generated/ once (tests/conftest.py) and compare it with the
+# committed files, so `test` does not run `check-generated` (which a git hook uses) first.
+test: $(STAMP)
 	$(PY) -m pytest
 
 run: $(STAMP)

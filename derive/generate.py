@@ -93,12 +93,15 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True,
     declarations.check_mechanism(mech)
     verifications = verification.verify(mech) if verify else []
     tex = document.Latex()
-    partials = {g: calculus.jacobian(mech, qs)
-                for g, qs in (("params", mech.params), ("pose", mech.pose),
-                              ("joints", mech.joints))}
+    partials = _partials(mech)
     code = module.spec(mech, partials, tex, cse=cse, input_hash=input_hash)
     doc = document.spec(mech, tex, partials, verifications, input_hash=input_hash)
     return Spec(code, doc)
+
+
+def _partials(mech: Mechanism) -> dict[str, list[list[calculus.Partial]]]:
+    return {g: calculus.jacobian(mech, qs)
+            for g, qs in (("params", mech.params), ("pose", mech.pose), ("joints", mech.joints))}
 
 
 _PENDING: list[Mechanism] = []
@@ -121,7 +124,26 @@ def _render_one(index: int, out: str, cse: bool, digest: str) -> list[str]:
     return written
 
 
-def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[Path]:
+def render_code(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[Path]:
+    """Write only ``<name>.py`` for each mechanism (no verification, document or figure).
+
+    The code is what :func:`render` writes (the tests compare it under another hash
+    seed, and against code without CSE).
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    digest, env, written = input_hash(), environment(), []
+    for mech in mechanisms:
+        declarations.check_mechanism(mech)
+        code = module.spec(mech, _partials(mech), document.Latex(), cse=cse, input_hash=digest)
+        path = out / f"{mech.name}.py"
+        path.write_text(env.get_template("mechanism.py.jinja").render(spec=code),
+                        encoding="utf-8", newline="\n")
+        written.append(path)
+    return written
+
+
+def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True,
+           processes: int | None = None) -> list[Path]:
     """Write every output file for ``mechanisms`` into ``out``; return their paths.
 
     Mechanisms are independent, so with several of them and more than one core
@@ -131,7 +153,7 @@ def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[
     out.mkdir(parents=True, exist_ok=True)
     _PENDING[:] = mechanisms
     jobs = range(len(mechanisms))
-    workers = min(len(mechanisms), os.cpu_count() or 1)
+    workers = min(len(mechanisms), processes or os.cpu_count() or 1)
     if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
         context = multiprocessing.get_context("fork")
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
@@ -147,33 +169,44 @@ def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[
     return written
 
 
+GENERATED = (".py", ".md", ".png")
+
+
+def compare(fresh: Path, target: Path) -> tuple[int, str]:
+    """(number of differing files, unified diff) of the generated files in two folders."""
+    names = sorted({p.name for folder in (fresh, target) for p in folder.glob("*")
+                    if p.suffix in GENERATED})
+    problems, diff = 0, []
+    for name in names:
+        new, old = fresh / name, target / name
+        if name.endswith(".png"):  # figures: byte for byte
+            if not (old.exists() and new.exists() and old.read_bytes() == new.read_bytes()):
+                problems += 1
+                diff.append(f"{target.name}/{name}: figure differs from the regenerated one\n")
+            continue
+        a = old.read_text(encoding="utf-8").splitlines(keepends=True) if old.exists() else []
+        b = new.read_text(encoding="utf-8").splitlines(keepends=True) if new.exists() else []
+        if a != b:
+            problems += 1
+            diff += difflib.unified_diff(a, b, fromfile=f"{target.name}/{name} (committed)",
+                                         tofile=f"{target.name}/{name} (regenerated)")
+    return problems, "".join(diff)
+
+
+STALE = "generated file(s) differ from derive/ and its templates; run `make generate` and " \
+    "commit generated/."
+
+
 def check(target: Path) -> int:
     """Regenerate into a temporary folder and diff against ``target``."""
     with tempfile.TemporaryDirectory() as tmp:
         fresh = render(discover(), Path(tmp))
-        fresh_names = {p.name for p in fresh}
-        committed = {p.name for p in target.glob("*") if p.suffix in (".py", ".md", ".png")}
-        problems = 0
-        for name in sorted(fresh_names | committed):
-            new = Path(tmp) / name
-            old = target / name
-            if name.endswith(".png"):  # figures: byte for byte
-                if not (old.exists() and new.exists() and old.read_bytes() == new.read_bytes()):
-                    problems += 1
-                    print(f"{target.name}/{name}: figure differs from the regenerated one")
-                continue
-            a = old.read_text(encoding="utf-8").splitlines(keepends=True) if old.exists() else []
-            b = new.read_text(encoding="utf-8").splitlines(keepends=True) if new.exists() else []
-            if a != b:
-                problems += 1
-                sys.stdout.writelines(difflib.unified_diff(
-                    a, b, fromfile=f"{target.name}/{name} (committed)",
-                    tofile=f"{target.name}/{name} (regenerated)"))
+        problems, diff = compare(Path(tmp), target)
     if problems:
-        print(f"\n{problems} generated file(s) differ from derive/ and its templates; "
-              "run `make generate` and commit generated/.", file=sys.stderr)
+        sys.stdout.write(diff)
+        print(f"\n{problems} {STALE}", file=sys.stderr)
         return 1
-    print(f"{target}/ is up to date ({len(fresh_names)} files).")
+    print(f"{target}/ is up to date ({len(fresh)} files).")
     return 0
 
 
@@ -184,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
     group.add_argument("--check", type=Path, help="fail if this folder is not up to date")
     group.add_argument("--contract", type=Path, metavar="README",
                        help="rewrite the section on the generated contract in this Markdown file")
+    parser.add_argument("--jobs", type=int, default=None, metavar="N",
+                        help="worker processes (default: one per core, at most one per "
+                        "mechanism)")
     parser.add_argument("--no-cse", action="store_true", help="emit without common "
                         "subexpression elimination (for testing)")
     args = parser.parse_args(argv)
@@ -194,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             changed = contract.update(args.contract)
             print(f"{args.contract}: contract section {'rewritten' if changed else 'up to date'}")
             return 0
-        for path in render(discover(), args.out, cse=not args.no_cse):
+        for path in render(discover(), args.out, cse=not args.no_cse, processes=args.jobs):
             print(f"wrote {path}")
     except GenerationError as exc:
         print(f"error: {exc}", file=sys.stderr)

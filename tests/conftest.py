@@ -1,6 +1,14 @@
-"""Shared test helpers: random valid configurations of every generated mechanism."""
+"""Shared test helpers: generated/ made afresh once per session, and random valid
+configurations of every generated mechanism."""
 
 from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +18,61 @@ from pmcalib import kinematics
 from pmcalib.selection import singularity_margin
 
 MECHANISMS = pmcalib.available()
+ROOT = Path(__file__).resolve().parents[1]
+#: The hash seed of the session's regeneration, never this process's own; `make generate`,
+#: which wrote the committed files, ran under Python's default, a random one.
+HASH_SEED = "54321" if os.environ.get("PYTHONHASHSEED") == "12345" else "12345"
+
+
+class _Regeneration:
+    """`python -m derive --out` into a temporary folder, in a subprocess under
+    PYTHONHASHSEED=HASH_SEED, started as soon as the collected tests are known to need
+    it, so that it runs beside the first tests (it takes seconds)."""
+
+    def __init__(self) -> None:
+        self.out = Path(tempfile.mkdtemp(prefix="pmcalib-regenerated-"))
+        self.log = tempfile.TemporaryFile("w+")
+        env = {**os.environ, "PYTHONHASHSEED": HASH_SEED}
+        # one worker: it shares the machine with the tests meanwhile
+        command = [sys.executable, "-m", "derive", "--jobs", "1", "--out",
+                   str(self.out / "generated")]
+        self.process = subprocess.Popen(command, cwd=ROOT, env=env,
+                                        stdout=subprocess.DEVNULL, stderr=self.log)
+
+    def result(self) -> Path:
+        code = self.process.wait()
+        self.log.seek(0)
+        assert code == 0, f"python -m derive failed:\n{self.log.read()}"
+        return self.out / "generated"
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        self.log.close()
+        shutil.rmtree(self.out, ignore_errors=True)
+
+
+_REGENERATION: list[_Regeneration] = []
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config,
+                                  items: list[pytest.Item]) -> None:
+    if any("regenerated" in getattr(item, "fixturenames", ()) for item in items):
+        _REGENERATION.append(_Regeneration())
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    while _REGENERATION:
+        _REGENERATION.pop().close()
+
+
+@pytest.fixture(scope="session")
+def regenerated() -> Path:
+    """generated/ made afresh, once per test run (see _Regeneration)."""
+    if not _REGENERATION:  # collected only afterwards (e.g. by a plugin): start it now
+        _REGENERATION.append(_Regeneration())
+    return _REGENERATION[0].result()
 
 
 def perturbed(robot: pmcalib.Robot, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:

@@ -6,35 +6,29 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import sympy as sp
+from conftest import HASH_SEED, ROOT
 
 from derive import verification
-from derive.generate import check, discover, render
+from derive.generate import STALE, compare, discover, render, render_code
 from derive.model import ClosedForm, Constraint, GenerationError
 
-ROOT = Path(__file__).resolve().parents[1]
+
+def test_committed_generated_folder_is_up_to_date(regenerated):
+    problems, diff = compare(regenerated, ROOT / "generated")
+    assert problems == 0, f"{diff}\n{problems} {STALE}"
 
 
-def _tree(folder: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
-
-
-def test_generation_is_deterministic_across_hash_seeds(tmp_path):
-    outs = []
-    for seed in ("0", "12345"):
-        out = tmp_path / seed
-        env = {**os.environ, "PYTHONHASHSEED": seed}
-        subprocess.run([sys.executable, "-m", "derive", "--out", str(out)], cwd=ROOT, env=env,
-                       check=True, capture_output=True)
-        outs.append(_tree(out))
-    assert outs[0] == outs[1]
-
-
-def test_committed_generated_folder_is_up_to_date(capsys):
-    assert check(ROOT / "generated") == 0, capsys.readouterr().out
+def test_generation_is_deterministic_across_hash_seeds(regenerated, tmp_path):
+    """The session's regeneration ran under PYTHONHASHSEED=HASH_SEED; this process runs
+    under another, so its code must come out byte for byte the same (documents and
+    figures: the committed ones were made under a third, random seed, and the test above
+    compares them)."""
+    assert os.environ.get("PYTHONHASHSEED") != HASH_SEED
+    for path in render_code(discover(), tmp_path):
+        assert path.read_bytes() == (regenerated / path.name).read_bytes(), path.name
 
 
 def test_generated_headers_have_banner_and_no_versions():

@@ -106,9 +106,9 @@ def _load(path, module_name):
 
 
 def test_cse_and_no_cse_give_the_same_numbers(tmp_path):
-    from derive.generate import discover, render
+    from derive.generate import discover, render_code
 
-    render(discover(), tmp_path, cse=False)
+    render_code(discover(), tmp_path, cse=False)
     for name in MECHANISMS:
         plain = _load(tmp_path / f"{name}.py", f"_nocse_{name}")
         mech = pmcalib.mechanism(name)
