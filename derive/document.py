@@ -70,6 +70,14 @@ def point_latex(name: str) -> str:
     return f"{m.group(1)}_{{{m.group(2)}}}"
 
 
+def _vector_latex(x_latex: str) -> str:
+    """The point's LaTeX from its x coordinate's, as derive.vectors.Loop.point made it:
+    ``O_{1x}`` -> ``O_{1}``, ``P_x`` -> ``P``."""
+    if x_latex.endswith("x}"):
+        return x_latex[:-2] + "}"
+    return x_latex[:-2] if x_latex.endswith("_x") else x_latex
+
+
 def points(mech: Mechanism, tex) -> list[dict]:
     """Intermediates grouped into points: consecutive steps ``<name>x``, ``<name>y``."""
     steps = list(mech.intermediates)
@@ -89,12 +97,13 @@ def points(mech: Mechanism, tex) -> list[dict]:
         comment = re.sub(r"\s*\((x|y|z)\)$", "", group[0].comment)
         out.append({
             "name": head,
-            "latex": point_latex(head) if len(group) > 1 else s.latex,
+            "latex": _vector_latex(group[0].latex) if len(group) > 1 else s.latex,
             "vector": len(group) > 1,
             "coordinates": [g.latex for g in group],
             "entries": [tex(g.expr) for g in group],
             "comment": comment,
             "defines": [define(g.symbol, g.expr) for g in group],
+            "symbols": [g.symbol for g in group],
         })
         i += len(group)
     return out
@@ -281,12 +290,15 @@ def closed_form_sections(mech: Mechanism, tex, verifications) -> tuple[ClosedFor
             ("forward kinematics", mech.forward_kinematics, "forward_kinematics")):
         if form is None or label not in by_label:
             continue
+        own = [s for s in form.steps if s not in mech.intermediates]  # the loop's: section 1
         steps = tuple(Equation(define(s.symbol, s.expr), s.latex, tex(s.expr), s.comment)
-                      for s in form.steps)
+                      for s in own)
+        loop = {s.symbol for s in form.steps if s in mech.intermediates}
+        reused = tuple(pt["latex"] for pt in points(mech, tex) if loop & set(pt["symbols"]))
         outputs = tuple(Equation(check(f"{target}[{i}]", expr), tex(out), tex(expr))
                         for i, (out, expr) in enumerate(form.outputs.items()))
         out.append(ClosedFormSection(
-            label, form.explanation, steps, outputs,
+            label, form.explanation, reused, steps, outputs,
             tuple((q.latex, q.description) for q in form.modes),
             tuple(tex(w) for w in form.wrap), by_label[label]))
     return tuple(out)

@@ -71,6 +71,7 @@ class ClosedFormSection:
 
     kind: str  # "inverse kinematics" or "forward kinematics"
     explanation: str
+    reused: tuple[str, ...]  # latex of the vector loop's points it starts from (section 1)
     steps: tuple[Equation, ...]
     outputs: tuple[Equation, ...]
     modes: tuple[tuple[str, str], ...]  # (latex, description) of each branch sign

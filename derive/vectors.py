@@ -75,8 +75,8 @@ def circle_intersection(loop: Loop, c1: sp.Matrix, r1: sp.Expr, c2: sp.Matrix, r
     meet, h is imaginary.
     """
     a, b = _label(c1), _label(c2)
-    dx = loop.scalar("dx", c2[0] - c1[0], f"{a}→{b}, x", r"\Delta_x")
-    dy = loop.scalar("dy", c2[1] - c1[1], f"{a}→{b}, y", r"\Delta_y")
+    dx = loop.scalar("dx", c2[0] - c1[0], f"x component of {a}→{b}", r"\Delta_x")
+    dy = loop.scalar("dy", c2[1] - c1[1], f"y component of {a}→{b}", r"\Delta_y")
     D = loop.scalar("D", sp.sqrt(dx**2 + dy**2), f"distance between {a} and {b}")
     e = loop.scalar("e", (r1**2 - r2**2 + D**2) / (2 * D),
                     f"distance from {a} to the foot of the point on the line {a}{b}")
