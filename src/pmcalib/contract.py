@@ -324,7 +324,8 @@ def markdown() -> str:
     lines += [f"- {k}: {v}" for k, v in DIMENSIONS.items()]
     lines += ["", "An optional entry comes with the others of its group or not at all: "
               "`inverse` and `forward` where the mechanism has that closed form, `drawing` "
-              "where it says how to draw itself.", "", END]
+              "where it says how to draw itself. The package `pmcalib.generated` lists the "
+              "modules in `MECHANISMS` (beside its `INPUT_HASH`).", "", END]
     return "\n".join(lines)
 
 
