@@ -55,7 +55,10 @@ def test_a_measurement_frame_moved_in_the_plane_moves_only_the_base():
     moved = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses @ rot.T + t)
     b, m = base.parameters, moved.parameters
     assert moved.converged
-    assert moved.residual_norm == pytest.approx(base.residual_norm, rel=1e-8)
+    # the residual after the last, below-tolerance step comes from the linear model with
+    # that iteration's whitening (no further pass over the poses): it is exact to the
+    # stopping rule's tolerance, ~1e-6 relative, and the two paths differ that much
+    assert moved.residual_norm == pytest.approx(base.residual_norm, rel=1e-6)
     for name in ("l21", "l22", "l12"):
         assert m[name] == pytest.approx(b[name], abs=1e-7)
     for name in ("gamma1", "gamma2"):
@@ -77,15 +80,16 @@ def test_every_builtin_mechanism_absorbs_a_moved_measurement_frame(name):
     meas = pmcalib.simulate(robot, select_uniform(robot).joints, seed=6)
     angle = np.array([mech.units[n] == "rad" for n in mech.pose])
     std = np.where(angle, 0.0005, 0.05)
-    base = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses, pose_std=std)
+    noise = pmcalib.Noise(pose_std=std)
+    base = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses, noise=noise)
     a, t = 0.03, np.array([2.0, -1.5])
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     x = meas.poses.copy()
     x[:, ~angle] = meas.poses[:, ~angle] @ rot.T + t
     x[:, angle] += a
-    moved = pmcalib.calibrate(mech, robot.nominal, meas.joints, x, pose_std=std)
+    moved = pmcalib.calibrate(mech, robot.nominal, meas.joints, x, noise=noise)
     assert moved.converged
-    assert moved.residual_norm == pytest.approx(base.residual_norm, rel=1e-7)
+    assert moved.residual_norm == pytest.approx(base.residual_norm, rel=1e-6)
 
 
 def test_simulate_drops_unreachable_poses_and_reports_them():
@@ -120,15 +124,19 @@ def test_rank_deficient_data_name_the_inseparable_parameters():
 
 
 def test_a_diverging_solve_is_reported():
-    """Levenberg-Marquardt rescues most bad starts (tests/test_estimators.py); a start
-    from which the forward kinematics cannot reach the poses still fails, in words."""
+    """A start from which the forward kinematics cannot reach the poses fails, in words,
+    when no search is allowed; the search (tests/test_far_starts.py) rescues it."""
     robot, q = _default_poses()
     meas = pmcalib.simulate(robot, q, noise_std=0.0)
     wild = robot.by_name(robot.nominal)
     wild["P1y"] = 500.0  # the rail's base point half a metre off
+    explicit = pmcalib.Estimator("explicit")
     with pytest.raises(pmcalib.DivergedError, match="closer to the robot's geometry"):
-        pmcalib.calibrate(robot.mechanism, wild, meas.joints, meas.poses, max_iterations=50,
-                          formulation="explicit", assembly=robot.assembly_arg)
+        pmcalib.calibrate(robot, wild, meas.joints, meas.poses, estimator=explicit,
+                          stopping=pmcalib.Stopping(50), search=pmcalib.Search(0))
+    found = pmcalib.calibrate(robot, wild, meas.joints, meas.poses, estimator=explicit)
+    assert found.converged and "implicit" in " ".join(found.notes)
+    np.testing.assert_allclose(found.values, robot.true, atol=1e-8)
 
 
 @pytest.mark.parametrize(

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 import pmcalib
-from pmcalib.calibration import FORMULATIONS, pose_condition
+from pmcalib import Estimator, Noise, Search, Stopping
+from pmcalib.options import FORMULATIONS
+from pmcalib.residuals import pose_condition
 from pmcalib.selection import select_uniform
 from pmcalib.study import run_study, study_poses
 
@@ -28,15 +30,15 @@ def poses(robot):
 def test_every_formulation_recovers_the_truth_from_noise_free_data(robot, poses, formulation,
                                                                    with_assembly):
     meas = pmcalib.simulate(robot, poses, noise_std=0.0)
-    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
-                               formulation=formulation,
-                               assembly=robot.assembly_arg if with_assembly else None)
+    target = robot if with_assembly else robot.mechanism  # the assembly mode travels with it
+    result = pmcalib.calibrate(target, robot.nominal, meas.joints, meas.poses,
+                               estimator=Estimator(formulation))
     assert result.converged and result.formulation == formulation
     np.testing.assert_allclose(result.values, robot.true, rtol=1e-9, atol=1e-9)
 
 
 def test_default_formulation_is_weighted():
-    assert pmcalib.calibration.DEFAULT_FORMULATION == "weighted"
+    assert pmcalib.options.DEFAULT_FORMULATION == "weighted" == Estimator().formulation
 
 
 def test_weighted_is_efficient_and_implicit_is_not(robot, poses):
@@ -63,7 +65,7 @@ def test_a_failed_gauss_newton_step_falls_back_to_levenberg_marquardt(robot, pos
     # implicit: a fixed cost, so its norm falls at every accepted step (the weighted
     # formulation judges each step with that iteration's weights, which then move)
     result = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses,
-                               max_iterations=50, formulation="implicit")
+                               estimator=Estimator("implicit"), stopping=Stopping(50))
     methods = [it.method for it in result.history]
     assert "levenberg-marquardt" in methods
     lm = result.history[methods.index("levenberg-marquardt")]
@@ -71,20 +73,20 @@ def test_a_failed_gauss_newton_step_falls_back_to_levenberg_marquardt(robot, pos
     assert result.history[-1].method == "gauss-newton"
     np.testing.assert_allclose(result.values, robot.true, atol=1e-9)
     weighted = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses,
-                                 max_iterations=50)
+                                 stopping=Stopping(50))
     assert "levenberg-marquardt" in [it.method for it in weighted.history]
     np.testing.assert_allclose(weighted.values, robot.true, atol=1e-9)
     norms = [it.residual_norm for it in result.history]
     assert all(b <= a * (1 + 1e-9) for a, b in zip(norms, norms[1:], strict=False))
 
 
-def test_explicit_from_far_off_values_diverges(robot, poses):
+def test_explicit_from_far_off_values_diverges_without_a_search(robot, poses):
     meas = pmcalib.simulate(robot, poses, noise_std=0.0)
     wild = robot.by_name(robot.nominal)
     wild["P1y"] = 500.0  # the forward kinematics cannot reach most poses from here
     with pytest.raises(pmcalib.DivergedError, match="cannot be evaluated"):
-        pmcalib.calibrate(robot.mechanism, wild, meas.joints, meas.poses,
-                          formulation="explicit", assembly=robot.assembly_arg)
+        pmcalib.calibrate(robot, wild, meas.joints, meas.poses,
+                          estimator=Estimator("explicit"), search=Search(0))
 
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
@@ -97,7 +99,8 @@ def test_robust_losses_shrug_off_gross_errors(robot, poses, loss):
     gross = rng.normal(0, 5.0, size=(len(bad), 2))  # several millimetres
     x[bad] += gross + 3.0 * np.sign(gross)
     plain = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, x)
-    robust = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, x, loss=loss)
+    robust = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, x,
+                               estimator=Estimator(loss=loss))
     se = clean.std_errors
     assert np.max(np.abs(robust.values - clean.values) / se) < 3.0
     assert np.max(np.abs(plain.values - clean.values) / se) > 5.0
@@ -113,7 +116,7 @@ def test_robust_losses_shrug_off_gross_errors(robot, poses, loss):
 def test_a_clean_fit_flags_few_outliers(robot, poses):
     meas = pmcalib.simulate(robot, poses, noise_std=0.05, seed=4)
     result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
-                               loss="huber")
+                               estimator=Estimator(loss="huber"))
     assert len(result.outliers) <= 2
 
 
@@ -127,12 +130,14 @@ def test_fixed_parameters_let_the_rest_calibrate(robot):
     with pytest.raises(pmcalib.RankDeficientError) as info:
         pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses)
     assert "--fix" in str(info.value)
-    result = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses, fix=["gamma1"])
+    result = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses,
+                               estimator=Estimator(fix=["gamma1"]))
     assert result.converged and result.fixed == ("gamma1",)
     np.testing.assert_allclose(result.values, robot.true, atol=1e-8)
     assert result.std_errors[3] == 0.0
     assert result.as_dict()["fixed"] == ["gamma1"]
-    again = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses, fix="gamma1")
+    again = pmcalib.calibrate(robot.mechanism, start, meas.joints, meas.poses,
+                              estimator=Estimator(fix="gamma1"))
     np.testing.assert_array_equal(again.values, result.values)
 
 
@@ -140,7 +145,7 @@ def test_covariance_std_errors_intervals_and_correlation(robot, poses):
     meas = pmcalib.simulate(robot, poses, noise_std=0.05, seed=5)
     est = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
     given = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
-                              pose_std=0.05)
+                              noise=Noise(pose_std=0.05))
     assert not est.sigma_given and given.sigma_given
     assert 0.04 < est.sigma < 0.06
     assert 0.8 < given.variance_factor < 1.2  # the residuals agree with the noise given
@@ -164,21 +169,24 @@ def test_implicit_covariance_accounts_for_unequal_poses(robot, poses):
     """The implicit residuals are not equally noisy; the sandwich covariance knows it."""
     meas = pmcalib.simulate(robot, poses, noise_std=0.0)
     imp = pmcalib.calibrate(robot.mechanism, robot.true, meas.joints, meas.poses,
-                            formulation="implicit", pose_std=0.05)
+                            estimator=Estimator("implicit"), noise=Noise(pose_std=0.05))
     wei = pmcalib.calibrate(robot.mechanism, robot.true, meas.joints, meas.poses,
-                            pose_std=0.05)
+                            noise=Noise(pose_std=0.05))
     assert np.all(imp.std_errors >= wei.std_errors * (1 - 1e-6))
 
 
 @pytest.mark.parametrize(
     ("options", "message"),
-    [({"formulation": "magic"}, "unknown formulation"),
-     ({"loss": "l1"}, "unknown loss"),
-     ({"fix": ["l99"]}, "no parameter 'l99'"),
-     ({"fix": list(pmcalib.mechanism("prrr").params)}, "nothing is left"),
-     ({"joint_std": [0.1, 0.001]}, "needs pose_std"),
-     ({"pose_std": -1.0}, "non-negative"),
-     ({"loss": "huber", "loss_scale": 0.0}, "loss_scale")],
+    [({"estimator": Estimator("magic")}, "unknown formulation"),
+     ({"estimator": Estimator(loss="l1")}, "unknown loss"),
+     ({"estimator": Estimator(fix=["l99"])}, "no parameter 'l99'"),
+     ({"estimator": Estimator(fix=pmcalib.mechanism("prrr").params)}, "nothing is left"),
+     ({"noise": Noise(joint_std=[0.1, 0.001])}, "needs pose_std"),
+     ({"noise": Noise(pose_std=-1.0)}, "non-negative"),
+     ({"estimator": Estimator(loss="huber", loss_scale=0.0)}, "loss_scale"),
+     ({"stopping": Stopping(0)}, "max_iterations"),
+     ({"stopping": Stopping(step_tolerance=-1.0)}, "step_tolerance"),
+     ({"search": Search(-1)}, "search starts")],
 )
 def test_bad_options_are_named(robot, poses, options, message):
     meas = pmcalib.simulate(robot, poses[:40], noise_std=0.0)
@@ -187,11 +195,11 @@ def test_bad_options_are_named(robot, poses, options, message):
 
 
 def test_write_robot_puts_the_calibrated_values_in_nominal(robot, poses, tmp_path):
-    from pmcalib.calibration import write_robot
+    from pmcalib.robot import write_robot
 
     meas = pmcalib.simulate(robot, poses, seed=6)
-    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
-                               fix=["gamma2"])
+    result = pmcalib.calibrate(robot, robot.nominal, meas.joints, meas.poses,
+                               estimator=Estimator(fix=["gamma2"]))
     path = tmp_path / "calibrated.toml"
     write_robot(robot, result, path)
     again = pmcalib.load_robot(path)
@@ -205,18 +213,20 @@ def test_write_robot_puts_the_calibrated_values_in_nominal(robot, poses, tmp_pat
 
 
 def test_when_no_damped_step_helps_the_solve_stops_with_diverged(robot, poses, monkeypatch):
-    from pmcalib import calibration
+    from pmcalib.providers import SparseProvider
 
     meas = pmcalib.simulate(robot, poses[:40], noise_std=0.0)
-    evaluate = calibration.Model.evaluate
+    evaluate = SparseProvider.evaluate
     calls = []
 
-    def undefined_after_the_start(self, d, d_weights=None):  # e.g. FK failing everywhere
-        r, jac, cov = evaluate(self, d, d_weights)
+    def undefined_after_the_start(self, d, frozen=None):  # e.g. FK failing everywhere
+        lin = evaluate(self, d, frozen)
         calls.append(1)
-        return (r if len(calls) == 1 else r * np.nan), jac, cov
+        if len(calls) > 1:
+            lin.finite = False
+        return lin
 
-    monkeypatch.setattr(calibration.Model, "evaluate", undefined_after_the_start)
+    monkeypatch.setattr(SparseProvider, "evaluate", undefined_after_the_start)
     with pytest.raises(pmcalib.DivergedError, match="no step lowers the cost"):
         pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
 
@@ -321,11 +331,10 @@ def test_a_pose_at_a_singularity_is_named(robot, poses, tmp_path, capsys):
     assert pose_condition(robot.mechanism, robot.nominal, q[3:4], x[3:4])[0] < 1e-9
     for formulation in ("weighted", "explicit"):
         with pytest.raises(pmcalib.SingularPoseError, match="singularity") as info:
-            pmcalib.calibrate(robot.mechanism, robot.nominal, q, x, formulation=formulation,
-                              assembly=robot.assembly_arg)
+            pmcalib.calibrate(robot, robot.nominal, q, x, estimator=Estimator(formulation))
         assert info.value.rows == [3]
     assert pmcalib.calibrate(robot.mechanism, robot.nominal, q, x,
-                             formulation="implicit").converged
+                             estimator=Estimator("implicit")).converged
     path = tmp_path / "m.csv"
     rows = "\n".join(",".join(f"{v:.15g}" for v in r) for r in np.hstack([q, x]))
     path.write_text("# a comment line\nd1,theta2,x,y\n" + rows + "\n")
@@ -340,7 +349,7 @@ def test_closed_form_whitening_is_the_cholesky_one():
     """The 2 x 2 closed form the planar mechanisms use gives LAPACK's numbers, and the
     same NaN rows for covariances that are singular, indefinite or not finite and for
     residuals that are not finite."""
-    from pmcalib.calibration import _whiten_2, _whiten_lapack
+    from pmcalib.residuals import _whiten_2, _whiten_lapack
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(500, 2, 2))

@@ -1,4 +1,4 @@
-"""The fast solver gives the answers of the reference ones (answers, never times)."""
+"""The engine's fast paths give the answers of the reference ones (answers, never times)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,12 @@ import pytest
 from conftest import configurations
 
 import pmcalib
-from pmcalib import calibration
+from pmcalib.calibration import Problem
 from pmcalib.linalg import least_squares_step, normal_equations_step, qr_reduce
+from pmcalib.options import resolve_noise
+from pmcalib.providers import CHUNK, GeneralProvider, SparseProvider
+from pmcalib.residuals import Residuals
 from pmcalib.selection import grid, reachable
-from pmcalib.solver import NormalEquations, gauss_newton
 
 NAMES = tuple(f"p{i}" for i in range(6))
 
@@ -115,25 +117,37 @@ def test_linearize_sparse_holds_the_residuals_and_nonzero_partials(mech_name):
         assert np.all(jac[:, i, others] == 0)
 
 
-def test_chunked_normal_equations_equal_the_unchunked_ones(mech_name):
+def _noise(mech, pose_std=None, joint_std=None):
+    return resolve_noise(mech, pmcalib.Noise(pose_std, joint_std))
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_sparse_normal_equations_equal_the_dense_ones_in_any_chunks(mech_name, weighted):
+    """The generated sparse kernels' block products give the normal equations of the
+    dense, whitened Jacobian (the general provider), in one chunk or many."""
     rng = np.random.default_rng(7)
     p, q, x, _ = configurations(mech_name, rng, n=200)
     p = p + 0.01  # off the poses' own parameters, so that f (and Jᵀf) is not rounding
     mech = pmcalib.mechanism(mech_name)
+    free = np.ones(len(mech.params), bool)
+    noise = _noise(mech, 0.05, np.full(len(mech.joints), 0.01)) if weighted else \
+        _noise(mech)
+    formulation = "weighted" if weighted else "implicit"
+    dense = GeneralProvider(Residuals(mech, formulation, q, x, noise), free, "linear",
+                            None).evaluate(p)
     f, jac = mech.linearize(p, q, x)
-    jm, r = jac.reshape(len(r_ := f.reshape(-1)), -1), r_
-    whole = NormalEquations(mech, q, x, chunk=len(q)).accumulate(p)
-    for chunk in (1, 7, 64):
-        parts = NormalEquations(mech, q, x, chunk=chunk).accumulate(p)
-        for a, b in zip(parts, whole, strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
-    dense = NormalEquations(mech, q, x, chunk=64)
-    dense._sparse = None  # as for a module generated before linearize_sparse
-    for a, b in zip(dense.accumulate(p), whole, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
-    np.testing.assert_allclose(whole[0], jm.T @ jm, rtol=1e-12, atol=1e-9)
-    np.testing.assert_allclose(whole[1], jm.T @ r, rtol=1e-12, atol=1e-9)
-    np.testing.assert_allclose(whole[2], r @ r, rtol=1e-12)
+    if not weighted:  # the dense ones are JᵀJ, Jᵀf, fᵀf of the raw residuals
+        jm, r = jac.reshape(-1, len(p)), f.reshape(-1)
+        np.testing.assert_allclose(dense.jtj, jm.T @ jm, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(dense.jtr, jm.T @ r, rtol=1e-12, atol=1e-9)
+    for chunk in (len(q), 1, 7, 64):
+        sparse = SparseProvider(mech, q, x, noise, free, weighted=weighted,
+                                chunk=chunk).evaluate(p)
+        scale = np.abs(dense.jtj).max()
+        np.testing.assert_allclose(sparse.jtj, dense.jtj, rtol=1e-10, atol=1e-12 * scale)
+        np.testing.assert_allclose(sparse.jtr, dense.jtr, rtol=1e-10,
+                                   atol=1e-12 * np.abs(dense.jtr).max())
+        np.testing.assert_allclose(sparse.cost, dense.cost, rtol=1e-11)
 
 
 def _default_measurements(step=6.5, seed=0):
@@ -143,24 +157,46 @@ def _default_measurements(step=6.5, seed=0):
     return robot, meas
 
 
-def test_solver_gives_the_reference_loop_numbers(monkeypatch):
+def _fit(robot, meas, estimator=None, noise=None, chunk=CHUNK, provider=None):
+    """A calibration through a Problem (chunk size, or a provider of one's choosing)."""
+    estimator = estimator or pmcalib.Estimator()
+    problem = Problem(robot.mechanism, meas.joints, meas.poses, estimator,
+                      noise or pmcalib.Noise(),
+                      pmcalib.Stopping(), robot.assembly_arg, chunk=chunk)
+    if provider is not None:  # the same problem, on another provider of its normal equations
+        problem._providers[(estimator.formulation, False, estimator.loss)] = provider(problem)
+    return problem.fit(robot.nominal)
+
+
+def _general(problem):
+    model = Residuals(problem.mech, problem.formulation, problem.q, problem.x, problem.noise)
+    return GeneralProvider(model, problem.free, problem.loss, None, problem.chunk)
+
+
+@pytest.mark.parametrize("formulation", ["implicit", "weighted"])
+def test_the_sparse_kernels_give_the_general_provider_numbers(formulation):
+    """Least squares in the implicit and weighted formulations runs on the generated
+    sparse kernels; the general provider (dense Jacobians, whitened per pose) gives the
+    same iterations, parameters and statistics."""
     robot, meas = _default_measurements()
-    args = (robot.mechanism, robot.nominal, meas.joints, meas.poses)
-    fast = pmcalib.calibrate(*args, formulation="implicit")
-    bare = pmcalib.calibrate(*args, formulation="implicit", statistics=False)
-    monkeypatch.setattr(calibration, "FAST_SOLVER", False)
-    slow = pmcalib.calibrate(*args, formulation="implicit")
+    est = pmcalib.Estimator(formulation)
+    fast = _fit(robot, meas, est)
+    slow = _fit(robot, meas, est, provider=_general)
+    bare = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
+                             estimator=est, statistics=False)
     np.testing.assert_array_equal(bare.values, fast.values)
     assert bare.covariance is None
-    np.testing.assert_allclose(fast.std_errors, slow.std_errors, rtol=1e-6)
+    np.testing.assert_allclose(fast.std_errors, slow.std_errors, rtol=1e-8)
     assert fast.converged and slow.converged
     assert fast.iterations == slow.iterations
     np.testing.assert_allclose(fast.values, slow.values, rtol=1e-12, atol=1e-10)
-    np.testing.assert_allclose(fast.residual_norm, slow.residual_norm, rtol=1e-12)
+    np.testing.assert_allclose(fast.residual_norm, slow.residual_norm, rtol=1e-10)
     for a, b in zip(fast.history, slow.history, strict=True):
         np.testing.assert_allclose(a.residual_norm, b.residual_norm, rtol=1e-10)
         np.testing.assert_allclose(a.step_norm, b.step_norm, rtol=1e-5, atol=1e-12)
     np.testing.assert_allclose(fast.singular_values, slow.singular_values, rtol=1e-8)
+    np.testing.assert_array_equal(fast.outliers, slow.outliers)
+    assert fast.sigma == pytest.approx(slow.sigma, rel=1e-10)
 
 
 def test_large_n_path_gives_the_small_n_parameters():
@@ -169,51 +205,49 @@ def test_large_n_path_gives_the_small_n_parameters():
     lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
     q, ok = reachable(robot, rng.uniform(lo, hi, size=(8000, 2)))
     meas = pmcalib.simulate(robot, q[ok], noise_std=0.05, seed=9)
-    one = gauss_newton(robot.mechanism, robot.nominal, meas.joints, meas.poses)
-    many = gauss_newton(robot.mechanism, robot.nominal, meas.joints, meas.poses, chunk=333)
+    est = pmcalib.Estimator("implicit")
+    one = _fit(robot, meas, est)
+    many = _fit(robot, meas, est, chunk=333)
     assert len(meas) > 1500 and one.converged and many.converged
     assert len(one.history) == len(many.history)
     np.testing.assert_allclose(many.values, one.values, rtol=1e-12, atol=1e-10)
     np.testing.assert_allclose(many.residual_norm, one.residual_norm, rtol=1e-12)
 
 
-def test_qr_path_gives_the_cholesky_parameters():
+def test_qr_path_gives_the_normal_equations_parameters(monkeypatch):
+    """When the normal equations are not safe to solve (here: never), the step comes
+    from the SVD of the R of a chunked QR of J: the same parameters and singular values."""
+    from pmcalib import engine
+
     robot, meas = _default_measurements(step=9.0, seed=3)
-    chol = gauss_newton(robot.mechanism, robot.nominal, meas.joints, meas.poses)
-    qr = gauss_newton(robot.mechanism, robot.nominal, meas.joints, meas.poses, chunk=50,
-                      condition_limit=0.0)
-    assert set(chol.methods) == {"normal"} and set(qr.methods) == {"qr"}
-    np.testing.assert_allclose(qr.values, chol.values, rtol=1e-12, atol=1e-10)
-    np.testing.assert_allclose(qr.singular_values, chol.singular_values, rtol=1e-8)
+    normal = _fit(robot, meas, chunk=50)
+    monkeypatch.setattr(engine, "normal_equations_step", lambda *args, **kw: None)
+    qr = _fit(robot, meas, chunk=50)
+    np.testing.assert_allclose(qr.values, normal.values, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(qr.singular_values, normal.singular_values, rtol=1e-8)
+    np.testing.assert_allclose(qr.std_errors, normal.std_errors, rtol=1e-8)
 
 
-def test_solver_raises_on_divergence_and_rank_deficiency():
+def test_rank_deficiency_is_named_before_any_step():
     robot, meas = _default_measurements(step=9.0)
-    wild = robot.nominal.copy()
-    wild[robot.mechanism.params.index("P1y")] = 500.0  # half a metre off
-    with pytest.raises(pmcalib.DivergedError, match="residual grew"):
-        gauss_newton(robot.mechanism, wild, meas.joints, meas.poses, max_iterations=50)
     # one pose repeated: the data cannot separate the parameters
     q = np.repeat(meas.joints[:1], 40, axis=0)
     x = np.repeat(meas.poses[:1], 40, axis=0)
-    with pytest.raises(pmcalib.RankDeficientError):
-        gauss_newton(robot.mechanism, robot.nominal, q, x)
+    for formulation in ("implicit", "weighted"):
+        with pytest.raises(pmcalib.RankDeficientError):
+            pmcalib.calibrate(robot.mechanism, robot.nominal, q, x,
+                              estimator=pmcalib.Estimator(formulation))
 
 
-def test_statistics_in_chunks_equal_the_in_memory_ones(monkeypatch):
-    """Above CHUNK poses the fast path computes the covariance, σ, outliers and
-    identifiability chunk by chunk (QR of J, accumulated meat); they are those of
-    the in-memory computation."""
-    import pmcalib.calibration as cal
-
+def test_statistics_in_chunks_equal_the_in_memory_ones():
+    """Above CHUNK poses the covariance, σ, outliers and identifiability are computed
+    chunk by chunk; they are those of the in-memory computation."""
     robot, meas = _default_measurements(step=4.0, seed=8)
-    args = (robot.mechanism, robot.nominal, meas.joints, meas.poses)
-    monkeypatch.setattr(cal, "CHUNK", 10**9)
-    whole = pmcalib.calibrate(*args, formulation="implicit")
-    monkeypatch.setattr(cal, "CHUNK", 97)  # many chunks, the last one short
-    parts = pmcalib.calibrate(*args, formulation="implicit")
+    est = pmcalib.Estimator("implicit")
+    whole = _fit(robot, meas, est, chunk=10**9)
+    parts = _fit(robot, meas, est, chunk=97)  # many chunks, the last one short
     assert len(meas.joints) > 5 * 97
-    np.testing.assert_array_equal(parts.values, whole.values)
+    np.testing.assert_allclose(parts.values, whole.values, rtol=1e-13, atol=1e-12)
     np.testing.assert_allclose(parts.covariance, whole.covariance, rtol=1e-9,
                                atol=1e-12 * np.abs(whole.covariance).max())
     assert parts.sigma == pytest.approx(whole.sigma, rel=1e-12)
@@ -227,23 +261,19 @@ def test_statistics_in_chunks_equal_the_in_memory_ones(monkeypatch):
 
 
 @pytest.mark.parametrize("options", [
-    {"formulation": "weighted"},
-    {"formulation": "explicit", "loss": "huber"},
-    {"formulation": "weighted", "loss": "cauchy", "fix": ["gamma2"],
-     "pose_std": 0.05, "joint_std": [0.01, 0.0005]},
+    {"estimator": pmcalib.Estimator("weighted")},
+    {"estimator": pmcalib.Estimator("explicit", loss="huber")},
+    {"estimator": pmcalib.Estimator("weighted", loss="cauchy", fix=["gamma2"]),
+     "noise": pmcalib.Noise(pose_std=0.05, joint_std=[0.01, 0.0005])},
+    {"estimator": pmcalib.Estimator("weighted", fix=["gamma2"]),
+     "noise": pmcalib.Noise(pose_std=0.05, joint_std=[0.01, 0.0005])},
 ])
-def test_the_general_loop_in_chunks_gives_the_in_memory_numbers(monkeypatch, options):
-    """The general loop (every formulation, robust losses, fixed parameters, joint
-    noise) walks the poses in chunks of CHUNK; many chunks give what one does."""
-    import pmcalib.calibration as cal
-
+def test_every_provider_in_chunks_gives_the_in_memory_numbers(options):
+    """Every formulation, robust loss, fixed parameter and joint noise walks the poses
+    in chunks; many chunks give what one does."""
     robot, meas = _default_measurements(step=8.0, seed=9)
-    args = (robot.mechanism, robot.nominal, meas.joints, meas.poses)
-    options = {**options, "assembly": robot.assembly_arg}
-    monkeypatch.setattr(cal, "CHUNK", 10**9)
-    whole = pmcalib.calibrate(*args, **options)
-    monkeypatch.setattr(cal, "CHUNK", 61)
-    parts = pmcalib.calibrate(*args, **options)
+    whole = _fit(robot, meas, **options, chunk=10**9)
+    parts = _fit(robot, meas, **options, chunk=61)
     assert len(meas.joints) > 2 * 61  # three chunks, the last one short
     assert [it.method for it in parts.history] == [it.method for it in whole.history]
     np.testing.assert_allclose(parts.values, whole.values, rtol=1e-11, atol=1e-10)

@@ -94,16 +94,17 @@ def test_the_calibration_covariance_at_the_truth_is_the_cramer_rao_bound(robot):
     q = study_poses(robot)
     meas = pmcalib.simulate(robot, q, noise_std=0.0)
     crb = stats.cramer_rao(robot.mechanism, robot.true, meas.joints, meas.poses, 0.05)
+    noise = pmcalib.Noise(pose_std=0.05)
     for formulation in ("weighted", "explicit"):
         res = pmcalib.calibrate(robot.mechanism, robot.true, meas.joints, meas.poses,
-                                pose_std=0.05, formulation=formulation)
+                                noise=noise, estimator=pmcalib.Estimator(formulation))
         np.testing.assert_allclose(res.covariance, crb, rtol=1e-6, atol=1e-14)
     # joint noise raises the bound, and the weighted covariance follows it
     sq = np.array([0.05, 0.001])
     crb_q = stats.cramer_rao(robot.mechanism, robot.true, meas.joints, meas.poses, 0.05, sq)
     assert np.all(np.diag(crb_q) > np.diag(crb))
     res = pmcalib.calibrate(robot.mechanism, robot.true, meas.joints, meas.poses,
-                            pose_std=0.05, joint_std=sq)
+                            noise=pmcalib.Noise(pose_std=0.05, joint_std=sq))
     np.testing.assert_allclose(res.covariance, crb_q, rtol=1e-6, atol=1e-14)
     # a fixed parameter drops out of the bound
     free = np.ones(9, bool)

@@ -9,7 +9,7 @@ Importing pmcalib loads NumPy only; SymPy is needed only to regenerate
 ``pmcalib.generated`` and matplotlib only to draw figures.
 """
 
-from pmcalib.calibration import CalibrationResult, Iteration, calibrate
+from pmcalib.calibration import calibrate
 from pmcalib.errors import (
     CalibrationError,
     DivergedError,
@@ -19,6 +19,8 @@ from pmcalib.errors import (
     SingularPoseError,
 )
 from pmcalib.mechanisms import Mechanism, available, mechanism
+from pmcalib.options import Estimator, Noise, Search, Stopping
+from pmcalib.result import CalibrationResult, Iteration
 from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
 from pmcalib.simulation import Measurements, simulate
 
@@ -26,14 +28,18 @@ __all__ = [
     "CalibrationError",
     "CalibrationResult",
     "DivergedError",
+    "Estimator",
     "InputError",
     "Iteration",
     "Measurements",
     "Mechanism",
+    "Noise",
     "PmcalibError",
     "RankDeficientError",
     "Robot",
+    "Search",
     "SingularPoseError",
+    "Stopping",
     "available",
     "builtin_robots",
     "calibrate",

@@ -1,7 +1,8 @@
 """pmcalib command line: run the whole experiment, or each step on its own.
 
 Exit codes: 0 success; 2 bad input (usage, unreadable or invalid file);
-1 the data could not be calibrated (diverged, rank deficient).
+1 the data could not be calibrated (diverged, rank deficient), or the fit is not
+believed (not converged, a declared constraint broken, residuals far beyond the noise).
 """
 
 from __future__ import annotations
@@ -14,14 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from pmcalib import io, report
-from pmcalib.calibration import (
-    DEFAULT_FORMULATION,
-    FORMULATIONS,
-    LOSSES,
-    calibrate,
-    parameter_vector,
-)
+from pmcalib.calibration import calibrate, parameter_vector
 from pmcalib.errors import InputError, PmcalibError, SingularPoseError
+from pmcalib.losses import LOSSES
+from pmcalib.options import DEFAULT_FORMULATION, FORMULATIONS, Estimator, Noise, Stopping
 from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
 from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, select_uniform
 from pmcalib.simulation import simulate
@@ -69,8 +66,16 @@ def _print_calibration(robot: Robot, result, std_errors) -> None:
                             report.parameter_rows(robot, result, std_errors)))
     print()
     print(report.text_table(report.CONVERGENCE_HEADER, report.convergence_rows(result)))
-    state = "converged" if result.converged else "did not converge"
-    print(f"\n{state} after {result.iterations} iterations: {result.stop_reason}")
+    if result.converged:
+        print(f"\nconverged after {result.iterations} iterations: {result.stop_reason}")
+    else:
+        print(f"\nnot believed after {result.iterations} iterations ({result.status})")
+    for note in result.notes:
+        print(f"note: {note}")
+    for warning in result.warnings:
+        print(f"pmcalib: warning: {warning}", file=sys.stderr)
+    if not result.converged:
+        print(f"pmcalib: {result.message}", file=sys.stderr)
 
 
 # --- commands ----------------------------------------------------------------------
@@ -85,10 +90,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                          "needs a [true] section; for a real robot use select → measure → "
                          "calibrate → validate")
     print(f"robot: {robot.name} ({robot.mechanism.title}) from {robot.source}")
+    estimator, _ = estimator_options(args, robot)
     outcome = run(robot, args.out, budget=None if args.step else args.budget, step=args.step,
                   margin=args.margin, seed=args.seed, noise_std=args.noise,
-                  max_iterations=args.max_iterations, formulation=args.formulation,
-                  loss=args.loss, fix=estimator_options(args, robot).get("fix"),
+                  estimator=estimator, stopping=Stopping(args.max_iterations),
                   strategy=args.strategy, tolerance=tolerance_option(robot, args.tolerance))
     print()
     _print_calibration(robot, outcome.result, outcome.std_errors)
@@ -100,7 +105,7 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"{v.before_stats.rms:.3f} mm -> {v.after_stats.rms:.4f} mm")
     print(f"report: {Path(args.out) / 'report.md'} (and points.csv, measurements.csv, "
           "result.json, fig1_points.png … fig4_position_std.png)")
-    return 0
+    return 0 if outcome.result.converged else 1
 
 
 def cmd_select(args: argparse.Namespace) -> int:
@@ -264,18 +269,18 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     table = read_measurements(robot, args.measurements)
     q, x = table.stack(mech.joints), table.stack(mech.pose)
     held = read_measurements(robot, args.held_out) if args.held_out else None
-    options = estimator_options(args, robot)
+    estimator, noise = estimator_options(args, robot)
     try:
-        result = calibrate(mech, robot.nominal, q, x, max_iterations=args.max_iterations,
-                           **options)
+        result = calibrate(robot, robot.nominal, q, x, estimator=estimator, noise=noise,
+                           stopping=Stopping(args.max_iterations))
     except SingularPoseError as exc:
         lines = ", ".join(str(int(table.lines[i])) for i in exc.rows[:10])
         raise InputError(f"{args.measurements}: line(s) {lines}"
                          f"{' …' if len(exc.rows) > 10 else ''}: {exc.detail}") from None
     std = final_std_errors(result)
     doc = result_document(robot, result, std, measurements=str(args.measurements))
-    if "pose_std" in options:  # the noise it was told, per coordinate (validate uses it)
-        given = options["pose_std"]
+    if noise.pose_std is not None:  # the noise it was told, per coordinate (validate uses it)
+        given = noise.pose_std
         doc["pose_std"] = {n: float(given.get(n, 0.0) if isinstance(given, dict) else given)
                            for n in mech.pose}
     if len(result.outliers):
@@ -314,29 +319,30 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"report -> {Path(args.report) / 'report.md'} (and "
               f"{', '.join(n for n in report_files if n != 'report.md')})")
     if args.write_robot:
-        from pmcalib.calibration import write_robot
+        if result.converged:
+            from pmcalib.robot import write_robot
 
-        write_robot(robot, result, args.write_robot)
-        print(f"calibrated robot file -> {args.write_robot}")
+            write_robot(robot, result, args.write_robot)
+            print(f"calibrated robot file -> {args.write_robot}")
+        else:
+            print(f"pmcalib: {args.write_robot} not written: the fit is not believed",
+                  file=sys.stderr)
     return 0 if result.converged else 1
 
 
-def estimator_options(args: argparse.Namespace, robot: Robot) -> dict:
-    """calibrate() keywords from --formulation, --loss, --loss-scale, --fix, --pose-std,
-    --joint-std; the robot's assembly mode for the explicit formulation."""
+def estimator_options(args: argparse.Namespace, robot: Robot) -> tuple[Estimator, Noise]:
+    """The estimator (--formulation, --loss, --loss-scale, --fix) and the noise
+    (--pose-std, --joint-std) of a command; the robot's assembly mode and stated
+    noise travel with the robot itself (calibrate(robot, ...))."""
     mech = robot.mechanism
-    options: dict = {"formulation": args.formulation, "loss": args.loss,
-                     "assembly": robot.assembly_arg}
-    if getattr(args, "loss_scale", None) is not None:
-        options["loss_scale"] = args.loss_scale
-    if args.fix:
-        options["fix"] = [n.strip() for n in args.fix.split(",") if n.strip()]
+    estimator = Estimator(args.formulation, args.loss, getattr(args, "loss_scale", None),
+                          args.fix or ())
+    pose_std = joint_std = None
     if getattr(args, "pose_std", None) is not None:
-        options["pose_std"] = pose_std_option(robot, args.pose_std)
+        pose_std = pose_std_option(robot, args.pose_std)
     if getattr(args, "joint_std", None):
-        options["joint_std"] = io.named_values("--joint-std", args.joint_std, mech.joints,
-                                            "joint")
-    return options
+        joint_std = io.named_values("--joint-std", args.joint_std, mech.joints, "joint")
+    return estimator, Noise(pose_std, joint_std)
 
 
 def pose_std_option(robot: Robot, text: str) -> dict[str, float] | float:

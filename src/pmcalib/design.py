@@ -26,8 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, Model, fixed_mask
 from pmcalib.errors import InputError
+from pmcalib.options import DEFAULT_FORMULATION, FORMULATIONS, NoiseModel, fixed_mask
+from pmcalib.residuals import whitened_jacobian
 from pmcalib.robot import Robot
 from pmcalib.selection import grid, reachable, singularity_margin
 from pmcalib.stats import explicit_jacobians, position_std, symmetric_inverse
@@ -163,9 +164,9 @@ def information_blocks(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike
     sx = np.broadcast_to(np.asarray(pose_std, dtype=np.float64), (len(mech.pose),))
     sq = None if joint_std is None or not np.any(np.asarray(joint_std) > 0) \
         else np.asarray(joint_std, dtype=np.float64) ** 2
-    model = Model(mech, formulation, np.asarray(joints, dtype=np.float64),
-                  np.asarray(poses, dtype=np.float64), sx**2, sq, robot.assembly_arg)
-    _, jac, _ = model.evaluate(p)
+    jac = whitened_jacobian(mech, formulation, np.asarray(joints, dtype=np.float64),
+                            np.asarray(poses, dtype=np.float64), p,
+                            NoiseModel(sx**2, sq, True, 1.0), robot.assembly_arg)
     return jac[:, :, ~fixed_mask(mech, fix)]
 
 

@@ -7,9 +7,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pmcalib import figures, io, report
-from pmcalib.calibration import CalibrationResult, calibrate
+from pmcalib.calibration import calibrate
 from pmcalib.design import grid_step, guard_text, tolerance_pair
 from pmcalib.errors import InputError
+from pmcalib.options import Estimator, Noise, Stopping
+from pmcalib.result import CalibrationResult
 from pmcalib.robot import Robot
 from pmcalib.selection import (
     DEFAULT_BUDGET,
@@ -170,17 +172,19 @@ def final_std_errors(result: CalibrationResult) -> dict[str, float]:
 
 def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
         step: float | None = None, margin: float = DEFAULT_MARGIN, seed: int = 0,
-        noise_std: float | None = None, max_iterations: int = 20,
-        formulation: str | None = None, loss: str = "linear", fix=None,
-        strategy: str = "uniform", tolerance: dict[str, float] | None = None,
-        log=print) -> RunOutcome:
+        noise_std: float | None = None, estimator: Estimator | None = None,
+        stopping: Stopping | None = None, strategy: str = "uniform",
+        tolerance: dict[str, float] | None = None, log=print) -> RunOutcome:
     """The whole experiment on a virtual robot; writes everything into ``out`` at the end.
 
     ``strategy`` picks the calibration poses: the seed's uniform grid, or the
     ``budget`` d-optimal / g-optimal poses of pmcalib.design (reachable with the
     parameters ``tolerance`` off nominal); validation is on the half-step offset
-    grid of the uniform selection either way, so the two compare.
+    grid of the uniform selection either way, so the two compare.  ``estimator``
+    and ``stopping`` are calibrate()'s; the fit is judged against the noise the
+    measurements were simulated with.
     """
+    formulation = None if estimator is None else estimator.formulation
     folder = io.OutputFolder(out)
     sel = select_uniform(robot, budget=budget, step=step, min_margin=margin)
     if strategy != "uniform":
@@ -196,10 +200,8 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     if len(meas.dropped):
         log(meas.dropped_message("calibration pose"))
         note += "; " + meas.dropped_message("calibration pose")
-    options = {} if formulation is None else {"formulation": formulation}
-    result = calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
-                       max_iterations=max_iterations, loss=loss, fix=fix,
-                       assembly=robot.assembly_arg, **options)
+    result = calibrate(robot, robot.nominal, meas.joints, meas.poses, estimator=estimator,
+                       noise=Noise(expected_std=robot.pose_noise_std(sigma)), stopping=stopping)
     std = final_std_errors(result)
     val = validate_virtual(robot, result.values, validation_poses(robot, sel.step))
 

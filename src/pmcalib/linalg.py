@@ -45,6 +45,11 @@ class Step:
     def condition(self) -> float:
         return float(self.singular_values[0] / self.singular_values[-1])
 
+    def damped(self, jtj: npt.NDArray[np.float64], jtr: npt.NDArray[np.float64],
+               lam: float) -> npt.NDArray[np.float64]:
+        """The Levenberg-Marquardt step from the normal equations (damped_step)."""
+        return damped_step(self.scale, jtj, jtr, lam)
+
 
 def describe_combination(names: Sequence[str], scaled: npt.NDArray[np.float64],
                          scale: npt.NDArray[np.float64],
@@ -100,6 +105,14 @@ def least_squares_step(
     return Step(delta, scale, s, vt)
 
 
+def damped_step(scale: npt.NDArray[np.float64], jtj: npt.NDArray[np.float64],
+                jtr: npt.NDArray[np.float64], lam: float) -> npt.NDArray[np.float64]:
+    """The Levenberg-Marquardt step (A + λI) z = −D⁻¹ Jᵀr in column-scaled coordinates,
+    A = D⁻¹ JᵀJ D⁻¹, D = diag(scale); Δ = D⁻¹ z.  λ > 0 keeps A + λI regular."""
+    a = jtj / np.outer(scale, scale) + lam * np.eye(len(scale))
+    return np.linalg.solve(a, -(jtr / scale)) / scale
+
+
 @dataclass(frozen=True)
 class NormalStep:
     """A least-squares step from the normal equations, by one symmetric eigensolve.
@@ -129,6 +142,13 @@ class NormalStep:
     def singular_values(self) -> npt.NDArray[np.float64]:
         """Singular values of the column-scaled J, descending."""
         return np.sqrt(self.eigenvalues[::-1])
+
+    def damped(self, jtj: npt.NDArray[np.float64], jtr: npt.NDArray[np.float64],
+               lam: float) -> npt.NDArray[np.float64]:
+        """The Levenberg-Marquardt step (A + λI) z = −D⁻¹ Jᵀr, Δ = D⁻¹ z, from the
+        same eigendecomposition (``jtj`` is not needed: A = V diag(w) Vᵀ)."""
+        v = self.eigenvectors
+        return (v @ (((jtr / self.scale) @ v) / (self.eigenvalues + lam))) / -self.scale
 
 
 def _zero_column(names: Sequence[str], scale: npt.NDArray[np.float64]) -> None:
@@ -163,7 +183,7 @@ def normal_equations_step(
         return None
     scale = np.sqrt(diag)
     try:
-        w, v = np.linalg.eigh(jtj / np.outer(scale, scale))
+        w, v = np.linalg.eigh(jtj / scale / scale[:, None])
     except np.linalg.LinAlgError:
         return None
     lo, hi = float(w[0]), float(w[-1])

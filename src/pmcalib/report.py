@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from pmcalib.calibration import CalibrationResult
+from pmcalib.result import CalibrationResult
 from pmcalib.robot import Robot
 from pmcalib.validation import Validation
 

@@ -14,13 +14,16 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
-from pmcalib.errors import InputError
+from pmcalib.errors import CalibrationError, InputError
 from pmcalib.mechanisms import Mechanism, available, mechanism
+
+if TYPE_CHECKING:
+    from pmcalib.result import CalibrationResult
 
 BUILTIN_DIR = "robots"
 
@@ -298,3 +301,73 @@ def parse_robot(text: str, source: str) -> Robot:
     label = data.get("name", Path(source).stem if not source.startswith("<") else name)
     return Robot(mech, source, str(label), nominal, limits, working, assembly, workspace,
                  true, noise, joint_noise, data, reference_pose, reference_joints, angle_noise)
+
+
+# --- Writing a calibrated robot ---------------------------------------------------
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(float(value)) if isinstance(value, float) else str(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise InputError(f"cannot write {value!r} to a robot file")
+
+
+def calibrated_robot_toml(robot: Robot, result: CalibrationResult) -> str:
+    """A robot file whose ``[nominal]`` values are the calibrated ones.
+
+    Every other section of the robot's file is kept as it was; a comment
+    block records where the values came from and their standard errors.
+    """
+    mech = result.mechanism
+    if robot.mechanism.name != mech.name:
+        raise InputError(f"the result is for mechanism {mech.name}, the robot is "
+                         f"{robot.mechanism.name}")
+    data = dict(robot.raw)
+    lines = [f"# Calibrated by pmcalib from {robot.source}: {result.n_poses} poses, "
+             f"{result.formulation} formulation, {result.loss} loss"
+             + (f", fixed {', '.join(result.fixed)}" if result.fixed else "") + ".",
+             "# [nominal] holds the calibrated values (standard errors in the comments)."]
+    for key, value in data.items():
+        if not isinstance(value, dict) and key != "nominal":
+            lines.append(f"{key} = {_toml_value(value)}")
+    se = result.std_errors
+    lines += ["", "[nominal]"]
+    for name, v, s in zip(mech.params, result.values, se, strict=True):
+        note = "held fixed" if name in result.fixed else f"± {s:.3g} {mech.units[name]}"
+        lines.append(f"{name} = {float(v)!r}  # {note}")
+    for key, value in data.items():
+        if key == "nominal" or not isinstance(value, dict):
+            continue
+        lines += ["", f"[{key}]"]
+        nested = []
+        for k, v in value.items():
+            if isinstance(v, dict):
+                nested.append((k, v))
+            else:
+                lines.append(f"{k} = {_toml_value(v)}")
+        for k, v in nested:
+            lines += ["", f"[{key}.{k}]"] + [f"{a} = {_toml_value(b)}" for a, b in v.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_robot(robot: Robot, result: CalibrationResult, path: str | Path) -> Path:
+    """Write calibrated_robot_toml() to ``path`` atomically, never over the robot file
+    it came from, and only for a fit that is believed (``result.converged``)."""
+    from pmcalib import io
+
+    out = Path(path)
+    src = Path(robot.source)
+    if not robot.source.startswith("<") and src.exists() and out.exists() \
+            and out.resolve() == src.resolve():
+        raise InputError(f"{out}: will not write the calibrated robot over the robot file it "
+                         "came from; choose another name")
+    if not result.converged:
+        raise CalibrationError(f"{out}: will not write a robot file from a calibration that is "
+                               f"not believed ({result.status}: {result.message})")
+    return io.atomic_write(out, calibrated_robot_toml(robot, result))

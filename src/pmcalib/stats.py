@@ -19,6 +19,7 @@ Nothing here knows any mechanism.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -57,14 +58,45 @@ def chi2_sf(x: float, k: int) -> float:
     return total
 
 
+@functools.lru_cache(maxsize=256)
 def chi2_quantile(prob: float, k: int) -> float:
-    """x with P(X <= x) = ``prob`` for X ~ χ²_k (bisection; k small)."""
+    """x with P(X <= x) = ``prob`` for X ~ χ²_k.
+
+    Bisection on :func:`chi2_sf` to full precision for k <= CHI2_EXACT_DOF; above,
+    the Wilson–Hilferty cube-root normal approximation (relative error below 1e-3
+    there, ample for the thresholds it sets).  Cached: the same few quantiles are
+    asked for at every calibration.
+    """
+    if k > CHI2_EXACT_DOF:
+        h = 2.0 / (9.0 * k)
+        return k * (1.0 - h + normal_quantile(prob) * math.sqrt(h)) ** 3
     lo, hi = 0.0, max(10.0, 10.0 * k)
     while chi2_sf(hi, k) > 1 - prob:
         hi *= 2
+    while hi - lo > 1e-15 * hi:
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if chi2_sf(mid, k) > 1 - prob:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+#: chi2_quantile() is exact (bisection) up to this many degrees of freedom.
+CHI2_EXACT_DOF = 100
+
+
+@functools.lru_cache(maxsize=256)
+def normal_quantile(prob: float) -> float:
+    """z with P(Z <= z) = ``prob`` for a standard normal Z (bisection on erfc)."""
+    lo, hi = -40.0, 40.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if chi2_sf(mid, k) > 1 - prob:
+        if mid in (lo, hi):
+            break
+        if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < prob:
             lo = mid
         else:
             hi = mid

@@ -18,9 +18,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, LOSSES, calibrate
+from pmcalib.calibration import calibrate
 from pmcalib.errors import CalibrationError, InputError
 from pmcalib.io import OutputFolder, named_values, read_table
+from pmcalib.losses import LOSSES
+from pmcalib.options import DEFAULT_FORMULATION, FORMULATIONS, Estimator, Noise
 from pmcalib.robot import Robot, default_robot, load_robot
 from pmcalib.selection import select_uniform
 from pmcalib.simulation import simulate
@@ -164,16 +166,18 @@ def run_study(
                         joint_noise_std=np.zeros(len(mech.joints)) if sq is None else sq,
                         rng=rng)
         try:
-            result = calibrate(mech, robot.nominal, meas.joints, meas.poses,
-                               formulation=formulation, loss=loss,
-                               pose_std=pose_std if known_noise else None,
-                               joint_std=sq if known_noise else None,
-                               assembly=robot.assembly_arg)
+            result = calibrate(robot, robot.nominal, meas.joints, meas.poses,
+                               estimator=Estimator(formulation, loss),
+                               noise=Noise(pose_std if known_noise else None,
+                                           sq if known_noise else None, pose_std))
         except CalibrationError:
             failed += 1
         else:
-            estimates.append(result.values)
-            errors_reported.append(result.std_errors)
+            if not result.converged:  # a fit that is not believed counts as failed
+                failed += 1
+            else:
+                estimates.append(result.values)
+                errors_reported.append(result.std_errors)
         if progress is not None:
             progress(t + 1, trials)
     if len(estimates) < 2:

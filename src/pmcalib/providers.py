@@ -1,0 +1,558 @@
+"""Normal-equations providers: what the engine (pmcalib.engine) asks of the residuals.
+
+At parameters d a provider walks the poses in chunks (CHUNK at a time, so memory
+is bounded by the chunk, not by the number of poses N) and returns a
+:class:`Linearization`: the normal equations JᵀWJ, JᵀWr over the free
+parameters, the cost Σ wᵢ‖rᵢ‖² — all with the whitening and robust weights at
+d — and the cost with those of the point the step was taken from (the
+*frozen* cost, by which the step is judged).  It also gives what the
+statistics need at the last point: the QR factor of the weighted J, the
+standardised norm of every pose, and the meat of the sandwich covariance.
+
+Two kinds:
+
+:class:`SparseProvider`, least squares in the implicit or the weighted
+    formulation, on the generated kernels.  ``linearize_sparse`` (implicit) or
+    ``linearize_full`` (weighted) gives per chunk one array R whose rows are the
+    residuals f, the nonzero ∂f/∂p (less a constant factor) and, for the
+    weighted one, the nonzero ∂f/∂pose and ∂f/∂joints.  From the last two the
+    covariance Cₙ = J_x Σ_x J_xᵀ + J_q Σ_q J_qᵀ of every pose and its inverse Wₙ
+    follow in closed form, and the normal equations are the m(m+1)/2 block
+    products (Bᵢ·Wᵢⱼ) Bⱼᵀ, Bᵢ the rows of constraint i (its f and partials),
+    scattered into JᵀWJ, JᵀWf and fᵀWf by an index table built once per
+    mechanism from PARAMS_SPARSITY and SPARSE_ROW_SCALE.  Nothing of size
+    (N, m, P) is built.
+:class:`GeneralProvider`, any formulation and loss, on the dense Jacobians of a
+    residual model (pmcalib.residuals), whitened per pose and weighed by the
+    robust loss (iteratively reweighted least squares).
+
+With a single chunk a linearization keeps its arrays, so the statistics at the
+last point cost no further evaluation.  Nothing here knows any mechanism.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.linalg import qr_reduce
+from pmcalib.losses import robust_weights
+from pmcalib.mechanisms import Mechanism
+from pmcalib.options import NoiseModel
+from pmcalib.residuals import Residuals, whiten
+
+Array = npt.NDArray[np.float64]
+
+#: Poses per chunk: small enough that the generated code's temporaries (a few dozen
+#: arrays of CHUNK doubles) stay in cache, large enough that the Python overhead per
+#: chunk is noise.
+CHUNK = 20_000
+#: The scatter of the block products is a dense matrix up to this many entries (one
+#: product), an index table beyond.
+DENSE_SCATTER = 400_000
+#: A pose's covariance is taken as singular when det C < PD_TOLERANCE · trace(C)²
+#: (two residuals), or its eigenvalue ratio is below it (more).
+PD_TOLERANCE = 1e-14
+
+
+@dataclass(eq=False)
+class Linearization:
+    """The normal equations at ``d`` over the free parameters, and the costs.
+
+    ``cost`` = Σ wᵢ ‖rᵢ‖² with the whitening and robust weights at d; ``rr`` = Σ
+    ‖rᵢ‖²; ``frozen_cost`` the cost with the whitening and robust weights of the
+    linearization this one was judged against (its own cost if none).  ``finite``
+    is False when some pose cannot be evaluated (its residuals or covariance).
+    ``state`` is the provider's own (what frozen costs and statistics need).
+    """
+
+    d: Array
+    jtj: Array
+    jtr: Array
+    cost: float
+    rr: float
+    frozen_cost: float
+    finite: bool
+    scale: float | None = None
+    weights: Array | None = None
+    state: Any = None
+    stats: tuple | None = None  # (pose norms, meat) once computed (pmcalib.calibration)
+
+
+def _chunks(n: int, chunk: int) -> list[slice]:
+    return [slice(a, min(a + chunk, n)) for a in range(0, n, chunk)]
+
+
+# --- The generated sparse kernels -----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """Where everything sits in the rows R of a mechanism's sparse kernels.
+
+    R[:m + nnz] are the f rows, then constraint by constraint the nonzero ∂f/∂p
+    (each less its constant factor): the right factor of every block product.
+    The left factor stacks, pair (i, j) after pair, the rows of constraint i (its
+    f and partials) times Wᵢⱼ; ``left_rows``, ``left_i`` and ``left_j`` say which.
+    """
+
+    m: int
+    n: int
+    right: int  # R[:right] = [f; ∂f/∂p]
+    pairs: npt.NDArray[np.intp]  # (pairs, 2): (i, j), i <= j
+    left_rows: npt.NDArray[np.intp]
+    left_i: npt.NDArray[np.intp]  # the entry Wᵢⱼ each left row is weighed by
+    left_j: npt.NDArray[np.intp]
+    f_scale: Array  # the constant factor of each f row
+    unit_f: bool  # every f row's factor is 1
+    cov_rows: npt.NDArray[np.intp]  # (m, K): R row of ∂f_i/∂(pose, joints)_k
+    cov_mask: Array  # (m, K): 0 where f_i does not depend on coordinate k
+    scatter: dict[bool, Array | tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], Array]]
+
+
+_PLANS: dict[str, _Plan] = {}
+
+
+def _plan(mech: Mechanism) -> _Plan:
+    if mech.name in _PLANS:
+        return _PLANS[mech.name]
+    mod = mech.module
+    sparsity, n = mod.PARAMS_SPARSITY, len(mech.params)
+    m = len(sparsity)
+    scale = np.asarray(mod.SPARSE_ROW_SCALE, dtype=np.float64)
+    offsets = np.cumsum([0] + [len(s) for s in sparsity])
+    right = m + int(offsets[-1])
+    blocks = [[i] + [m + int(offsets[i]) + a for a in range(len(cols))]
+              for i, cols in enumerate(sparsity)]
+    owner = [(-1, i) for i in range(m)] + [(j, i) for i, cols in enumerate(sparsity)
+                                           for j in cols]  # (parameter or -1 for f, i)
+    pairs = [(i, j) for i in range(m) for j in range(i, m)]
+    left_rows = [r for i, _ in pairs for r in blocks[i]]
+    left_ij = [(i, j) for i, j in pairs for _ in blocks[i]]
+    # the rows of ∂f_i/∂x_k and ∂f_i/∂q_l in linearize_full
+    k_all = len(mech.pose) + len(mech.joints)
+    cov_rows = np.zeros((m, k_all), np.intp)
+    cov_mask = np.zeros((m, k_all))
+    row = right
+    for sp, base in ((mod.POSE_SPARSITY, 0), (mod.JOINTS_SPARSITY, len(mech.pose))):
+        for i, cols in enumerate(sp):
+            for k in cols:
+                cov_rows[i, base + k], cov_mask[i, base + k] = row, 1.0
+                row += 1
+
+    def scatter(weighted: bool):
+        """(source, target, factor): entry ``source`` of the block products (flattened,
+        left rows × right rows), times ``factor`` (the rows' constant factors), adds
+        to entry ``target`` of [JᵀWJ (n·n, row-major), JᵀWf (n), fᵀWf (1)]."""
+        src, dst, fac = [], [], []
+        lefts = [(p, r) for p, (i, _) in enumerate(pairs) for r in blocks[i]] if weighted \
+            else [(i, r) for i in range(m) for r in blocks[i]]
+        for li, (p, r) in enumerate(lefts):
+            i, j = pairs[p] if weighted else (p, p)
+            for rc in (blocks[j] if weighted else blocks[i]):
+                (a, _), (b, _) = owner[r], owner[rc]
+                targets = []
+                if a < 0 and b < 0:
+                    targets = [n * n + n] * (1 if i == j else 2)
+                elif b < 0:
+                    targets = [n * n + a]
+                elif a < 0:
+                    targets = [n * n + b] if i != j else []
+                else:
+                    targets = [a * n + b] + ([b * n + a] if i != j else [])
+                for t in targets:  # implicit: the left factor is R[:right] itself
+                    src.append((li if weighted else r) * right + rc)
+                    dst.append(t)
+                    fac.append(scale[r] * scale[rc])
+        src_a, dst_a, fac_a = np.array(src, np.intp), np.array(dst, np.intp), np.array(fac)
+        size = (n * n + n + 1) * (len(lefts) * right)
+        if size > DENSE_SCATTER:
+            return src_a, dst_a, fac_a
+        pick = np.zeros((n * n + n + 1, len(lefts) * right if weighted else right * right))
+        np.add.at(pick, (dst_a, src_a), fac_a)
+        return pick
+
+    plan = _Plan(m, n, right, np.array(pairs, np.intp), np.array(left_rows, np.intp),
+                 np.array([i for i, _ in left_ij], np.intp),
+                 np.array([j for _, j in left_ij], np.intp), scale[:m],
+                 bool(np.all(scale[:m] == 1)), cov_rows, cov_mask,
+                 {w: scatter(w) for w in (False, True)})
+    _PLANS[mech.name] = plan
+    return plan
+
+
+_COVARIANCE_ROWS: dict[tuple, tuple] = {}
+_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])[:, :, None]
+
+
+def _covariance_rows(plan: _Plan, noise: NoiseModel) -> tuple:
+    """(rows, scale, shape): the R rows of ∂f_i/∂coordinate_k (m, K) for the coordinates
+    with noise (a slice when they are consecutive), the factor √σ²_k (None when all
+    are 1 and every f_i depends on every coordinate), and (m, K)."""
+    variance = np.concatenate([noise.pose_var, np.zeros(plan.cov_rows.shape[1]
+                                                        - len(noise.pose_var))
+                               if noise.joint_var is None else noise.joint_var])
+    key = (id(plan), variance.tobytes())
+    if key not in _COVARIANCE_ROWS:
+        keep = variance > 0  # coordinates without noise add nothing to C
+        scale = (plan.cov_mask * np.sqrt(variance))[:, keep, None]
+        rows: npt.NDArray[np.intp] | slice = plan.cov_rows[:, keep]
+        if np.array_equal(rows.ravel(), np.arange(rows.flat[0], rows.flat[0] + rows.size)):
+            rows = slice(int(rows.flat[0]), int(rows.flat[0]) + rows.size)  # a view
+        _COVARIANCE_ROWS[key] = (rows, None if np.all(scale == 1.0) else scale,
+                                 (plan.m, int(keep.sum())))
+    return _COVARIANCE_ROWS[key]
+
+
+@dataclass(eq=False)
+class _SparseState:
+    rows: Array | None  # R of the one chunk (None with several)
+    inverse: Array | None  # (m, m, N) Wₙ = Cₙ⁻¹ of every pose (weighted only)
+
+
+class SparseProvider:
+    """Least squares on the generated sparse kernels (implicit or weighted).
+
+    Parameters
+    ----------
+    mech : the mechanism
+    q, x : (N, ·) joints and poses, validated by the caller
+    noise : the pose (and joint) variances that weigh the residuals
+    free : mask of the calibrated parameters
+    weighted : the weighted formulation (else the implicit one)
+    chunk : poses per call of the generated code
+    """
+
+    def __init__(self, mech: Mechanism, q: Array, x: Array, noise: NoiseModel,
+                 free: npt.NDArray[np.bool_], *, weighted: bool, chunk: int = CHUNK) -> None:
+        self.mech, self.free, self.weighted = mech, free, weighted
+        self.q = np.ascontiguousarray(q, dtype=np.float64)
+        self.x = np.ascontiguousarray(x, dtype=np.float64)
+        self.n, self.k = len(self.q), len(mech.constraint_names)
+        self.plan = _plan(mech)
+        self.noise = noise
+        self.cov_rows, self.cov_scale, self.cov_shape = _covariance_rows(self.plan, noise)
+        self.parts = _chunks(self.n, chunk)
+        self.all_free = bool(free.all())
+        self.kernel = mech.linearize_full if weighted else mech.linearize_sparse
+        self.formulation = "weighted" if weighted else "implicit"
+
+    @property
+    def residuals(self) -> Residuals:
+        """The same residuals as a dense model (for the QR fallback)."""
+        return Residuals(self.mech, self.formulation, self.q, self.x, self.noise)
+
+    def _partials(self, rows: Array) -> Array:
+        """(m, K, n) ∂f_i/∂coordinate_k, times the coordinate's noise σ_k."""
+        g = rows[self.cov_rows].reshape(*self.cov_shape, -1)
+        return g if self.cov_scale is None else g * self.cov_scale
+
+    def _inverse(self, rows: Array) -> tuple[Array, bool]:
+        """(m, m, n) Wₙ = Cₙ⁻¹, Cₙ = J_x Σ_x J_xᵀ + J_q Σ_q J_qᵀ from the partials in
+        ``rows``, and whether every Cₙ is regular (not within rounding of singular:
+        det C > PD_TOLERANCE·trace(C)² for two constraints, the eigenvalue ratio above
+        it for more)."""
+        m = self.plan.m
+        g = self._partials(rows)
+        c = np.einsum("ikn,jkn->ijn", g, g)
+        if m == 1:
+            return 1.0 / c, bool((c > 0).all())
+        if m == 2:  # closed form: [[c11, −c01], [−c01, c00]] / det
+            det = c[0, 0] * c[1, 1] - c[0, 1] * c[0, 1]
+            trace = c[0, 0] + c[1, 1]
+            good = bool((det > PD_TOLERANCE * trace * trace).all())
+            return c[::-1, ::-1] * (_SIGN / det), good
+        full = c.transpose(2, 0, 1)
+        ok = np.isfinite(full).all(axis=(1, 2))
+        if ok.any():
+            w = np.linalg.eigvalsh(full[ok])
+            ok[ok] = w[:, 0] > PD_TOLERANCE * np.maximum(w[:, -1], 1e-300)
+        full = np.where(ok[:, None, None], full, np.eye(m))
+        return np.linalg.inv(full).transpose(1, 2, 0), bool(ok.all())
+
+    def _f(self, rows: Array) -> Array:
+        f = rows[: self.plan.m]
+        return f if self.plan.unit_f else f * self.plan.f_scale[:, None]
+
+    def _products(self, rows: Array, inv: Array | None) -> Array:
+        """The block products: left factor (the rows of constraint i, times Wᵢⱼ, pair
+        after pair; or R[:right] itself) against the right factor R[:right]."""
+        plan = self.plan
+        right = rows[: plan.right]
+        if inv is None:
+            return (right @ right.T).reshape(-1)
+        left = rows[plan.left_rows] * inv[plan.left_i, plan.left_j]
+        return (left @ right.T).reshape(-1)
+
+    def _sums(self, products: Array, weighted: bool) -> tuple[Array, Array, float]:
+        scatter = self.plan.scatter[weighted]
+        n = self.plan.n
+        if isinstance(scatter, tuple):
+            src, dst, fac = scatter
+            out = np.bincount(dst, weights=products[src] * fac, minlength=n * n + n + 1)
+        else:
+            out = scatter @ products
+        jtj, jtr = out[: n * n].reshape(n, n), out[n * n: n * n + n]
+        if not self.all_free:
+            jtj, jtr = jtj[np.ix_(self.free, self.free)], jtr[self.free]
+        return jtj, jtr, float(out[-1])
+
+    def evaluate(self, d: Array, frozen: Linearization | None = None) -> Linearization:
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            return self._evaluate(d, frozen)
+
+    def _evaluate(self, d: Array, frozen: Linearization | None) -> Linearization:
+        products, frozen_cost, finite = None, 0.0, True
+        single = len(self.parts) == 1
+        inverse = None if single or not self.weighted else \
+            np.empty((self.plan.m, self.plan.m, self.n))
+        rows = inv = None
+        for part in self.parts:
+            rows = self.kernel(d, self.q[part], self.x[part])
+            if self.weighted:
+                inv, good = self._inverse(rows)
+                finite = finite and good
+                if frozen is not None:  # Σ fᵀ W f with the whitening of the last point
+                    old = frozen.state.inverse
+                    f = self._f(rows)
+                    frozen_cost += float(np.einsum("in,jn,ijn->", f, f, old if single else
+                                                   old[:, :, part], optimize=False))
+                if inverse is not None:
+                    inverse[:, :, part] = inv
+            block = self._products(rows, inv)
+            products = block if products is None else products + block
+        assert products is not None
+        jtj, jtr, cost = self._sums(products, self.weighted)
+        if frozen is None or not self.weighted:
+            frozen_cost = cost
+        finite = finite and math.isfinite(cost) and math.isfinite(frozen_cost)
+        state = _SparseState(rows if single else None, inv if single else inverse)
+        return Linearization(d, jtj, jtr, cost, cost, frozen_cost, finite, state=state)
+
+    def bad_rows(self, lin: Linearization) -> npt.NDArray[np.intp]:
+        """Poses whose residuals or covariance cannot be evaluated at ``lin.d``."""
+        bad = np.zeros(self.n, bool)
+        for part in self.parts:
+            rows = self.mech.linearize_full(lin.d, self.q[part], self.x[part])
+            ok = np.isfinite(rows).all(axis=0)
+            if self.weighted:
+                ok &= self._regular(rows)
+            bad[part] = ~ok
+        return np.flatnonzero(bad)
+
+    def _regular(self, rows: Array) -> npt.NDArray[np.bool_]:
+        """Which poses have a regular covariance (the test of _inverse, pose by pose)."""
+        g = self._partials(rows)
+        c = np.einsum("ikn,jkn->nij", g, g)
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(c).all(axis=(1, 2))
+            if ok.any():
+                w = np.linalg.eigvalsh(c[ok])
+                ok[ok] = w[:, 0] > PD_TOLERANCE * np.maximum(w[:, -1], 1e-300) \
+                    if self.plan.m != 2 else np.prod(w, axis=1) > PD_TOLERANCE * np.sum(w, 1) ** 2
+        return ok
+
+    def qr(self, lin: Linearization) -> tuple[Array, Array]:
+        """(R_J, R_r) of the QR factorisation of the whitened [J | r] at lin.d."""
+        return chunked_qr(self.residuals, lin.d, self.free, None, self.parts)
+
+    def statistics(self, lin: Linearization) -> tuple[Array, Array | None]:
+        """The standardised norm √(fₙᵀ Cₙ⁻¹ fₙ) of every pose at lin.d, and the meat
+        Σ Jᵀ C J of the sandwich covariance (None: whitened, the meat is JᵀWJ)."""
+        norms = np.empty(self.n)
+        meat = None
+        cached = self.weighted and lin.state.rows is not None
+        for part in self.parts:
+            rows = lin.state.rows if cached else \
+                self.mech.linearize_full(lin.d, self.q[part], self.x[part])
+            if self.weighted:
+                inv = lin.state.inverse if cached else lin.state.inverse[:, :, part]
+            else:
+                inv = self._inverse(rows)[0]
+            f = self._f(rows)
+            with np.errstate(invalid="ignore"):
+                norms[part] = np.sqrt(np.einsum("in,jn,ijn->n", f, f, inv))
+            if not self.weighted:  # the implicit residuals: Σ Jᵢᵀ Cᵢⱼ Jⱼ
+                g = self._partials(rows)
+                block = self._products(rows, np.einsum("ikn,jkn->ijn", g, g))
+                meat = block if meat is None else meat + block
+        if meat is not None:
+            meat = self._sums(meat, True)[0]
+        return norms, meat
+
+
+# --- Any formulation, any loss ---------------------------------------------------------
+
+
+@dataclass(eq=False)
+class _GeneralState:
+    cached: tuple[Array, Array, Array | None] | None  # (r, J, C) of the one chunk
+    cov: Array | None  # (N, k, k) whitening covariance of every pose (several chunks)
+    norms: Array  # standardised norm of every pose
+
+
+class GeneralProvider:
+    """Any formulation and loss, on the dense Jacobians of a residual model.
+
+    The residuals are whitened per pose by their covariance (weighted, explicit)
+    and the poses weighed by the robust loss (iteratively reweighted least
+    squares, the weights from the standardised pose norms at each point).
+    """
+
+    def __init__(self, model: Residuals, free: npt.NDArray[np.bool_], loss: str,
+                 loss_scale: float | None, chunk: int = CHUNK) -> None:
+        self.model, self.free, self.loss, self.loss_scale = model, free, loss, loss_scale
+        self.robust = loss != "linear"
+        self.mech, self.k, self.n = model.mech, model.k, len(model.q)
+        self.formulation = model.formulation
+        self.parts = _chunks(self.n, chunk)
+
+    def _evaluate(self, d, part, state):
+        if state is not None and state.cached is not None:
+            return state.cached
+        return self.model.evaluate(d, part, with_cov=self.robust)
+
+    def _whitened(self, r, jac, cov):
+        """(r, J) whitened by C (weighted, explicit), and the standardised pose norms."""
+        if self.model.whitened:
+            rw, jw = whiten(cov, r, jac)
+            return rw, jw, np.sqrt(np.einsum("ni,ni->n", rw, rw))
+        if cov is None:
+            return r, jac, None
+        return r, jac, _standardised(r, cov)
+
+    def _frozen_cost(self, frozen: Linearization, part: slice, r: Array, rw: Array) -> float:
+        """Σ w‖r‖² of these poses with the whitening and robust weights of ``frozen``."""
+        if self.model.whitened:
+            st = frozen.state
+            old = st.cached[2] if st.cov is None else st.cov[part]
+            rw = whiten(old, r)[0]
+        e = np.einsum("ni,ni->n", rw, rw)
+        with np.errstate(invalid="ignore", over="ignore"):
+            return float(np.sum(e if frozen.weights is None else frozen.weights[part] * e))
+
+    def evaluate(self, d: Array, frozen: Linearization | None = None) -> Linearization:
+        single = len(self.parts) == 1
+        keep_cov = not single and self.model.whitened
+        state = _GeneralState(None, np.empty((self.n, self.k, self.k)) if keep_cov else None,
+                              np.full(self.n, np.nan))
+        p = int(self.free.sum())
+        sums = [np.zeros((p, p)), np.zeros(p), 0.0, 0.0]  # JᵀWJ, JᵀWr, cost, rr
+        frozen_cost, finite = 0.0, True
+        for part in self.parts:  # the pose norms (robust weights), the frozen cost
+            r, jac, cov = self.model.evaluate(d, part, with_cov=self.robust)
+            if single:
+                state.cached = (r, jac, cov)
+            if state.cov is not None:
+                state.cov[part] = cov
+            rw, jw, nrm = self._whitened(r, jac, cov)
+            finite = finite and bool(np.isfinite(rw).all() and np.isfinite(jw).all())
+            if nrm is not None:
+                state.norms[part] = nrm
+            if frozen is not None:
+                frozen_cost += self._frozen_cost(frozen, part, r, rw)
+            if not self.robust:  # least squares: the normal equations in the same pass
+                self._accumulate(sums, rw, jw, None)
+        scale = weights = None
+        if self.robust and finite:  # the weights need every pose's norm first
+            scale, weights = robust_weights(state.norms, self.loss, self.loss_scale, self.k)
+            for part in self.parts:
+                r, jac, cov = state.cached if single else \
+                    self.model.evaluate(d, part, with_cov=False)
+                rw, jw, _ = self._whitened(r, jac, cov)
+                self._accumulate(sums, rw, jw, weights[part])
+        jtj, jtr, cost, rr = sums
+        if frozen is None:
+            frozen_cost = cost
+        finite = finite and math.isfinite(cost) and math.isfinite(frozen_cost)
+        return Linearization(d, jtj, jtr, cost, rr, frozen_cost, finite, scale, weights,
+                             state)
+
+    def _accumulate(self, sums: list, rw: Array, jw: Array, w: Array | None) -> None:
+        p = len(sums[1])
+        jw = jw[:, :, self.free]
+        with np.errstate(invalid="ignore", over="ignore"):
+            e = np.einsum("ni,ni->n", rw, rw)
+            sums[3] += float(np.sum(e))
+            if w is not None:
+                sw = np.sqrt(w)
+                rw, jw, e = rw * sw[:, None], jw * sw[:, None, None], e * w
+            sums[2] += float(np.sum(e))
+            flat_j, flat_r = jw.reshape(-1, p), rw.reshape(-1)
+            sums[0] += flat_j.T @ flat_j
+            sums[1] += flat_j.T @ flat_r
+
+    def bad_rows(self, lin: Linearization) -> npt.NDArray[np.intp]:
+        bad = np.zeros(self.n, bool)
+        for part in self.parts:
+            r, jac, cov = self._evaluate(lin.d, part, lin.state)
+            rw, jw, _ = self._whitened(r, jac, cov)
+            bad[part] = ~(np.isfinite(rw).all(axis=1) & np.isfinite(jw).all(axis=(1, 2)))
+        return np.flatnonzero(bad)
+
+    def qr(self, lin: Linearization) -> tuple[Array, Array]:
+        return chunked_qr(self.model, lin.d, self.free, lin.weights, self.parts,
+                          lin.state.cached)
+
+    def statistics(self, lin: Linearization) -> tuple[Array, Array | None]:
+        """The standardised norm of every pose at lin.d, and the meat of the sandwich
+        covariance, Σ Jᵢᵀ wᵢ Cᵢ wᵢ Jᵢ (C = I when whitened; None when that is JᵀWJ)."""
+        norms = lin.state.norms
+        if not self.robust and self.model.whitened:
+            return norms, None
+        p = int(self.free.sum())
+        meat = np.zeros((p, p))
+        need_cov = not self.model.whitened
+        for part in self.parts:
+            if lin.state.cached is not None:
+                r, jac, cov = lin.state.cached
+            else:
+                r, jac, cov = self.model.evaluate(lin.d, part, with_cov=need_cov)
+            if need_cov and cov is None:
+                cov = self.model.evaluate(lin.d, part, with_cov=True)[2]
+            rw, jw, nrm = self._whitened(r, jac, cov)
+            norms[part] = nrm
+            jw = jw[:, :, self.free]
+            if lin.weights is not None:
+                jw = jw * lin.weights[part][:, None, None]
+            flat = jw.reshape(-1, p)
+            if self.model.whitened:
+                meat += flat.T @ flat
+            else:
+                meat += flat.T @ np.einsum("nij,njq->niq", cov, jw).reshape(-1, p)
+        return norms, meat
+
+
+def _standardised(r: Array, cov: Array) -> Array:
+    """√(rᵢᵀ Cᵢ⁻¹ rᵢ) per pose (NaN where C is singular)."""
+    with np.errstate(invalid="ignore"):
+        try:
+            sol = np.linalg.solve(cov, r[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:  # a pose at a singularity: C is not invertible
+            sol = np.einsum("nij,nj->ni", np.linalg.pinv(cov), r)
+        return np.sqrt(np.einsum("ni,ni->n", r, sol))
+
+
+def chunked_qr(model: Residuals, d: Array, free: npt.NDArray[np.bool_],
+               weights: Array | None, parts: list[slice],
+               cached: tuple | None = None) -> tuple[Array, Array]:
+    """(R_J, R_r) of the QR factorisation of the whitened, weighed [J | r] at d,
+    chunk after chunk (a tall-skinny QR that never holds every row at once)."""
+    upper = None
+    p = int(free.sum())
+    for part in parts:
+        r, jac, cov = cached if cached is not None else \
+            model.evaluate(d, part, with_cov=False)
+        if model.whitened:
+            r, jac = whiten(cov, r, jac)
+        jac = jac[:, :, free]
+        if weights is not None:
+            sw = np.sqrt(weights[part])
+            r, jac = r * sw[:, None], jac * sw[:, None, None]
+        upper = qr_reduce(upper, np.column_stack([jac.reshape(-1, p), r.reshape(-1)]))
+    assert upper is not None
+    return upper[:p, :p], upper[:p, p]

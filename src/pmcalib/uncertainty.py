@@ -1,0 +1,110 @@
+"""How sure a fit is: covariance, noise scale, outliers and identifiability.
+
+All of it is taken at the last linearization the driver made (pmcalib.engine),
+from what that iteration already has: the eigendecomposition of the scaled
+normal equations A = D⁻¹ JᵀWJ D⁻¹ = V diag(w) Vᵀ (or the SVD of the R of a QR of
+the weighted J when A was not safe to solve), and the standardised residual
+norm of every pose.  For whitened residuals and least squares that is all it
+takes; the implicit residuals and the robust losses need one more pass for
+the meat of the sandwich covariance
+
+    Cov(d̂) = B⁻¹ M B⁻¹ σ²,  B = Jᵀ W J,  M = Σᵢ Jᵢᵀ Wᵢ Cᵢ Wᵢ Jᵢ
+
+(M = B for whitened least squares, C the covariance of each pose's residuals).
+The singular values of the column-scaled J are √w, those of J itself the
+singular values of diag(√w) Vᵀ D: the normal equations are only used when A's
+condition number is at most 1e8, where both are accurate to ~1e-8.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.engine import LocalFit, gauss_newton_step
+from pmcalib.errors import CalibrationError
+from pmcalib.linalg import RANK_TOLERANCE, NormalStep
+from pmcalib.losses import robust_scale
+from pmcalib.stats import Identifiability, chi2_quantile
+
+Array = npt.NDArray[np.float64]
+
+#: A pose is an outlier when its standardised residual norm is so large that,
+#: among N clean poses, one that large would turn up with probability
+#: OUTLIER_FALSE_ALARM only (the χ quantile at 1 − OUTLIER_FALSE_ALARM/N).
+OUTLIER_FALSE_ALARM = 0.01
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """The statistics of a fit: ``covariance`` (P, P) in PARAMS order (zero rows and
+    columns for fixed parameters), ``sigma`` and ``variance`` (σ² of the
+    standardised residuals, estimated), outliers and identifiability."""
+
+    covariance: Array
+    sigma: float
+    variance: float
+    outliers: npt.NDArray[np.int64]
+    identifiability: Identifiability
+
+
+def identifiability_of(step, rows: int, names: tuple[str, ...]) -> Identifiability:
+    """Identifiability from the Gauss-Newton step's factorisation of the scaled J."""
+    if isinstance(step, NormalStep):
+        s, vt = step.singular_values, step.eigenvectors[:, ::-1].T
+    else:
+        s, vt = step.singular_values, step.vt
+    raw = np.linalg.svd(s[:, None] * vt * step.scale, compute_uv=False)
+    rank = int(np.sum(s > RANK_TOLERANCE * s[0])) if s[0] > 0 else 0
+    return Identifiability(tuple(names), rows, step.scale, s, raw, vt, rank)
+
+
+def bread_inverse(ident: Identifiability) -> Array:
+    """(JᵀWJ)⁻¹ from the column-scaled SVD of √W J."""
+    if ident.rank < len(ident.names):
+        raise CalibrationError("the identification Jacobian lost rank at the solution")
+    v = ident.vt.T / ident.singular_values
+    return (v @ v.T) / np.outer(ident.scale, ident.scale)
+
+
+def sigma_hat(fit: LocalFit, norms: Array | None, loss: str, k: int, dof: int) -> float:
+    """The RMS standardised residual (least squares) or the robust scale, at fit.lin."""
+    if loss == "linear":
+        total = float(np.sum(norms**2)) if norms is not None else fit.lin.rr
+        return math.sqrt(total / dof)
+    if fit.lin.scale is not None and norms is None:
+        return fit.lin.scale
+    return robust_scale(norms, k)
+
+
+def uncertainty(fit: LocalFit, norms: Array, meat: Array | None, *, loss: str,
+                loss_scale: float | None, sigma_given: bool, k: int,
+                names: tuple[str, ...]) -> Uncertainty:
+    """The covariance of the estimate, σ, outliers and identifiability at fit.lin."""
+    lin, free = fit.lin, fit.free
+    n_poses = len(norms)
+    step = fit.step if fit.step is not None else \
+        gauss_newton_step(fit.provider, lin, names)
+    ident = identifiability_of(step, n_poses * k, names)
+    dof = max(n_poses * k - int(free.sum()), 1)
+    s = lin.scale
+    if loss == "linear":
+        variance = float(np.sum(norms**2) / dof)
+    elif loss_scale is not None:
+        variance = float(loss_scale) ** 2
+    else:
+        variance = float(s) ** 2
+    sigma2 = 1.0 if sigma_given else variance
+    bread_inv = bread_inverse(ident)
+    c_free = bread_inv * sigma2 if meat is None else bread_inv @ meat @ bread_inv * sigma2
+    covariance = np.zeros((len(free), len(free)))
+    covariance[np.ix_(free, free)] = 0.5 * (c_free + c_free.T)
+    cutoff = math.sqrt(chi2_quantile(1.0 - OUTLIER_FALSE_ALARM / max(n_poses, 1), k))
+    ref = s if s is not None else math.sqrt(variance)
+    with np.errstate(invalid="ignore"):
+        outliers = np.flatnonzero(norms > cutoff * ref).astype(np.int64)
+    return Uncertainty(covariance, 1.0 if sigma_given else math.sqrt(variance), variance,
+                       outliers, ident)

@@ -1,0 +1,192 @@
+"""Whether to believe a fit: its canonical form, its constraints, its residuals.
+
+*Canonical form.*  A model may not see the sign of a parameter declared positive
+(a link length that appears squared, or a crank length whose sign a half turn
+of its angle undoes).  A positive parameter that came out negative is made
+positive, alone or with one angle parameter shifted by π, and angle parameters
+are wrapped to (−π, π] — each change only if the loop-closure residuals stay
+the same to rounding (checked numerically, on the data: nothing here knows a
+mechanism).  A positive parameter still ≤ 0 after that breaks a declared
+constraint: the fit is not a success.
+
+*Fit quality.*  With k residuals per pose, N poses and P free parameters, a fit
+whose noise is as stated has a variance factor F = σ̂²/σ² ≈ χ²_ν/ν (ν = Nk − P;
+σ̂ the RMS standardised residual, or the robust scale for a robust loss; σ
+the noise given, or the noise the measurements are expected to have):
+
+* F above the (1 − WARN_PROBABILITY) quantile of χ²_ν/ν, or below its
+  WARN_PROBABILITY quantile: a warning (the noise is misstated, a few poses
+  are outliers, or the model misses an error source);
+* F above max(REFUSE_FACTOR, the (1 − REFUSE_PROBABILITY) quantile): refused
+  (σ̂ more than 3σ: these are not the robot's parameters);
+* no noise to judge by: σ̂ above SUSPECT_RELATIVE of the RMS spread of the
+  measured poses is suspect, which sends the fit to the search
+  (pmcalib.search); kept, with a warning, if nothing better is found.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from pmcalib.mechanisms import Mechanism
+from pmcalib.stats import chi2_quantile
+
+Array = npt.NDArray[np.float64]
+
+WARN_PROBABILITY = 1e-3
+REFUSE_FACTOR = 9.0
+REFUSE_PROBABILITY = 1e-6
+SUSPECT_RELATIVE = 0.01
+#: A change of the parameters is invisible when it moves no residual by more than
+#: this fraction of its first-order size, Σᵢ |Δdᵢ| max |∂f/∂dᵢ|.
+INVISIBLE = 1e-8
+#: Poses the canonical form is checked on, and the spread of the poses taken from.
+CHECK_POSES = 200
+SPREAD_POSES = 64
+
+OK, HIGH, LOW, POOR, SUSPECT, UNJUDGED = "ok", "high", "low", "poor", "suspect", "unjudged"
+
+
+@dataclass(frozen=True)
+class FitQuality:
+    """The residuals against the noise.  ``level`` is one of ok, high, low (warnings),
+    poor (refused), suspect (no noise to judge by, residuals large for the data) or
+    unjudged; ``sigma_hat`` is in ``unit``; ``message`` says what it means."""
+
+    level: str
+    sigma_hat: float
+    reference: float | None
+    variance_factor: float
+    dof: int
+    warn_above: float
+    refuse_above: float
+    warn_below: float
+    relative: float
+    unit: str
+    message: str
+
+    @property
+    def refused(self) -> bool:
+        return self.level == POOR
+
+    def as_dict(self) -> dict:
+        return {"level": self.level, "sigma_hat": self.sigma_hat, "reference": self.reference,
+                "variance_factor": self.variance_factor, "dof": self.dof,
+                "warn_above": self.warn_above, "refuse_above": self.refuse_above,
+                "warn_below": self.warn_below, "relative_to_pose_spread": self.relative,
+                "unit": self.unit, "message": self.message}
+
+
+def pose_spread(mech: Mechanism, x: Array) -> float:
+    """RMS spread of the measured pose coordinates that are lengths (not radians),
+    from at most SPREAD_POSES poses evenly taken (a scale, not a statistic)."""
+    lengths = [i for i, n in enumerate(mech.pose) if n not in mech.angles]
+    if not lengths or len(x) < 2:
+        return math.nan
+    xs = x[:: max(1, len(x) // SPREAD_POSES), lengths]
+    xs = xs - xs.mean(axis=0)
+    return math.sqrt(float(np.einsum("ij,ij->", xs, xs)) / xs.size)
+
+
+def judge(sigma_hat: float, dof: int, reference: float | None, unit: str,
+          spread: float = math.nan, given: bool = False) -> FitQuality:
+    """The verdict on residuals of RMS ``sigma_hat`` (in ``unit``, or in multiples of
+    the noise given) with ``dof`` degrees of freedom, against the noise
+    ``reference`` (None: unknown; then against ``spread``, the poses' own)."""
+    dof = max(int(dof), 1)
+    warn = chi2_quantile(1.0 - WARN_PROBABILITY, dof) / dof
+    low = chi2_quantile(WARN_PROBABILITY, dof) / dof
+    refuse = max(REFUSE_FACTOR, chi2_quantile(1.0 - REFUSE_PROBABILITY, dof) / dof)
+    relative = sigma_hat / spread if spread > 0 else math.nan
+    if given:
+        unit = "× the noise given"
+    what = f"σ̂ = {sigma_hat:.3g} {unit}"
+
+    def quality(level: str, factor: float, message: str) -> FitQuality:
+        return FitQuality(level, sigma_hat, reference, factor, dof, warn, refuse, low,
+                          relative, unit, message)
+
+    if reference is None:
+        if relative > SUSPECT_RELATIVE:
+            return quality(SUSPECT, math.nan,
+                           f"the residuals are large for these data ({what}, "
+                           f"{relative:.1%} of the spread of the measured poses) and no "
+                           "noise was given to judge them against (pose_std, or the "
+                           "robot file's [measurement] noise_std)")
+        return quality(UNJUDGED, math.nan, "")
+    factor = (sigma_hat / reference) ** 2
+    against = what if given else f"{what} against a noise of {reference:.3g} {unit}"
+    if not math.isfinite(factor) or factor > refuse:
+        return quality(POOR, factor, (
+            f"the fit is far worse than the noise: {against} (variance factor "
+            f"{factor:.3g}; refused above {refuse:.3g}): these parameters do not describe "
+            "the robot.  Try initial values closer to its geometry, check its working and "
+            "assembly modes and the noise stated, or a robust loss (huber, cauchy) if a few "
+            "poses are grossly wrong"))
+    if factor > warn:
+        return quality(HIGH, factor, (
+            f"the residuals are larger than the noise allows: {against} (variance factor "
+            f"{factor:.3g}, where {dof} degrees of freedom keep 99.9% of fits below "
+            f"{warn:.3g}); the noise may be understated, a few poses may be outliers (a "
+            "robust loss), or the model misses an error source"))
+    if factor < low:
+        return quality(LOW, factor, (
+            f"the residuals are smaller than the noise stated: {against} (variance factor "
+            f"{factor:.3g}, where 99.9% of fits stay above {low:.3g}); the noise may be "
+            "overstated, and the standard errors with it"))
+    return quality(OK, factor, "")
+
+
+def canonical(mech: Mechanism, d: Array, q: Array, x: Array,
+              free: npt.NDArray[np.bool_]) -> tuple[Array, list[str]]:
+    """(d', what changed): positive parameters made positive and angles wrapped where
+    the residuals cannot tell the difference (free parameters only)."""
+    names = mech.params
+    angles = [i for i, n in enumerate(names) if n in mech.angles and free[i]]
+    negative = [i for i, n in enumerate(names) if n in mech.positive and free[i] and d[i] < 0]
+    outside = [a for a in angles if not -np.pi < d[a] <= np.pi]
+    if not negative and not outside:
+        return d, []
+    rows = np.unique(np.linspace(0, len(q) - 1, min(len(q), CHECK_POSES)).astype(int))
+    qs, xs = q[rows], x[rows]
+    f0 = mech.constraints(d, qs, xs)
+    size = np.nanmax(np.abs(mech.jacobian_params(d, qs, xs)), axis=(0, 1))
+
+    def invisible(new: Array) -> bool:
+        change = float(np.sum(np.abs(new - d) * size))
+        with np.errstate(invalid="ignore"):
+            moved = float(np.max(np.abs(mech.constraints(new, qs, xs) - f0)))
+        return moved <= INVISIBLE * change
+
+    out, notes = d.copy(), []
+    for i in negative:
+        for a in (None, *angles):
+            new = out.copy()
+            new[i] = -new[i]
+            if a is not None:
+                new[a] += np.pi
+            if invisible(new):
+                out = new
+                notes.append(f"{names[i]} made positive" + (
+                    "" if a is None else f" with {names[a]} turned by π")
+                    + " (the residuals cannot tell the two apart)")
+                break
+    for a in angles:
+        w = np.pi - np.mod(np.pi - out[a], 2.0 * np.pi)
+        if not -np.pi < out[a] <= np.pi:
+            new = out.copy()
+            new[a] = w
+            if invisible(new):
+                out = new
+                notes.append(f"{names[a]} wrapped to (−π, π]")
+    return out, notes
+
+
+def violations(mech: Mechanism, d: Array) -> list[str]:
+    """The declared constraints ``d`` breaks, in words (a positive parameter <= 0)."""
+    return [f"{n} = {d[i]:.6g} {mech.units[n]}: {mech.descriptions[n]} must be positive"
+            for i, n in enumerate(mech.params) if n in mech.positive and not d[i] > 0]
