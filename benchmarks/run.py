@@ -1,19 +1,21 @@
 """pmcalib's speed beside what a user would otherwise reach for: `make bench`.
 
 Prints one Markdown table (min and median over repeats, and the ratios), then
-which of the targets of issue 5 were met.  Not a test: nothing here is timed
+which of the targets (issues 5 and 11) were met.  Not a test: nothing here is timed
 in the test suite.
 
 1. Calibrating the default robot (the ≈250 poses `pmcalib select` picks,
-   σ = 0.05 mm, seed 0):
-   pmcalib.calibrate against scipy.optimize.least_squares(method="lm") on the
-   same residuals, (a) with the generated analytic Jacobian, (b) with its own
-   finite differences; all must agree to 1e-8 (relative to 1 + |p|).
+   σ = 0.05 mm, seed 0): the default call pmcalib.calibrate(mech, nominal, q, x)
+   (weighted formulation, statistics on), the same without statistics, and the
+   implicit residuals, against scipy.optimize.least_squares(method="lm") on the
+   implicit residuals, (a) with the generated analytic Jacobian, (b) with its
+   own finite differences; the implicit solutions must agree to 1e-8 (relative
+   to 1 + |p|).
 2. Constraints + parameter Jacobian at N = 10⁵: the generated module against
    sympy.lambdify of the same expressions (vectorised, cse=True) and against
    a per-pose loop.
-3. Calibration at N = 10³ … 10⁶: time and peak memory, each N in its own
-   child process.
+3. The default call at N = 10³ … 10⁶: time and peak memory, in a child
+   process.
 4. `python -m derive --out <tmp>` (what `make generate` runs) from clean, and
    `python -c "import pmcalib"`.
 
@@ -139,23 +141,23 @@ def bench_default(repeats: int) -> None:
     import scipy.optimize
 
     import pmcalib
-    from pmcalib.calibration import STEP_TOLERANCE
-    from pmcalib.solver import gauss_newton
+    from pmcalib.options import STEP_TOLERANCE
 
     robot, meas = default_problem()
     mech = robot.mechanism
     gen = mech.module
     p0, q, x = robot.nominal, meas.joints, meas.poses
     n = f"{len(q)} poses"
+    implicit = pmcalib.Estimator("implicit")
 
-    def ours():
-        # the seed's (implicit) residuals, the ones scipy is given; the covariance and
-        # identifiability at the solution are left out (statistics=False) since scipy
-        # computes none either
-        return pmcalib.calibrate(mech, p0, q, x, formulation="implicit", statistics=False)
+    def default():  # what a user types: weighted formulation, statistics on
+        return pmcalib.calibrate(mech, p0, q, x)
 
-    def solver():
-        return gauss_newton(mech, p0, q, x)
+    def bare():  # the same without the covariance, outliers and identifiability
+        return pmcalib.calibrate(mech, p0, q, x, statistics=False)
+
+    def same_residuals():  # the seed's (implicit) residuals, the ones scipy is given
+        return pmcalib.calibrate(mech, p0, q, x, estimator=implicit, statistics=False)
 
     def fun(p):
         return gen.constraints(p, q, x).reshape(-1)
@@ -174,38 +176,47 @@ def bench_default(repeats: int) -> None:
     def scipy_fd():
         return scipy.optimize.least_squares(fun, p0, method="lm", **tol)
 
-    res = ours()
-    values = {"pmcalib.calibrate": res.values, "pmcalib.solver.gauss_newton": solver().values,
-              "scipy lm, analytic J": scipy_analytic().x, "scipy lm, finite diff.": scipy_fd().x}
-    agree = max(float(np.max(np.abs(v - res.values))) for v in values.values())
-    relative = max(float(np.max(np.abs(v - res.values) / (1 + np.abs(res.values))))
+    res, imp = default(), same_residuals()
+    assert res.converged and imp.converged
+    values = {"pmcalib implicit": imp.values, "scipy lm, analytic J": scipy_analytic().x,
+              "scipy lm, finite diff.": scipy_fd().x}
+    agree = max(float(np.max(np.abs(v - imp.values))) for v in values.values())
+    relative = max(float(np.max(np.abs(v - imp.values) / (1 + np.abs(imp.values))))
                    for v in values.values())
 
     def gradient(p):  # ‖Jᵀf‖ with J's columns scaled to unit length: 0 at the minimum
         j = jac(p)
         return float(np.linalg.norm((j.T @ fun(p)) / np.linalg.norm(j, axis=0)))
-    t = compare({"ours": ours, "solver": solver, "an": scipy_analytic, "fd": scipy_fd},
-                repeats)
-    t_ours, t_solver, t_an, t_fd = t["ours"], t["solver"], t["an"], t["fd"]
+    t = compare({"default": default, "bare": bare, "implicit": same_residuals,
+                 "an": scipy_analytic, "fd": scipy_fd}, repeats)
+    t_def, t_bare, t_imp, t_an, t_fd = (t[k] for k in ("default", "bare", "implicit", "an",
+                                                       "fd"))
     sa, sf = scipy_analytic(), scipy_fd()
     bench = "1. calibrate default robot"
-    row(bench, "pmcalib.calibrate", n, t_ours, "1", f"{res.iterations} iterations")
-    row(bench, "pmcalib.solver.gauss_newton", n, t_solver, f"{t_solver[1] / t_ours[1]:.2f}",
-        "same, without input checks")
-    row(bench, "scipy least_squares lm, generated J", n, t_an, f"{t_an[1] / t_ours[1]:.1f}",
-        f"{sa.nfev} f, {sa.njev} J evaluations")
-    row(bench, "scipy least_squares lm, finite diff.", n, t_fd, f"{t_fd[1] / t_ours[1]:.1f}",
-        f"{sf.nfev} f evaluations")
-    print(f"(1) {len(q)} poses; largest difference between the four solutions: {agree:.2e} "
-          f"(mm or rad), {relative:.1e} relative to 1 + |p|.  Scaled gradient ‖Jᵀf‖ at "
-          f"each: {', '.join(f'{k} {gradient(v):.1e}' for k, v in values.items())}")
-    target("(1) all four agree to 1e-8 (relative to 1 + |p|)", relative <= 1e-8,
+    row(bench, "pmcalib.calibrate(mech, nominal, q, x)", n, t_def, "1",
+        f"weighted, statistics; {res.iterations} iterations")
+    row(bench, "  the same, statistics=False", n, t_bare, f"{t_bare[1] / t_def[1]:.2f}",
+        "parameters and history only")
+    row(bench, "  implicit residuals, statistics=False", n, t_imp,
+        f"{t_imp[1] / t_def[1]:.2f}", f"what scipy solves; {imp.iterations} iterations")
+    row(bench, "scipy least_squares lm, generated J", n, t_an, f"{t_an[1] / t_def[1]:.1f}",
+        f"implicit residuals; {sa.nfev} f, {sa.njev} J evaluations")
+    row(bench, "scipy least_squares lm, finite diff.", n, t_fd, f"{t_fd[1] / t_def[1]:.1f}",
+        f"implicit residuals; {sf.nfev} f evaluations")
+    print(f"(1) {len(q)} poses; largest difference between the implicit solutions (pmcalib, "
+          f"scipy analytic, scipy finite differences): {agree:.2e} (mm or rad), "
+          f"{relative:.1e} relative to 1 + |p|.  Scaled gradient ‖Jᵀf‖ at each: "
+          f"{', '.join(f'{k} {gradient(v):.1e}' for k, v in values.items())}.  The default "
+          f"(weighted) estimate differs from the implicit one by up to "
+          f"{float(np.max(np.abs(res.values - imp.values))):.2g} (a different estimator)")
+    target("(1) the implicit solutions agree to 1e-8 (relative to 1 + |p|)", relative <= 1e-8,
            f"{relative:.1e} ({agree:.1e} absolute)")
-    target("(1) ≥ 2× faster than scipy, analytic J", t_an[1] / t_ours[1] >= 2,
-           f"{t_an[1] / t_ours[1]:.1f}×")
-    target("(1) ≥ 5× faster than scipy, finite differences", t_fd[1] / t_ours[1] >= 5,
-           f"{t_fd[1] / t_ours[1]:.1f}×")
-    target("(1) median under 0.25 ms", t_ours[1] < 0.25e-3, fmt(t_ours[1]))
+    target("(1) default call ≥ 2× faster than scipy lm, analytic J", t_an[1] / t_def[1] >= 2,
+           f"{t_an[1] / t_def[1]:.2f}× ({fmt(t_def[1])} against {fmt(t_an[1])})")
+    target("(1) default call ≥ 5× faster than scipy lm, finite differences",
+           t_fd[1] / t_def[1] >= 5, f"{t_fd[1] / t_def[1]:.2f}×")
+    target("(1) statistics add ≤ 30% to the default call", t_def[1] <= 1.3 * t_bare[1],
+           f"+{t_def[1] / t_bare[1] - 1:.0%} ({fmt(t_bare[1])} -> {fmt(t_def[1])})")
 
 
 # --- 2. evaluation at N = 1e5 ----------------------------------------------------------
@@ -304,7 +315,7 @@ def bench_evaluation(repeats: int, n: int = 100_000) -> None:
 
 
 def child_scale(sizes: list[int], repeats: int) -> dict:
-    """Run in a child process: calibrate on the first n of 10⁶ poses, for each n.
+    """Run in a child process: the default call on the first n of 10⁶ poses, for each n.
 
     Times are interleaved round by round (see :func:`compare`); then each size
     is solved once more under tracemalloc for its peak memory.
@@ -317,8 +328,7 @@ def child_scale(sizes: list[int], repeats: int) -> dict:
     q, _ = random_poses(robot, max(sizes), seed=1)
     meas = pmcalib.simulate(robot, q, noise_std=0.05, seed=2)
     q, x = np.ascontiguousarray(meas.joints), np.ascontiguousarray(meas.poses)
-    runs = {n: (lambda n=n: pmcalib.calibrate(robot.mechanism, robot.nominal, q[:n], x[:n],
-                                              formulation="implicit", statistics=False))
+    runs = {n: (lambda n=n: pmcalib.calibrate(robot.mechanism, robot.nominal, q[:n], x[:n]))
             for n in sizes}
     times = compare({str(n): run for n, run in runs.items()}, repeats,
                     {str(n): max(1, 10**5 // n) for n in sizes})
@@ -329,7 +339,7 @@ def child_scale(sizes: list[int], repeats: int) -> dict:
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         out[n] = {"n": len(q[:n]), "min": times[str(n)][0], "median": times[str(n)][1],
-                  "peak": peak, "iterations": res.iterations,
+                  "peak": peak, "iterations": res.iterations, "converged": res.converged,
                   "input_bytes": q[:n].nbytes + x[:n].nbytes}
     return out
 
@@ -343,9 +353,10 @@ def bench_scale(sizes: list[int], repeats: int) -> None:
         r = results[n]
         label = "10" + str(round(math.log10(n))).translate(SUPERSCRIPT) + " poses"
         ratio = f"{r['median'] / base['median']:.1f}"
-        row("3. scale: calibrate", "pmcalib.calibrate", label, (r["min"], r["median"]), ratio,
+        row("3. scale: default call", "pmcalib.calibrate(mech, nominal, q, x)", label,
+            (r["min"], r["median"]), ratio,
             f"peak +{r['peak'] / 2**20:.0f} MB (inputs {r['input_bytes'] / 2**20:.0f} MB), "
-            f"{r['iterations']} it.")
+            f"{r['iterations']} it.{'' if r['converged'] else ', NOT converged'}")
     if 100_000 in results and 1_000_000 in results:
         a, b = results[100_000], results[1_000_000]
         growth = b["median"] / a["median"]
@@ -353,9 +364,9 @@ def bench_scale(sizes: list[int], repeats: int) -> None:
               f"minima); peak memory of the 1e6 solve {b['peak'] / 2**20:.0f} MB "
               "(tracemalloc, beyond the inputs)")
         target("(3) t(1e6)/t(1e5) ≤ 12", growth <= 12, f"{growth:.2f}")
-        target("(3) 1e6 poses under 1.5 s", b["median"] < 1.5, fmt(b["median"]))
-        target("(3) 1e6 poses under 300 MB extra peak", b["peak"] < 300 * 2**20,
-               f"{b['peak'] / 2**20:.0f} MB")
+        target("(3) default call at 1e6 poses under 2 s", b["median"] < 2, fmt(b["median"]))
+        target("(3) default call at 1e6 poses under 300 MB extra peak",
+               b["peak"] < 300 * 2**20, f"{b['peak'] / 2**20:.0f} MB")
 
 
 # --- 4. generate and import --------------------------------------------------------------

@@ -216,17 +216,17 @@ def test_when_no_damped_step_helps_the_solve_stops_with_diverged(robot, poses, m
     from pmcalib.providers import SparseProvider
 
     meas = pmcalib.simulate(robot, poses[:40], noise_std=0.0)
-    evaluate = SparseProvider.evaluate
+    linearize = SparseProvider.linearize
     calls = []
 
     def undefined_after_the_start(self, d, frozen=None):  # e.g. FK failing everywhere
-        lin = evaluate(self, d, frozen)
+        lin = linearize(self, d, frozen)
         calls.append(1)
         if len(calls) > 1:
             lin.finite = False
         return lin
 
-    monkeypatch.setattr(SparseProvider, "evaluate", undefined_after_the_start)
+    monkeypatch.setattr(SparseProvider, "linearize", undefined_after_the_start)
     with pytest.raises(pmcalib.DivergedError, match="no step lowers the cost"):
         pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
 

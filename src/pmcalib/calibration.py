@@ -20,6 +20,7 @@ Nothing here knows any mechanism.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 
@@ -111,7 +112,7 @@ class Problem:
         self.mech, self.q, self.x = mech, q, x
         self.estimator, self.stopping, self.assembly, self.chunk = (
             estimator, stopping, assembly, chunk)
-        self.free, self.names = _free(mech, estimator)
+        self.free, self.names, self.fixed = _free(mech, estimator)
         stopping.check()
         self.noise = resolve_noise(mech, noise)
         self.formulation, self.loss = estimator.formulation, estimator.loss
@@ -120,6 +121,7 @@ class Problem:
         self.n_poses = len(q)
         self.dof = max(self.n_poses * self.k - len(self.names), 1)
         self._providers: dict = {}
+        self._spread: float | None = None
 
     def data(self, subset: bool = False) -> tuple[Array, Array]:
         """The poses, or at most SWEEP_POSES of them evenly spread (the search's)."""
@@ -161,11 +163,11 @@ class Problem:
         elif self.loss != "linear" and self.estimator.loss_scale is not None:
             norms = fit.lin.state.norms  # the scale of the residuals, not the loss's
         s = sigma_hat(fit, norms, self.loss, self.k, self.dof)
-        unit = next((self.mech.units[n] for n in self.mech.pose if n not in self.mech.angles),
-                    "")
-        spread = math.nan if self.noise.reference is not None else pose_spread(self.mech,
-                                                                              self.x)
-        return judge(s, self.dof, self.noise.reference, unit, spread, self.noise.given)
+        if self._spread is None:  # the scale of the poses, once
+            self._spread = math.nan if self.noise.reference is not None else \
+                pose_spread(self.mech, self.x)
+        return judge(s, self.dof, self.noise.reference, _length_unit(self.mech),
+                     self._spread, self.noise.given)
 
     def fit(self, d0: Array, search: Search | None = None, *,
             statistics: bool = True) -> CalibrationResult:
@@ -191,17 +193,23 @@ class Problem:
                 "use the implicit formulation, which does not")
 
 
-_FREE: dict[tuple, tuple[npt.NDArray[np.bool_], tuple[str, ...]]] = {}
+@functools.cache
+def _length_unit(mech: Mechanism) -> str:
+    return next((mech.units[n] for n in mech.pose if n not in mech.angles), "")
 
 
-def _free(mech: Mechanism, estimator: Estimator) -> tuple[npt.NDArray[np.bool_],
-                                                          tuple[str, ...]]:
-    """(mask, names) of the calibrated parameters (the options checked once per set)."""
+_FREE: dict[tuple, tuple[npt.NDArray[np.bool_], tuple[str, ...], tuple[str, ...]]] = {}
+
+
+def _free(mech: Mechanism, estimator: Estimator,
+          ) -> tuple[npt.NDArray[np.bool_], tuple[str, ...], tuple[str, ...]]:
+    """(mask, names, fixed names) of the calibrated parameters (the options checked once
+    per set of them)."""
     key = (mech.name, estimator)
     if key not in _FREE:
         free = estimator.free_mask(mech)
-        _FREE[key] = (free, tuple(n for n, keep in zip(mech.params, free, strict=True)
-                                  if keep))
+        _FREE[key] = (free, tuple(n for n, f in zip(mech.params, free, strict=True) if f),
+                      tuple(n for n, f in zip(mech.params, free, strict=True) if not f))
     return _FREE[key]
 
 
@@ -326,8 +334,7 @@ def _result(problem: Problem, d0: Array, attempt: Attempt, notes: list[str],
         converged=status == CONVERGED, status=status, message=message,
         stop_reason=fit.reason, residual_norm=fit.residual_norm, n_poses=problem.n_poses,
         formulation=problem.formulation, loss=problem.loss,
-        fixed=tuple(n for n, f in zip(problem.mech.params, problem.free, strict=True)
-                    if not f),
+        fixed=problem.fixed,
         fit_quality=quality, warnings=tuple(warnings), notes=tuple(notes + attempt.notes))
     step = fit.step
     if not statistics:

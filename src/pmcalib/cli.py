@@ -348,7 +348,7 @@ def estimator_options(args: argparse.Namespace, robot: Robot) -> tuple[Estimator
 def pose_std_option(robot: Robot, text: str) -> dict[str, float] | float:
     """--pose-std: one SIGMA for every pose coordinate in mm, or NAME=STD per coordinate.
 
-    A single number is refused when the pose has an angle (rpr3's phi, in rad):
+    A single number is refused when the pose has an angle (an orientation, in rad):
     millimetres and radians do not weigh alike, so the angle's noise must be named.
     Coordinates left out of NAME=STD are taken as noise-free.
     """

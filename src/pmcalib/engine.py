@@ -109,8 +109,13 @@ def solve(provider: Provider, d0: Array, free: npt.NDArray[np.bool_], names: tup
     RankDeficientError when the data cannot separate the parameters there;
     every later failure is returned in ``LocalFit.failure``.
     """
-    d = np.array(d0, dtype=np.float64)
-    lin = provider.evaluate(d)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        return _solve(provider, np.array(d0, dtype=np.float64), free, names, stopping)
+
+
+def _solve(provider: Provider, d: Array, free: npt.NDArray[np.bool_], names: tuple[str, ...],
+           stopping: Stopping) -> LocalFit:
+    lin = provider.linearize(d)
     if not lin.finite:
         rows = provider.bad_rows(lin)
         raise NotEvaluable(f"the {provider.formulation} residuals cannot be evaluated at the "
@@ -120,6 +125,7 @@ def solve(provider: Provider, d0: Array, free: npt.NDArray[np.bool_], names: tup
     lam, nu = 0.0, 2.0
     step = None
     formulation = provider.formulation
+    every = bool(free.all())
     for it in range(stopping.max_iterations):
         try:
             step = gauss_newton_step(provider, lin, names)
@@ -139,8 +145,11 @@ def solve(provider: Provider, d0: Array, free: npt.NDArray[np.bool_], names: tup
             history.append(Iteration(iteration=it, residual_norm=math.sqrt(lin.rr),
                                      step_norm=gn_norm, scale=lin.scale,
                                      formulation=formulation))
-            d = d.copy()
-            d[free] += gn
+            if every:
+                d = d + gn
+            else:
+                d = d.copy()
+                d[free] += gn
             if lin.weights is None:  # least squares: ‖r + JΔ‖² from the normal equations
                 rr = lin.cost + float(gn @ (2.0 * lin.jtr + lin.jtj @ gn))
                 norm = math.sqrt(max(rr, 0.0))
@@ -150,17 +159,20 @@ def solve(provider: Provider, d0: Array, free: npt.NDArray[np.bool_], names: tup
             return LocalFit(provider, d, lin, step, history, True, reason, norm, None, free)
         while True:
             delta = gn if lam == 0.0 else step.damped(lin.jtj, lin.jtr, lam)
-            trial_d = d.copy()
-            trial_d[free] += delta
-            trial = provider.evaluate(trial_d, lin)
+            if every:
+                trial_d = d + delta
+            else:
+                trial_d = d.copy()
+                trial_d[free] += delta
+            trial = provider.linearize(trial_d, lin)
             if trial.finite and trial.frozen_cost <= lin.cost * (1.0 + ROUNDING):
-                predicted = -float(delta @ (2.0 * lin.jtr + lin.jtj @ delta))
-                # the gain ratio, in [0, 1] (a tie within rounding counts as 0; above 1
-                # the factor is 1/3 anyway)
-                rho = min(max((lin.cost - trial.frozen_cost) / predicted, 0.0), 1.0) \
-                    if predicted > 0 else 1.0
                 used = lam
                 if lam > 0.0:
+                    # the gain ratio, in [0, 1] (a tie within rounding counts as 0; above
+                    # 1 the factor is 1/3 anyway)
+                    predicted = -float(delta @ (2.0 * lin.jtr + lin.jtj @ delta))
+                    rho = min(max((lin.cost - trial.frozen_cost) / predicted, 0.0), 1.0) \
+                        if predicted > 0 else 1.0
                     lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                     lam = 0.0 if lam < LM_START else lam
                 nu = 2.0

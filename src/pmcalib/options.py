@@ -180,8 +180,31 @@ class NoiseModel:
     given: bool
     reference: float | None
 
+    def variance(self, size: int) -> Array:
+        """[pose variances, joint variances (0 without joint noise)], ``size`` long."""
+        extra = size - len(self.pose_var)
+        return np.concatenate([self.pose_var, np.zeros(extra) if self.joint_var is None
+                               else self.joint_var])
+
+
+_RESOLVED: dict[tuple, NoiseModel] = {}
+
 
 def resolve_noise(mech: Mechanism, noise: Noise) -> NoiseModel:
+    """The noise of ``noise`` by coordinate, for ``mech`` (InputError if malformed)."""
+    try:
+        key = (mech.name, noise)
+        hash(key)
+    except TypeError:  # arrays: not hashable, resolved each time
+        return _resolve_noise(mech, noise)
+    if key not in _RESOLVED:
+        if len(_RESOLVED) > 256:
+            _RESOLVED.clear()
+        _RESOLVED[key] = _resolve_noise(mech, noise)
+    return _RESOLVED[key]
+
+
+def _resolve_noise(mech: Mechanism, noise: Noise) -> NoiseModel:
     sx = std_vector(noise.pose_std, mech.pose, "pose_std")
     sq = std_vector(noise.joint_std, mech.joints, "joint_std")
     expected = std_vector(noise.expected_std, mech.pose, "expected_std")

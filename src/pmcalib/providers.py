@@ -105,8 +105,7 @@ class _Plan:
     right: int  # R[:right] = [f; ∂f/∂p]
     pairs: npt.NDArray[np.intp]  # (pairs, 2): (i, j), i <= j
     left_rows: npt.NDArray[np.intp]
-    left_i: npt.NDArray[np.intp]  # the entry Wᵢⱼ each left row is weighed by
-    left_j: npt.NDArray[np.intp]
+    left_w: npt.NDArray[np.intp]  # the entry i·m + j of Wₙ each left row is weighed by
     f_scale: Array  # the constant factor of each f row
     unit_f: bool  # every f row's factor is 1
     cov_rows: npt.NDArray[np.intp]  # (m, K): R row of ∂f_i/∂(pose, joints)_k
@@ -177,15 +176,15 @@ def _plan(mech: Mechanism) -> _Plan:
         return pick
 
     plan = _Plan(m, n, right, np.array(pairs, np.intp), np.array(left_rows, np.intp),
-                 np.array([i for i, _ in left_ij], np.intp),
-                 np.array([j for _, j in left_ij], np.intp), scale[:m],
+                 np.array([i * m + j for i, j in left_ij], np.intp), scale[:m],
                  bool(np.all(scale[:m] == 1)), cov_rows, cov_mask,
                  {w: scatter(w) for w in (False, True)})
     _PLANS[mech.name] = plan
     return plan
 
 
-_COVARIANCE_ROWS: dict[tuple, tuple] = {}
+_COVARIANCE_ROWS: dict[tuple, tuple] = {}  # by (plan, variances)
+_BY_NOISE: dict[int, tuple] = {}  # id(noise): (noise, plan, rows) for the same object again
 _SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])[:, :, None]
 
 
@@ -193,19 +192,24 @@ def _covariance_rows(plan: _Plan, noise: NoiseModel) -> tuple:
     """(rows, scale, shape): the R rows of ∂f_i/∂coordinate_k (m, K) for the coordinates
     with noise (a slice when they are consecutive), the factor √σ²_k (None when all
     are 1 and every f_i depends on every coordinate), and (m, K)."""
-    variance = np.concatenate([noise.pose_var, np.zeros(plan.cov_rows.shape[1]
-                                                        - len(noise.pose_var))
-                               if noise.joint_var is None else noise.joint_var])
+    hit = _BY_NOISE.get(id(noise))
+    if hit is not None and hit[0] is noise and hit[1] is plan:
+        return hit[2]
+    variance = noise.variance(plan.cov_rows.shape[1])
     key = (id(plan), variance.tobytes())
-    if key not in _COVARIANCE_ROWS:
+    out = _COVARIANCE_ROWS.get(key)
+    if out is None:
         keep = variance > 0  # coordinates without noise add nothing to C
         scale = (plan.cov_mask * np.sqrt(variance))[:, keep, None]
         rows: npt.NDArray[np.intp] | slice = plan.cov_rows[:, keep]
         if np.array_equal(rows.ravel(), np.arange(rows.flat[0], rows.flat[0] + rows.size)):
             rows = slice(int(rows.flat[0]), int(rows.flat[0]) + rows.size)  # a view
-        _COVARIANCE_ROWS[key] = (rows, None if np.all(scale == 1.0) else scale,
-                                 (plan.m, int(keep.sum())))
-    return _COVARIANCE_ROWS[key]
+        out = (rows, None if np.all(scale == 1.0) else scale, (plan.m, int(keep.sum())))
+        _COVARIANCE_ROWS[key] = out
+    if len(_BY_NOISE) > 256:
+        _BY_NOISE.clear()
+    _BY_NOISE[id(noise)] = (noise, plan, out)
+    return out
 
 
 @dataclass(eq=False)
@@ -230,13 +234,13 @@ class SparseProvider:
     def __init__(self, mech: Mechanism, q: Array, x: Array, noise: NoiseModel,
                  free: npt.NDArray[np.bool_], *, weighted: bool, chunk: int = CHUNK) -> None:
         self.mech, self.free, self.weighted = mech, free, weighted
-        self.q = np.ascontiguousarray(q, dtype=np.float64)
-        self.x = np.ascontiguousarray(x, dtype=np.float64)
+        self.q, self.x = q, x
         self.n, self.k = len(self.q), len(mech.constraint_names)
         self.plan = _plan(mech)
         self.noise = noise
         self.cov_rows, self.cov_scale, self.cov_shape = _covariance_rows(self.plan, noise)
         self.parts = _chunks(self.n, chunk)
+        self.single = len(self.parts) == 1
         self.all_free = bool(free.all())
         self.kernel = mech.linearize_full if weighted else mech.linearize_sparse
         self.formulation = "weighted" if weighted else "implicit"
@@ -262,9 +266,13 @@ class SparseProvider:
         if m == 1:
             return 1.0 / c, bool((c > 0).all())
         if m == 2:  # closed form: [[c11, −c01], [−c01, c00]] / det
-            det = c[0, 0] * c[1, 1] - c[0, 1] * c[0, 1]
-            trace = c[0, 0] + c[1, 1]
-            good = bool((det > PD_TOLERANCE * trace * trace).all())
+            c00, c01, c11 = c[0, 0], c[0, 1], c[1, 1]
+            det = c00 * c11
+            det -= c01 * c01
+            trace = c00 + c11
+            trace *= trace
+            trace *= PD_TOLERANCE
+            good = bool((det > trace).all())
             return c[::-1, ::-1] * (_SIGN / det), good
         full = c.transpose(2, 0, 1)
         ok = np.isfinite(full).all(axis=(1, 2))
@@ -285,7 +293,7 @@ class SparseProvider:
         right = rows[: plan.right]
         if inv is None:
             return (right @ right.T).reshape(-1)
-        left = rows[plan.left_rows] * inv[plan.left_i, plan.left_j]
+        left = rows[plan.left_rows] * inv.reshape(plan.m * plan.m, -1)[plan.left_w]
         return (left @ right.T).reshape(-1)
 
     def _sums(self, products: Array, weighted: bool) -> tuple[Array, Array, float]:
@@ -302,12 +310,16 @@ class SparseProvider:
         return jtj, jtr, float(out[-1])
 
     def evaluate(self, d: Array, frozen: Linearization | None = None) -> Linearization:
+        """The normal equations at ``d``, and the frozen cost against ``frozen``."""
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            return self._evaluate(d, frozen)
+            return self.linearize(d, frozen)
 
-    def _evaluate(self, d: Array, frozen: Linearization | None) -> Linearization:
+    def linearize(self, d: Array, frozen: Linearization | None = None) -> Linearization:
+        """evaluate() without its np.errstate (the engine holds one for the whole fit)."""
+        if self.single:
+            return self._evaluate_one(d, frozen)
         products, frozen_cost, finite = None, 0.0, True
-        single = len(self.parts) == 1
+        single = False
         inverse = None if single or not self.weighted else \
             np.empty((self.plan.m, self.plan.m, self.n))
         rows = inv = None
@@ -332,6 +344,26 @@ class SparseProvider:
         finite = finite and math.isfinite(cost) and math.isfinite(frozen_cost)
         state = _SparseState(rows if single else None, inv if single else inverse)
         return Linearization(d, jtj, jtr, cost, cost, frozen_cost, finite, state=state)
+
+    def _evaluate_one(self, d: Array, frozen: Linearization | None) -> Linearization:
+        """_evaluate for one chunk: the same operations, without the bookkeeping."""
+        rows = self.kernel(d, self.q, self.x)
+        if self.weighted:
+            inv, finite = self._inverse(rows)
+            jtj, jtr, cost = self._sums(self._products(rows, inv), True)
+            if frozen is not None:  # Σ fᵀ W f with the whitening of the last point
+                f = rows[: self.plan.m] if self.plan.unit_f else self._f(rows)
+                frozen_cost = float(np.einsum("in,jn,ijn->", f, f, frozen.state.inverse,
+                                              optimize=False))
+            else:
+                frozen_cost = cost
+        else:
+            inv, finite = None, True
+            jtj, jtr, cost = self._sums(self._products(rows, None), False)
+            frozen_cost = cost
+        finite = finite and math.isfinite(cost) and math.isfinite(frozen_cost)
+        return Linearization(d, jtj, jtr, cost, cost, frozen_cost, finite,
+                             state=_SparseState(rows, inv))
 
     def bad_rows(self, lin: Linearization) -> npt.NDArray[np.intp]:
         """Poses whose residuals or covariance cannot be evaluated at ``lin.d``."""
@@ -434,6 +466,10 @@ class GeneralProvider:
         e = np.einsum("ni,ni->n", rw, rw)
         with np.errstate(invalid="ignore", over="ignore"):
             return float(np.sum(e if frozen.weights is None else frozen.weights[part] * e))
+
+    def linearize(self, d: Array, frozen: Linearization | None = None) -> Linearization:
+        """The normal equations at ``d``, and the frozen cost against ``frozen``."""
+        return self.evaluate(d, frozen)
 
     def evaluate(self, d: Array, frozen: Linearization | None = None) -> Linearization:
         single = len(self.parts) == 1

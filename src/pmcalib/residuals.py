@@ -2,7 +2,8 @@
 
 ``implicit``
     r = f(d, q, x), the raw loop-closure residuals (the seed's method).  They
-    weigh poses unequally: f = |X − O|² − l² is the biased Kåsa circle fit.
+    weigh poses unequally: a squared-distance constraint |X − O|² − l² is Kåsa's
+    biased circle fit.
 ``weighted`` (default)
     r_i = L_i⁻¹ f_i with L_i L_iᵀ = C_i = J_x Σ_x J_xᵀ + J_q Σ_q J_qᵀ, the
     linearised covariance of pose i's constraints under the pose (and joint)

@@ -111,8 +111,10 @@ class Identifiability:
     """What the singular values of an identification Jacobian J (M, P) say.
 
     ``singular_values`` are those of J with every column scaled to unit length
-    (units drop out); ``singular_values_raw`` those of J as it is (mixed units,
-    shown for comparison). The observability indices are computed on the
+    (units drop out), ``vt`` its right singular vectors; ``singular_values_raw``
+    those of J as it is (mixed units, shown for comparison), from the same
+    factors: J = U diag(s) Vᵀ D has the singular values of diag(s) Vᵀ D, computed
+    when first asked for.  The observability indices are computed on the
     column-scaled J (L = P parameters, M rows):
 
     * O1 = (σ1 σ2 … σL)^(1/L) / √M  (Borm and Menq)
@@ -126,9 +128,13 @@ class Identifiability:
     rows: int
     scale: Array
     singular_values: Array
-    singular_values_raw: Array
     vt: Array
     rank: int
+
+    @functools.cached_property
+    def singular_values_raw(self) -> Array:
+        return np.linalg.svd(self.singular_values[:, None] * self.vt * self.scale,
+                             compute_uv=False)
 
     @property
     def condition(self) -> float:
@@ -181,9 +187,8 @@ def identifiability(jac: npt.ArrayLike, names: Sequence[str],
     scale = np.sqrt(np.einsum("ij,ij->j", j, j))
     safe = np.where(scale > 0, scale, 1.0)
     _, s, vt = np.linalg.svd(j / safe, full_matrices=False)
-    raw = np.linalg.svd(j, compute_uv=False)
     rank = int(np.sum(s > rank_tolerance * s[0])) if s[0] > 0 else 0
-    return Identifiability(tuple(names), len(j), scale, s, raw, vt, rank)
+    return Identifiability(tuple(names), len(j), scale, s, vt, rank)
 
 
 def identifiability_from_r(upper: npt.ArrayLike, rows: int, names: Sequence[str],
@@ -192,8 +197,7 @@ def identifiability_from_r(upper: npt.ArrayLike, rows: int, names: Sequence[str]
     has J's singular values and column norms (for J too tall to hold at once)."""
     r = np.asarray(upper, dtype=np.float64)
     out = identifiability(r, names, rank_tolerance)
-    return Identifiability(out.names, rows, out.scale, out.singular_values,
-                           out.singular_values_raw, out.vt, out.rank)
+    return Identifiability(out.names, rows, out.scale, out.singular_values, out.vt, out.rank)
 
 
 # --- Explicit model ----------------------------------------------------------------

@@ -18,6 +18,7 @@ condition number is at most 1e8, where both are accurate to ~1e-8.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -57,9 +58,8 @@ def identifiability_of(step, rows: int, names: tuple[str, ...]) -> Identifiabili
         s, vt = step.singular_values, step.eigenvectors[:, ::-1].T
     else:
         s, vt = step.singular_values, step.vt
-    raw = np.linalg.svd(s[:, None] * vt * step.scale, compute_uv=False)
-    rank = int(np.sum(s > RANK_TOLERANCE * s[0])) if s[0] > 0 else 0
-    return Identifiability(tuple(names), rows, step.scale, s, raw, vt, rank)
+    rank = int(np.count_nonzero(s > RANK_TOLERANCE * s[0])) if s[0] > 0 else 0
+    return Identifiability(names, rows, step.scale, s, vt, rank)
 
 
 def bread_inverse(ident: Identifiability) -> Array:
@@ -67,7 +67,7 @@ def bread_inverse(ident: Identifiability) -> Array:
     if ident.rank < len(ident.names):
         raise CalibrationError("the identification Jacobian lost rank at the solution")
     v = ident.vt.T / ident.singular_values
-    return (v @ v.T) / np.outer(ident.scale, ident.scale)
+    return (v @ v.T) / ident.scale / ident.scale[:, None]
 
 
 def sigma_hat(fit: LocalFit, norms: Array | None, loss: str, k: int, dof: int) -> float:
@@ -80,6 +80,11 @@ def sigma_hat(fit: LocalFit, norms: Array | None, loss: str, k: int, dof: int) -
     return robust_scale(norms, k)
 
 
+@functools.lru_cache(maxsize=64)
+def _outlier_cutoff(n_poses: int, k: int) -> float:
+    return math.sqrt(chi2_quantile(1.0 - OUTLIER_FALSE_ALARM / max(n_poses, 1), k))
+
+
 def uncertainty(fit: LocalFit, norms: Array, meat: Array | None, *, loss: str,
                 loss_scale: float | None, sigma_given: bool, k: int,
                 names: tuple[str, ...]) -> Uncertainty:
@@ -89,10 +94,10 @@ def uncertainty(fit: LocalFit, norms: Array, meat: Array | None, *, loss: str,
     step = fit.step if fit.step is not None else \
         gauss_newton_step(fit.provider, lin, names)
     ident = identifiability_of(step, n_poses * k, names)
-    dof = max(n_poses * k - int(free.sum()), 1)
+    dof = max(n_poses * k - len(names), 1)
     s = lin.scale
     if loss == "linear":
-        variance = float(np.sum(norms**2) / dof)
+        variance = float(norms @ norms) / dof
     elif loss_scale is not None:
         variance = float(loss_scale) ** 2
     else:
@@ -100,11 +105,15 @@ def uncertainty(fit: LocalFit, norms: Array, meat: Array | None, *, loss: str,
     sigma2 = 1.0 if sigma_given else variance
     bread_inv = bread_inverse(ident)
     c_free = bread_inv * sigma2 if meat is None else bread_inv @ meat @ bread_inv * sigma2
-    covariance = np.zeros((len(free), len(free)))
-    covariance[np.ix_(free, free)] = 0.5 * (c_free + c_free.T)
-    cutoff = math.sqrt(chi2_quantile(1.0 - OUTLIER_FALSE_ALARM / max(n_poses, 1), k))
+    c_free += c_free.T
+    c_free *= 0.5
+    if len(names) == len(free):
+        covariance = c_free
+    else:
+        covariance = np.zeros((len(free), len(free)))
+        covariance[np.ix_(free, free)] = c_free
+    cutoff = _outlier_cutoff(n_poses, k)
     ref = s if s is not None else math.sqrt(variance)
-    with np.errstate(invalid="ignore"):
-        outliers = np.flatnonzero(norms > cutoff * ref).astype(np.int64)
+    outliers = np.flatnonzero(norms > cutoff * ref)
     return Uncertainty(covariance, 1.0 if sigma_given else math.sqrt(variance), variance,
                        outliers, ident)

@@ -26,8 +26,9 @@ the noise given, or the noise the measurements are expected to have):
 
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -46,13 +47,12 @@ SUSPECT_RELATIVE = 0.01
 INVISIBLE = 1e-8
 #: Poses the canonical form is checked on, and the spread of the poses taken from.
 CHECK_POSES = 200
-SPREAD_POSES = 64
+SPREAD_POSES = 16
 
 OK, HIGH, LOW, POOR, SUSPECT, UNJUDGED = "ok", "high", "low", "poor", "suspect", "unjudged"
 
 
-@dataclass(frozen=True)
-class FitQuality:
+class FitQuality(NamedTuple):
     """The residuals against the noise.  ``level`` is one of ok, high, low (warnings),
     poor (refused), suspect (no noise to judge by, residuals large for the data) or
     unjudged; ``sigma_hat`` is in ``unit``; ``message`` says what it means."""
@@ -87,9 +87,19 @@ def pose_spread(mech: Mechanism, x: Array) -> float:
     lengths = [i for i, n in enumerate(mech.pose) if n not in mech.angles]
     if not lengths or len(x) < 2:
         return math.nan
-    xs = x[:: max(1, len(x) // SPREAD_POSES), lengths]
+    xs = x[:: max(1, len(x) // SPREAD_POSES)]
+    if len(lengths) < x.shape[1]:
+        xs = xs[:, lengths]
     xs = xs - xs.mean(axis=0)
     return math.sqrt(float(np.einsum("ij,ij->", xs, xs)) / xs.size)
+
+
+@functools.lru_cache(maxsize=256)
+def thresholds(dof: int) -> tuple[float, float, float]:
+    """(warn above, warn below, refuse above) for the variance factor at ``dof``."""
+    return (chi2_quantile(1.0 - WARN_PROBABILITY, dof) / dof,
+            chi2_quantile(WARN_PROBABILITY, dof) / dof,
+            max(REFUSE_FACTOR, chi2_quantile(1.0 - REFUSE_PROBABILITY, dof) / dof))
 
 
 def judge(sigma_hat: float, dof: int, reference: float | None, unit: str,
@@ -98,12 +108,18 @@ def judge(sigma_hat: float, dof: int, reference: float | None, unit: str,
     the noise given) with ``dof`` degrees of freedom, against the noise
     ``reference`` (None: unknown; then against ``spread``, the poses' own)."""
     dof = max(int(dof), 1)
-    warn = chi2_quantile(1.0 - WARN_PROBABILITY, dof) / dof
-    low = chi2_quantile(WARN_PROBABILITY, dof) / dof
-    refuse = max(REFUSE_FACTOR, chi2_quantile(1.0 - REFUSE_PROBABILITY, dof) / dof)
+    warn, low, refuse = thresholds(dof)
     relative = sigma_hat / spread if spread > 0 else math.nan
     if given:
         unit = "× the noise given"
+    if reference is not None:
+        factor = (sigma_hat / reference) ** 2
+        if low <= factor <= warn:  # the usual case: nothing to say
+            return FitQuality(OK, sigma_hat, reference, factor, dof, warn, refuse, low,
+                              relative, unit, "")
+    elif not relative > SUSPECT_RELATIVE:
+        return FitQuality(UNJUDGED, sigma_hat, None, math.nan, dof, warn, refuse, low,
+                          relative, unit, "")
     what = f"σ̂ = {sigma_hat:.3g} {unit}"
 
     def quality(level: str, factor: float, message: str) -> FitQuality:
@@ -141,13 +157,24 @@ def judge(sigma_hat: float, dof: int, reference: float | None, unit: str,
     return quality(OK, factor, "")
 
 
+@functools.cache
+def _kinds(mech: Mechanism) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Indices of the parameters declared positive and of the angle parameters."""
+    return (tuple(i for i, n in enumerate(mech.params) if n in mech.positive),
+            tuple(i for i, n in enumerate(mech.params) if n in mech.angles))
+
+
 def canonical(mech: Mechanism, d: Array, q: Array, x: Array,
               free: npt.NDArray[np.bool_]) -> tuple[Array, list[str]]:
     """(d', what changed): positive parameters made positive and angles wrapped where
     the residuals cannot tell the difference (free parameters only)."""
+    pos, ang = _kinds(mech)
+    v = d.tolist()  # a few numbers: plain Python is quicker than array reductions
+    if all(v[i] >= 0 for i in pos) and all(-np.pi < v[a] <= np.pi for a in ang):
+        return d, []  # already canonical: the usual case
     names = mech.params
-    angles = [i for i, n in enumerate(names) if n in mech.angles and free[i]]
-    negative = [i for i, n in enumerate(names) if n in mech.positive and free[i] and d[i] < 0]
+    angles = [i for i in ang if free[i]]
+    negative = [i for i in pos if free[i] and v[i] < 0]
     outside = [a for a in angles if not -np.pi < d[a] <= np.pi]
     if not negative and not outside:
         return d, []
@@ -188,5 +215,9 @@ def canonical(mech: Mechanism, d: Array, q: Array, x: Array,
 
 def violations(mech: Mechanism, d: Array) -> list[str]:
     """The declared constraints ``d`` breaks, in words (a positive parameter <= 0)."""
+    pos, _ = _kinds(mech)
+    v = d.tolist()
+    if all(v[i] > 0 for i in pos):
+        return []
     return [f"{n} = {d[i]:.6g} {mech.units[n]}: {mech.descriptions[n]} must be positive"
             for i, n in enumerate(mech.params) if n in mech.positive and not d[i] > 0]
