@@ -304,7 +304,7 @@ def _with_fix_hint(exc: RankDeficientError) -> RankDeficientError:
         return exc
     first = next(iter(combo))
     hint = (f"; to calibrate the rest, hold {first} at its initial value with --fix {first} "
-            f"(fix=[{first!r}] in Python)")
+            f"(Estimator(fix=[{first!r}]) in Python)")
     return RankDeficientError(f"{exc}{hint}", combo)
 
 
