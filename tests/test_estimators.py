@@ -213,7 +213,7 @@ def test_write_robot_puts_the_calibrated_values_in_nominal(robot, poses, tmp_pat
 
 
 def test_when_no_damped_step_helps_the_solve_stops_with_diverged(robot, poses, monkeypatch):
-    from pmcalib.providers import SparseProvider
+    from pmcalib.sparse import SparseProvider
 
     meas = pmcalib.simulate(robot, poses[:40], noise_std=0.0)
     linearize = SparseProvider.linearize

@@ -10,9 +10,10 @@ import pmcalib
 from pmcalib.calibration import Problem
 from pmcalib.linalg import least_squares_step, normal_equations_step, qr_reduce
 from pmcalib.options import resolve_noise
-from pmcalib.providers import CHUNK, GeneralProvider, SparseProvider
+from pmcalib.providers import CHUNK, GeneralProvider
 from pmcalib.residuals import Residuals
 from pmcalib.selection import grid, reachable
+from pmcalib.sparse import SparseProvider
 
 NAMES = tuple(f"p{i}" for i in range(6))
 

@@ -39,10 +39,11 @@ from pmcalib.options import (
     Stopping,
     resolve_noise,
 )
-from pmcalib.providers import CHUNK, GeneralProvider, SparseProvider
+from pmcalib.providers import CHUNK, GeneralProvider
 from pmcalib.residuals import SINGULAR_RCOND, Residuals, pose_condition
 from pmcalib.result import CONSTRAINT, CONVERGED, MAX_ITERATIONS, POOR_FIT, CalibrationResult
 from pmcalib.search import SWEEP_POSES, Attempt, find
+from pmcalib.sparse import SparseProvider
 from pmcalib.uncertainty import sigma_hat, uncertainty
 from pmcalib.verdict import HIGH, LOW, POOR, SUSPECT, FitQuality, judge, pose_spread
 

@@ -40,8 +40,9 @@ import numpy.typing as npt
 from pmcalib.errors import CalibrationError, DivergedError, RankDeficientError
 from pmcalib.linalg import NormalStep, Step, least_squares_step, normal_equations_step
 from pmcalib.options import Stopping
-from pmcalib.providers import GeneralProvider, Linearization, SparseProvider
+from pmcalib.providers import GeneralProvider, Linearization
 from pmcalib.result import Iteration
+from pmcalib.sparse import SparseProvider
 
 Array = npt.NDArray[np.float64]
 Provider = SparseProvider | GeneralProvider
