@@ -6,9 +6,9 @@ with r the residuals of every pose stacked (pmcalib.residuals: implicit,
 weighted or explicit) and J = ∂r/∂d from the generated Jacobians.  The pieces:
 
 * pmcalib.options — what is estimated, the noise, the stopping rule, the search;
-* pmcalib.providers — the normal equations, on the generated sparse kernels for
-  least squares in the implicit and weighted formulations, on the dense
-  Jacobians otherwise, the poses walked in chunks;
+* pmcalib.sparse and pmcalib.providers — the normal equations, on the generated
+  sparse kernels for least squares in the implicit and weighted formulations,
+  on the dense Jacobians otherwise, the poses walked in chunks;
 * pmcalib.engine — the one Gauss-Newton / Levenberg-Marquardt driver;
 * pmcalib.search — from far-off starts, a continuation and a sweep;
 * pmcalib.verdict — canonical form, declared constraints, fit quality;
