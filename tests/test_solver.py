@@ -174,17 +174,21 @@ def _general(problem):
     return GeneralProvider(model, problem.free, problem.loss, None, problem.chunk)
 
 
-@pytest.mark.parametrize("formulation", ["implicit", "weighted"])
-def test_the_sparse_kernels_give_the_general_provider_numbers(formulation):
+@pytest.mark.parametrize(("formulation", "fix", "noise"), [
+    ("implicit", (), None), ("weighted", (), None),
+    ("implicit", ("gamma2",), pmcalib.Noise(pose_std=0.05, joint_std=[0.01, 0.0005])),
+    ("weighted", ("gamma2",), pmcalib.Noise(pose_std=0.05, joint_std=[0.01, 0.0005]))])
+def test_the_sparse_kernels_give_the_general_provider_numbers(formulation, fix, noise):
     """Least squares in the implicit and weighted formulations runs on the generated
     sparse kernels; the general provider (dense Jacobians, whitened per pose) gives the
-    same iterations, parameters and statistics."""
+    same iterations, parameters and statistics, with parameters fixed and joint noise
+    too."""
     robot, meas = _default_measurements()
-    est = pmcalib.Estimator(formulation)
-    fast = _fit(robot, meas, est)
-    slow = _fit(robot, meas, est, provider=_general)
+    est = pmcalib.Estimator(formulation, fix=fix)
+    fast = _fit(robot, meas, est, noise)
+    slow = _fit(robot, meas, est, noise, provider=_general)
     bare = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses,
-                             estimator=est, statistics=False)
+                             estimator=est, noise=noise, statistics=False)
     np.testing.assert_array_equal(bare.values, fast.values)
     assert bare.covariance is None
     np.testing.assert_allclose(fast.std_errors, slow.std_errors, rtol=1e-8)

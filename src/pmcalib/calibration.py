@@ -183,7 +183,9 @@ class Problem:
         weighted and explicit formulations divide by ∂f/∂pose there)."""
         if self.formulation == "implicit" or len(rows) == 0:
             return
-        rcond = pose_condition(self.mech, d, self.q[rows], self.x[rows])
+        rcond = np.concatenate([pose_condition(self.mech, d, self.q[rows[a:a + self.chunk]],
+                                               self.x[rows[a:a + self.chunk]])
+                                for a in range(0, len(rows), self.chunk)])
         singular = rows[~(rcond >= SINGULAR_RCOND)]
         if len(singular):
             raise SingularPoseError(
