@@ -157,7 +157,7 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
           f"_f = np.empty((_n, {m}))\n_jac = np.zeros((_n, {m}, {len(P)}))", "_f, _jac",
           extra=["This is what the Gauss-Newton runner calls."])
 
-    # The same numbers laid out for speed (what pmcalib.solver calls): one array with
+    # The same numbers laid out for speed (what pmcalib.sparse calls): one array with
     # poses along the last axis, the residuals and then only the nonzero partials,
     # each regrouped on its function calls, and one CSE over them and the points.
     # A numeric factor common to a whole partial (the 2 of d|v|²) is left out of its

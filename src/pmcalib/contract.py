@@ -150,7 +150,7 @@ ENTRIES: tuple[Entry, ...] = (
                        "for j in PARAMS_SPARSITY[i], each divided by its SPARSE_ROW_SCALE (a",
                        "constant factor of the whole partial).  One product of this array with",
                        "its transpose holds every term of the Gauss-Newton normal equations",
-                       "(pmcalib.solver).")),
+                       "(pmcalib.sparse).")),
     _function("linearize_full", _PQX, "(m + nnz_p + nnz_x + nnz_q, N)",
               "the rows of linearize_sparse, then the nonzero partials of f wrt pose and joints",
               details=("The first {m + nnz_p} rows are linearize_sparse's (scaled by",

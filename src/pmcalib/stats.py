@@ -19,6 +19,7 @@ Nothing here knows any mechanism.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -57,14 +58,45 @@ def chi2_sf(x: float, k: int) -> float:
     return total
 
 
+@functools.lru_cache(maxsize=256)
 def chi2_quantile(prob: float, k: int) -> float:
-    """x with P(X <= x) = ``prob`` for X ~ χ²_k (bisection; k small)."""
+    """x with P(X <= x) = ``prob`` for X ~ χ²_k.
+
+    Bisection on :func:`chi2_sf` to full precision for k <= CHI2_EXACT_DOF; above,
+    the Wilson–Hilferty cube-root normal approximation (relative error below 1e-3
+    there, ample for the thresholds it sets).  Cached: the same few quantiles are
+    asked for at every calibration.
+    """
+    if k > CHI2_EXACT_DOF:
+        h = 2.0 / (9.0 * k)
+        return k * (1.0 - h + normal_quantile(prob) * math.sqrt(h)) ** 3
     lo, hi = 0.0, max(10.0, 10.0 * k)
     while chi2_sf(hi, k) > 1 - prob:
         hi *= 2
+    while hi - lo > 1e-15 * hi:
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if chi2_sf(mid, k) > 1 - prob:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+#: chi2_quantile() is exact (bisection) up to this many degrees of freedom.
+CHI2_EXACT_DOF = 100
+
+
+@functools.lru_cache(maxsize=256)
+def normal_quantile(prob: float) -> float:
+    """z with P(Z <= z) = ``prob`` for a standard normal Z (bisection on erfc)."""
+    lo, hi = -40.0, 40.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if chi2_sf(mid, k) > 1 - prob:
+        if mid in (lo, hi):
+            break
+        if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < prob:
             lo = mid
         else:
             hi = mid
@@ -79,8 +111,10 @@ class Identifiability:
     """What the singular values of an identification Jacobian J (M, P) say.
 
     ``singular_values`` are those of J with every column scaled to unit length
-    (units drop out); ``singular_values_raw`` those of J as it is (mixed units,
-    shown for comparison). The observability indices are computed on the
+    (units drop out), ``vt`` its right singular vectors; ``singular_values_raw``
+    those of J as it is (mixed units, shown for comparison), from the same
+    factors: J = U diag(s) Vᵀ D has the singular values of diag(s) Vᵀ D, computed
+    when first asked for.  The observability indices are computed on the
     column-scaled J (L = P parameters, M rows):
 
     * O1 = (σ1 σ2 … σL)^(1/L) / √M  (Borm and Menq)
@@ -94,9 +128,13 @@ class Identifiability:
     rows: int
     scale: Array
     singular_values: Array
-    singular_values_raw: Array
     vt: Array
     rank: int
+
+    @functools.cached_property
+    def singular_values_raw(self) -> Array:
+        return np.linalg.svd(self.singular_values[:, None] * self.vt * self.scale,
+                             compute_uv=False)
 
     @property
     def condition(self) -> float:
@@ -149,9 +187,8 @@ def identifiability(jac: npt.ArrayLike, names: Sequence[str],
     scale = np.sqrt(np.einsum("ij,ij->j", j, j))
     safe = np.where(scale > 0, scale, 1.0)
     _, s, vt = np.linalg.svd(j / safe, full_matrices=False)
-    raw = np.linalg.svd(j, compute_uv=False)
     rank = int(np.sum(s > rank_tolerance * s[0])) if s[0] > 0 else 0
-    return Identifiability(tuple(names), len(j), scale, s, raw, vt, rank)
+    return Identifiability(tuple(names), len(j), scale, s, vt, rank)
 
 
 def identifiability_from_r(upper: npt.ArrayLike, rows: int, names: Sequence[str],
@@ -160,8 +197,7 @@ def identifiability_from_r(upper: npt.ArrayLike, rows: int, names: Sequence[str]
     has J's singular values and column norms (for J too tall to hold at once)."""
     r = np.asarray(upper, dtype=np.float64)
     out = identifiability(r, names, rank_tolerance)
-    return Identifiability(out.names, rows, out.scale, out.singular_values,
-                           out.singular_values_raw, out.vt, out.rank)
+    return Identifiability(out.names, rows, out.scale, out.singular_values, out.vt, out.rank)
 
 
 # --- Explicit model ----------------------------------------------------------------
