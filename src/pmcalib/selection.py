@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +36,9 @@ def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float
             continue
         n = int(np.floor((hi - lo - o) / h + 1e-9)) + 1
         axes.append(lo + o + h * np.arange(max(n, 0)))
-    return np.array(list(itertools.product(*axes)), dtype=np.float64).reshape(-1, len(axes))
+    # the Cartesian product, the first coordinate varying slowest
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return np.stack([m.reshape(-1) for m in mesh], axis=1).astype(np.float64)
 
 
 def reachable(robot: Robot, poses: npt.ArrayLike, params: npt.ArrayLike | None = None,
@@ -112,7 +114,11 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
 #: Default singularity margin (see singularity_margin): poses closer than this
 #: to a type-I or type-II singularity are not used for calibration.
 DEFAULT_MARGIN = 0.05
+#: Default number of calibration poses (the seed's "fewer than 250 points").
 DEFAULT_BUDGET = 250
+#: How calibration poses are chosen: the seed's grid (here) or an optimal design
+#: (pmcalib.design).
+STRATEGIES = ("uniform", "d-optimal", "g-optimal")
 #: Largest grid probed when looking for any usable pose at all.
 MAX_PROBE = 200_000
 
@@ -147,16 +153,55 @@ def usable(robot: Robot, poses: npt.ArrayLike, min_margin: float = DEFAULT_MARGI
     return x[first], q[first], margin[first]
 
 
+def lattice_unit(robot: Robot) -> float:
+    """The grid rule's lattice of steps (mm): 0.01 mm per 200 mm of the largest
+    workspace range (never finer than 0.01 mm)."""
+    extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
+    return 0.01 * max(1.0, extent / 200.0)
+
+
+def lattice_rule(count: Callable[[int, int], int], budget: int, lo: int, hi: int) -> int:
+    """The seed's grid rule: the lattice index k whose grid has the most usable poses
+    not over ``budget``.
+
+    ``count(k, floor)`` is the number of usable poses of the grid at step index k
+    (the step is k lattice units); it may stop counting and return any number not
+    above ``floor`` once it knows the count is not above it.  The bracket
+    [``lo``, ``hi``] is widened until the count at lo is over the budget and at hi
+    not, the smallest step within the budget is found by bisection (the count
+    falls with the step), then the next steps up (to 5% and 8 units further) are
+    searched for one that fits more poses: the count is not quite monotonic, so
+    where the bracket starts matters, and the caller chooses it.
+    """
+    while count(lo, budget) <= budget and lo > 1:
+        lo = max(1, lo // 2)
+    while count(hi, budget) > budget:
+        hi *= 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if count(mid, budget) > budget:
+            lo = mid
+        else:
+            hi = mid
+    best, most = hi, count(hi, -1)
+    for k in np.unique(np.round(np.linspace(hi, hi * 1.05 + 8, 25)).astype(int)):
+        if most >= budget:  # nothing can fit more
+            break
+        n = count(int(k), most)
+        if budget >= n > most:
+            best, most = int(k), n
+    return best
+
+
 def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
                    step: float | None = None, min_margin: float = DEFAULT_MARGIN,
                    ) -> Selection:
     """The seed's method: grid the workspace, keep poses the robot can use.
 
-    With ``step`` given, that grid step is used.  Otherwise the step is chosen
-    on a 0.01 mm lattice so that the number of usable poses is the largest not
-    over ``budget``: the smallest lattice step within the budget is found by
-    bisection (the count falls with the step), then the next steps up are
-    searched for one that fits more poses (the count is not quite monotonic).
+    With ``step`` given, that grid step is used.  Otherwise the step is the one
+    of lattice_rule() on the lattice_unit() lattice: the number of usable poses
+    is the largest not over ``budget``; the search starts from a probe grid,
+    bracketing the step the count predicts (it falls roughly as step^-dims).
     """
     if step is None and budget is None:
         raise InputError("give a point budget or a grid step")
@@ -175,7 +220,7 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
         return at(float(step))
     extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
     dims = len(robot.mechanism.pose)
-    lattice = 0.01 * max(1.0, extent / 200.0)
+    lattice = lattice_unit(robot)
     cache: dict[int, Selection] = {}
 
     def on(k: int) -> Selection:  # the grid at step k·lattice
@@ -193,25 +238,6 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
     if len(probe) == 0:
         raise InputError(f"{robot.source}: no usable pose in the [workspace]: check the "
                          "workspace bounds, joint limits and modes")
-    # the count falls roughly as step^-dims: bracket the budget, then bisect
     guess = max(1, round(k * (len(probe) / budget) ** (1.0 / dims)))
-    lo, hi = max(1, guess // 2), guess * 2
-    while len(on(lo)) <= budget and lo > 1:
-        lo = max(1, lo // 2)
-    while len(on(hi)) > budget:
-        hi *= 2
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if len(on(mid)) > budget:
-            lo = mid
-        else:
-            hi = mid
-    # the count is not monotonic in the step: look a little further for more poses
-    best: Selection | None = None
-    for kk in np.unique(np.round(np.linspace(hi, hi * 1.05 + 8, 25)).astype(int)):
-        s = on(int(kk))
-        if len(s) <= budget and (best is None or len(s) > len(best)):
-            best = s
-    if best is None:
-        raise InputError(f"could not find a grid step with at most {budget} usable poses")
-    return best
+    return on(lattice_rule(lambda k, floor: len(on(k)), budget, max(1, guess // 2),
+                           guess * 2))
