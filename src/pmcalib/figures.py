@@ -1,13 +1,20 @@
-"""The run's figures as PNG bytes (matplotlib, headless; imported only when drawing)."""
+"""Every figure pmcalib draws, as PNG bytes (matplotlib, headless; imported only when
+drawing): the run's report figures, the predicted position map and the study's bars."""
 
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
+from pmcalib.errors import InputError
 from pmcalib.robot import Robot
+
+if TYPE_CHECKING:
+    from pmcalib.study import StudyResult
 
 LINK_STYLES = {
     "rail": {"color": "0.35", "linewidth": 5, "alpha": 0.5, "solid_capstyle": "butt"},
@@ -156,4 +163,60 @@ def error_map_figure(robot: Robot, poses: npt.NDArray[np.float64],
     axes[0].set_ylabel(_label(robot, robot.mechanism.pose[j]))
     fig.colorbar(sc, ax=axes, label="position error [mm] (log scale)", shrink=0.9)
     fig.suptitle("position error at validation poses", fontsize=12)
+    return png_bytes(fig)
+
+
+def position_map_figure(robot: Robot, covariance: npt.ArrayLike,
+                        poses: npt.ArrayLike | None = None, step: float | None = None,
+                        title: str | None = None) -> bytes:
+    """Figure 4: pmcalib.design.position_map() as a colour map, with the calibration poses."""
+    from pmcalib.design import position_map
+
+    mech = robot.mechanism
+    if len(mech.pose) != 2:
+        raise InputError("the position map is drawn for planar mechanisms only")
+    plt = pyplot()
+    x, sd = position_map(robot, covariance, step)
+    xs, ys = np.unique(x[:, 0]), np.unique(x[:, 1])
+    img = sd.reshape(len(xs), len(ys)).T
+    fig, ax = plt.subplots(figsize=(6, 5))
+    mesh = ax.pcolormesh(xs, ys, img, shading="nearest", cmap="viridis")
+    fig.colorbar(mesh, ax=ax, label=f"position standard error ({mech.units[mech.pose[0]]})")
+    if poses is not None:
+        pts = np.asarray(poses)
+        ax.plot(pts[:, 0], pts[:, 1], "o", ms=2.5, mfc="white", mec="black", mew=0.3,
+                label="calibration poses")
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel(_label(robot, mech.pose[0]))
+    ax.set_ylabel(_label(robot, mech.pose[1]))
+    ax.set_aspect("equal")
+    ax.set_title(title or "predicted end-effector position standard error")
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def study_figure(results: Sequence[StudyResult]) -> bytes:
+    """The Monte Carlo study: RMSE over the Cramér–Rao bound and 95% coverage per
+    parameter, one bar per study."""
+    plt = pyplot()
+    names = results[0].robot.mechanism.params
+    pos = np.arange(len(names))
+    width = 0.8 / len(results)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for i, res in enumerate(results):
+        label = f"{res.formulation}" + (f", {res.loss}" if res.loss != "linear" else "")
+        ax1.bar(pos + (i - (len(results) - 1) / 2) * width, res.ratio, width, label=label)
+        ax2.bar(pos + (i - (len(results) - 1) / 2) * width, 100 * res.coverage, width)
+    ax1.axhline(1.0, color="k", lw=0.8)
+    ax1.set_ylabel("RMSE / Cramér–Rao std")
+    ax1.legend(fontsize=8)
+    ax2.axhspan(92, 98, color="0.9", zorder=0)
+    ax2.axhline(95, color="k", lw=0.8)
+    ax2.set_ylim(80, 100)
+    ax2.set_ylabel("95% interval coverage (%)")
+    ax2.set_xticks(pos, names)
+    res = results[0]
+    fig.suptitle(f"{res.robot.name}: {res.trials} trials, {res.n_poses} poses, "
+                 f"σ = {res.noise_std:g} mm")
+    fig.tight_layout()
     return png_bytes(fig)

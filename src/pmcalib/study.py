@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,12 +22,9 @@ from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, LOSSES, calib
 from pmcalib.errors import CalibrationError, InputError
 from pmcalib.io import OutputFolder, named_values, read_table
 from pmcalib.robot import Robot, default_robot, load_robot
-from pmcalib.selection import select_uniform
+from pmcalib.selection import DEFAULT_BUDGET, select_uniform
 from pmcalib.simulation import simulate
 from pmcalib.stats import Z95, cramer_rao
-
-#: Point budget of the seed's uniform grid (pmcalib.selection.select_uniform).
-DEFAULT_BUDGET = 250
 
 Array = npt.NDArray[np.float64]
 
@@ -182,35 +179,6 @@ def run_study(
                        np.array(estimates), np.array(errors_reported), crb)
 
 
-def figure(results: Sequence[StudyResult]) -> bytes:
-    """PNG: RMSE over the Cramér–Rao bound and 95% coverage per parameter, one bar per
-    study."""
-    from pmcalib.figures import png_bytes, pyplot
-
-    plt = pyplot()
-    names = results[0].robot.mechanism.params
-    pos = np.arange(len(names))
-    width = 0.8 / len(results)
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for i, res in enumerate(results):
-        label = f"{res.formulation}" + (f", {res.loss}" if res.loss != "linear" else "")
-        ax1.bar(pos + (i - (len(results) - 1) / 2) * width, res.ratio, width, label=label)
-        ax2.bar(pos + (i - (len(results) - 1) / 2) * width, 100 * res.coverage, width)
-    ax1.axhline(1.0, color="k", lw=0.8)
-    ax1.set_ylabel("RMSE / Cramér–Rao std")
-    ax1.legend(fontsize=8)
-    ax2.axhspan(92, 98, color="0.9", zorder=0)
-    ax2.axhline(95, color="k", lw=0.8)
-    ax2.set_ylim(80, 100)
-    ax2.set_ylabel("95% interval coverage (%)")
-    ax2.set_xticks(pos, names)
-    res = results[0]
-    fig.suptitle(f"{res.robot.name}: {res.trials} trials, {res.n_poses} poses, "
-                 f"σ = {res.noise_std:g} mm")
-    fig.tight_layout()
-    return png_bytes(fig)
-
-
 # --- Command line --------------------------------------------------------------------
 
 
@@ -231,6 +199,8 @@ def _joint_noise(text: str | None, robot: Robot) -> Array | None:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
+    from pmcalib.figures import study_figure
+
     robot = load_robot(args.robot) if args.robot else default_robot()
     formulations = args.formulation.split(",")
     for f in formulations:
@@ -257,7 +227,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.out:
         out = OutputFolder(args.out)
         out.add("study.json", json.dumps([r.as_dict() for r in results], indent=2) + "\n")
-        out.add("study.png", figure(results))
+        out.add("study.png", study_figure(results))
         out.commit()
         print(f"\nwrote {out.folder / 'study.json'} and {out.folder / 'study.png'}")
     return 0
