@@ -341,7 +341,8 @@ def test_run_with_d_optimal_poses(tmp_path):
     assert sel["tolerance"] == [1.0, 0.02] and doc["n_poses"] == 30
     assert doc["validation"]["after"]["rms"] < 0.1 * doc["validation"]["before"]["rms"]
     assert "**D-optimal**: the 30 poses" in (out / "report.md").read_text()
-    assert "30 d-optimal poses" in (out / "points.csv").read_text()
+    points = (out / "points.csv").read_text()  # the same words as `pmcalib select` writes
+    assert "# d-optimal calibration points" in points and "# 30 poses maximising" in points
     # the strategy picks a budget of poses, not a grid step
     assert main(["run", "--out", str(tmp_path / "o2"), "--strategy", "d-optimal",
                  "--step", "10"]) == 2

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import pmcalib
-from pmcalib import design
-from pmcalib.selection import select_uniform
+from pmcalib import design, exchange
+from pmcalib.selection import DEFAULT_MARGIN, lattice_rule, select_uniform
+from pmcalib.stats import symmetric_inverse
 
 
 @pytest.fixture(scope="module")
@@ -32,10 +33,46 @@ def test_gain_is_the_determinant_ratio():
     rng = np.random.default_rng(0)
     blocks = rng.normal(size=(6, 2, 4))
     info = np.einsum("nip,niq->pq", blocks, blocks)
-    g = design._gain(blocks, np.linalg.inv(info))
+    g = exchange._gain(blocks, np.linalg.inv(info))
     for i in range(6):
         new = info + blocks[i].T @ blocks[i]
         assert g[i] == pytest.approx(np.linalg.det(new) / np.linalg.det(info), rel=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def _plain_d_optimal(blocks, budget, distinct=True):
+    """Greedy start and Fedorov exchange evaluating every gain at every step: what
+    d_optimal must give."""
+    n, k, p = blocks.shape
+    ridge = 1e-8 * np.trace(np.einsum("nip,niq->pq", blocks, blocks)) / n / p * np.eye(p)
+    count = np.zeros(n, np.int64)
+    info = ridge.copy()
+    for _ in range(budget):
+        g = exchange._gain(blocks, symmetric_inverse(info))
+        if distinct:
+            g[count > 0] = -np.inf
+        best = int(np.argmax(g))
+        count[best] += 1
+        info += blocks[best].T @ blocks[best]
+    info -= ridge
+    for _ in range(50):
+        info, swapped = exchange._exchange_pass(
+            blocks, info, count, ridge, lambda minv: exchange._gain(blocks, minv), distinct)
+        if not swapped:
+            break
+    return np.repeat(np.arange(n), count)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_d_optimal_gives_what_evaluating_every_gain_gives(seed):
+    """The bounds only skip candidates that cannot win: the same poses as the plain
+    exchange, with one to three equations per pose, distinct or not."""
+    rng = np.random.default_rng(seed)
+    k = 1 + seed % 3
+    blocks = rng.normal(size=(600, k, 6)) * rng.uniform(0.2, 2.0, size=(600, 1, 1))
+    for budget, distinct in ((12, True), (40, True), (15, False)):
+        np.testing.assert_array_equal(design.d_optimal(blocks, budget, distinct=distinct),
+                                      _plain_d_optimal(blocks, budget, distinct))
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -66,16 +103,42 @@ def test_bad_budgets_are_named():
 
 def test_candidates_are_usable(robot, coarse):
     mech = robot.mechanism
-    assert len(coarse) > 1000 and np.all(coarse.margin > design.MIN_MARGIN)
+    assert len(coarse) > 1000 and np.all(coarse.margin > DEFAULT_MARGIN)
     x = mech.forward_kinematics(robot.nominal, coarse.joints, robot.assembly_arg)
     np.testing.assert_allclose(x, coarse.poses, atol=1e-8)
 
 
 def test_uniform_is_the_finest_grid_within_budget(robot):
-    q, x, step = design.uniform(robot, 20)
-    assert 15 <= len(q) <= 20
-    q2, _, _ = design.uniform(robot, 250)
-    assert 240 <= len(q2) <= 250
+    assert 15 <= len(select_uniform(robot, budget=20)) <= 20
+    assert 240 <= len(select_uniform(robot, budget=250)) <= 250
+
+
+def test_the_grid_rule_takes_the_most_poses_near_the_smallest_step_within_budget():
+    """A count that falls with the step but not monotonically: bisection finds where
+    it first fits the budget, the look-ahead a step further up that fits more; a
+    count asked only up to a floor may stop there, with the same answer."""
+    counts = {k: 1000 // k for k in range(1, 1000)}  # 10 poses from step 91 to 100
+    assert lattice_rule(lambda k, floor: counts[k], 10, 1, 300) == 91
+    counts[91] = 8  # a dip where the budget is first met: step 92 fits more
+    assert lattice_rule(lambda k, floor: counts[k], 10, 1, 300) == 92
+    asked = []
+
+    def lazy(k, floor):  # the floor itself once the count is known not to be over it
+        asked.append(floor)
+        return counts[k] if counts[k] > floor else floor
+
+    assert lattice_rule(lazy, 10, 1, 300) == 92 and -1 in asked
+
+
+def test_the_guard_stops_counting_at_a_floor_and_its_order_never_changes_the_answer(robot):
+    q = design.candidates(robot, step=4.0, tolerance=0.0).joints
+    guard = design.Guard(robot)
+    keep, n = guard.passes(q)
+    assert 0 < n < len(q) and keep.sum() == n
+    again, m = guard.passes(q)  # the refused corners now go first
+    np.testing.assert_array_equal(again, keep)
+    stopped, alive = design.Guard(robot).passes(q, stop_at=n + 5)
+    assert stopped is None and n <= alive <= n + 5
 
 
 @pytest.mark.parametrize("budget", [20, 250])
@@ -111,25 +174,28 @@ def test_candidates_tolerate_parameter_error(robot, coarse):
 
 
 def test_select_returns_the_budget(robot):
-    q, x = design.select(robot, 12, "d-optimal", step=5.0)
-    assert q.shape == (12, 2) and x.shape == (12, 2)
-    q, x = design.select(robot, 30, "uniform")
-    assert len(q) <= 30
+    chosen = design.select(robot, 12, "d-optimal", step=5.0)
+    assert chosen.joints.shape == (12, 2) and chosen.poses.shape == (12, 2)
+    assert chosen.distinct == 12 and len(chosen.candidates) > 12
+    np.testing.assert_array_equal(chosen.poses, chosen.candidates.poses[chosen.indices])
+    assert chosen.position_floor(0.05) is None  # only g-optimal certifies a bound
+    uniform = design.select(robot, 30, "uniform")
+    assert len(uniform) <= 30 and uniform.selection.budget == 30
     with pytest.raises(pmcalib.InputError, match="unknown strategy"):
         design.select(robot, 12, "random")
 
 
-def test_position_map_covers_the_usable_workspace(robot, tmp_path):
+def test_position_map_covers_the_usable_workspace(robot):
+    from pmcalib.figures import position_map_figure
     from pmcalib.stats import cramer_rao
 
-    q, x, _ = design.uniform(robot, 60)
-    cov = cramer_rao(robot.mechanism, robot.nominal, q, x, 0.05)
+    sel = select_uniform(robot, budget=60)
+    cov = cramer_rao(robot.mechanism, robot.nominal, sel.joints, sel.poses, 0.05)
     poses, sd = design.position_map(robot, cov, step=5.0)
     usable = np.isfinite(sd)
     assert usable.sum() > 100 and np.all(sd[usable] > 0)
     assert np.nanmax(sd) < 1.0  # kept away from singularities, where it is unbounded
-    design.figure_position_map(robot, cov, tmp_path / "map.png", poses=x, step=5.0)
-    assert (tmp_path / "map.png").read_bytes()[:4] == b"\x89PNG"
+    assert position_map_figure(robot, cov, poses=sel.poses, step=5.0)[:4] == b"\x89PNG"
 
 
 def test_select_command_d_optimal(tmp_path, capsys):
@@ -183,7 +249,7 @@ def test_select_tolerance_sets_the_guard(tmp_path, capsys):
 @pytest.mark.parametrize("name", pmcalib.builtin_robots())
 def test_d_optimal_on_every_builtin_robot(name):
     robot = pmcalib.load_robot(name)
-    q, x = design.select(robot, 15, "d-optimal", step=design.grid_step(robot, 0.04))
+    q = design.select(robot, 15, "d-optimal", step=design.grid_step(robot, 0.04)).joints
     assert q.shape == (15, len(robot.mechanism.joints))
     assert len(pmcalib.simulate(robot, q, noise_std=0.0)) == 15  # the true robot reaches all
 
@@ -203,13 +269,13 @@ def test_linear_gain_is_the_change_of_the_criterion(k):
     m = 3 * np.eye(4) + np.cov(rng.normal(size=(4, 10)))
     a = np.cov(rng.normal(size=(4, 9)))
     minv = np.linalg.inv(m)
-    gain = design._linear_gain(blocks, minv, minv @ a @ minv)
+    gain = exchange._linear_gain(blocks, minv, minv @ a @ minv)
     for i in range(7):
         assert gain[i] == pytest.approx(
             np.trace(a @ minv) - np.trace(a @ np.linalg.inv(m + blocks[i].T @ blocks[i])))
     big = m + blocks[0].T @ blocks[0]
     bi = np.linalg.inv(big)
-    assert -design._linear_gain(blocks[:1], bi, bi @ a @ bi, -1.0)[0] == pytest.approx(
+    assert -exchange._linear_gain(blocks[:1], bi, bi @ a @ bi, -1.0)[0] == pytest.approx(
         np.trace(a @ bi) - np.trace(a @ minv))
 
 
@@ -248,8 +314,15 @@ def test_g_optimal_poses_beat_d_optimal_over_the_usable_workspace(robot, coarse)
 
 
 @pytest.fixture(scope="module")
-def guarded20(robot):
-    return design.uniform_guarded(robot, 20)
+def fine(robot):
+    """The guarded candidates of the default 0.5 mm grid: the README's guarded region."""
+    cand = design.candidates(robot)
+    return cand, design.information_blocks(robot, cand.joints, cand.poses)
+
+
+@pytest.fixture(scope="module")
+def guarded20(robot, fine):
+    return design.uniform_guarded(robot, 20, pool=fine[0])
 
 
 def test_three_fold_against_the_seed_grid_at_20_poses_is_out_of_reach(robot, coarse):
@@ -264,7 +337,7 @@ def test_three_fold_against_the_seed_grid_at_20_poses_is_out_of_reach(robot, coa
     assert a.worst_position_std < 3 * sigma * np.sqrt(p / k)
     usable = design.workspace(robot, step=2.5)
     blocks = design.information_blocks(robot, coarse.joints, coarse.poses)
-    approx = design.minimax_design(
+    approx = exchange.minimax_design(
         blocks, design.position_jacobians(robot, usable.joints, usable.poses), iterations=800)
     a = design.predict(robot, uni.joints, uni.poses, usable, pose_std=sigma)
     assert a.worst_position_std < 3 * sigma * np.sqrt(approx.lower / k)
@@ -272,7 +345,7 @@ def test_three_fold_against_the_seed_grid_at_20_poses_is_out_of_reach(robot, coa
 
 def test_uniform_guarded_is_the_grid_rule_on_the_candidates(robot, guarded20):
     u = guarded20
-    assert 15 <= len(u) <= 20 and np.all(u.margin > design.MIN_MARGIN)
+    assert 15 <= len(u) <= 20 and np.all(u.margin > DEFAULT_MARGIN)
     assert len(pmcalib.simulate(robot, u.joints, noise_std=0.0)) == len(u)
     step = round(float(np.min(np.diff(np.unique(u.poses[:, 0])))), 2)  # the lattice step
     assert len(design.candidates(robot, step=step)) == len(u)
@@ -281,18 +354,14 @@ def test_uniform_guarded_is_the_grid_rule_on_the_candidates(robot, guarded20):
 def test_select_g_optimal(robot, tmp_path):
     from pmcalib.cli import main
 
-    q, x = design.select(robot, 12, "g-optimal", step=5.0,
-                         targets=design.workspace(robot, step=5.0))
+    chosen = design.select(robot, 12, "g-optimal", step=5.0,
+                           targets=design.workspace(robot, step=5.0))
+    q = chosen.joints
     assert q.shape == (12, 2) and len(pmcalib.simulate(robot, q, noise_std=0.0)) == 12
+    assert 0 < chosen.position_floor(0.05) < design.predict(
+        robot, q, chosen.poses, chosen.targets, pose_std=0.05).worst_position_std
     assert main(["select", "--robot", "prrr", "--out", str(tmp_path / "p.csv"),
                  "--strategy", "g-optimal", "--step", "10"]) == 2
-
-
-@pytest.fixture(scope="module")
-def fine(robot):
-    """The guarded candidates of the default 0.5 mm grid: the README's guarded region."""
-    cand = design.candidates(robot)
-    return cand, design.information_blocks(robot, cand.joints, cand.poses)
 
 
 @pytest.mark.parametrize("budget", [20, 250])
@@ -306,7 +375,7 @@ def test_three_fold_over_the_guarded_region(robot, fine, budget):
     idx = design.d_optimal(blocks, budget)
     assert len(pmcalib.simulate(robot, cand.joints[idx], noise_std=0.0)) == budget
     b = design.predict(robot, cand.joints[idx], cand.poses[idx], cand, pose_std=sigma)
-    ug = design.uniform_guarded(robot, budget)
+    ug = design.uniform_guarded(robot, budget, pool=cand)
     a = design.predict(robot, ug.joints, ug.poses, cand, pose_std=sigma)
     assert a.worst_position_std >= 3 * b.worst_position_std
     assert b.worst_position_std >= sigma * np.sqrt(p / budget) * (1 - 1e-9)

@@ -104,83 +104,68 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_select(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import points_csv
+    from pmcalib.experiment import points_csv, uniform_description
 
     robot = load_robot(args.robot)
     io.refuse_overwrite(args.out, args.robot)
-    if args.strategy in ("d-optimal", "g-optimal"):
-        return _select_d_optimal(robot, args)
+    if args.strategy != "uniform":
+        return _select_optimal(robot, args)
     sel = select_uniform(robot, budget=None if args.step else args.budget, step=args.step,
                          min_margin=args.margin)
-    io.atomic_write(args.out, points_csv(robot, sel))
+    io.atomic_write(args.out, points_csv(robot, sel.joints, sel.poses,
+                                         uniform_description(sel)))
     how = "given" if args.step else f"largest count not over the budget {args.budget}"
     print(f"{len(sel)} calibration poses at grid step {sel.step:g} mm ({how}; "
           f"{sel.grid_size} grid poses) -> {args.out}")
     return 0
 
 
-def _select_d_optimal(robot: Robot, args: argparse.Namespace) -> int:
+def _select_optimal(robot: Robot, args: argparse.Namespace) -> int:
+    """select --strategy d-optimal|g-optimal: the poses (design.select), then their
+    predicted accuracy beside the seed's grid and the guarded grid (design.compare)."""
     from pmcalib import design
-    strategy = args.strategy
+    from pmcalib.experiment import optimal_description, points_csv
+
+    strategy, budget = args.strategy, args.budget
     if args.step:
         raise InputError(f"--strategy {strategy} picks --budget poses; --step is for uniform")
-    mech = robot.mechanism
-    budget = args.budget
     tol = tolerance_option(robot, args.tolerance)
     cand = design.candidates(robot, margin=args.margin, tolerance=tol)
     if len(cand) == 0:
         raise InputError(f"{robot.source}: no usable pose in the [workspace]")
-    blocks = design.information_blocks(robot, cand.joints, cand.poses,
-                                       formulation=args.formulation)
     usable = design.workspace(robot, margin=args.margin)
-    print(f"choosing {budget} {strategy} poses from {len(cand)} candidates (this takes a "
-          "few seconds) …", file=sys.stderr, flush=True)
-    if strategy == "d-optimal":
-        idx = design.d_optimal(blocks, budget, distinct=not args.replicates)
-        what = f"maximising det(JᵀJ) of the {args.formulation} formulation"
-    else:
-        g = design.position_jacobians(robot, usable.joints, usable.poses)
-        idx, approx = design.g_optimal(blocks, g, budget, distinct=not args.replicates)
-        what = (f"minimising the worst predicted position variance over {len(usable)} "
-                f"usable workspace poses ({args.formulation} formulation)")
-    q, x = cand.joints[idx], cand.poses[idx]
-    comments = [f"{strategy} calibration points for {robot.name} ({mech.name})",
-                f"{budget} poses {what} at the nominal parameters, from {len(cand)} usable "
-                f"poses of a fine grid (singularity margin > {args.margin:g}, "
-                f"{design.guard_text(robot, tol)}); {len(np.unique(idx))} distinct",
-                "joints from the analytic inverse kinematics at the nominal parameters"]
-    io.atomic_write(args.out, io.format_csv(mech.joints + mech.pose, np.hstack([q, x]),
-                                            comments))
-    print(f"{budget} {strategy} calibration poses ({len(np.unique(idx))} distinct) from "
+    print(f"choosing {budget} {strategy} poses from {len(cand)} candidates"
+          + (" (this takes a while)" if strategy == "g-optimal" else "") + " …",
+          file=sys.stderr, flush=True)
+    chosen = design.select(robot, budget, strategy, formulation=args.formulation,
+                           distinct=not args.replicates, margin=args.margin, tolerance=tol,
+                           targets=usable, pool=cand)
+    io.atomic_write(args.out, points_csv(robot, chosen.joints, chosen.poses,
+                                         optimal_description(robot, chosen, args.margin, tol),
+                                         strategy))
+    print(f"{budget} {strategy} calibration poses ({chosen.distinct} distinct) from "
           f"{len(cand)} candidates -> {args.out}")
     # predicted accuracy against the seed's grid at the same budget, and against the
     # same grid rule on the guarded region (README: the workspace of the comparison)
     sigma = robot.noise_std if robot.noise_std > 0 else 1.0
     uni = select_uniform(robot, budget=budget, min_margin=args.margin)
-    ug = design.uniform_guarded(robot, budget, margin=args.margin, tolerance=tol)
-    designs = [(uni.joints, uni.poses), (ug.joints, ug.poses), (q, x)]
-    rows = []
+    ug = design.uniform_guarded(robot, budget, margin=args.margin, tolerance=tol, pool=cand)
     region = "guarded region" if any(design.tolerance_pair(robot, tol)) else "candidates"
-    for label, ws in ((region, cand), ("usable workspace", usable)):
-        preds = [design.predict(robot, qq, xx, ws, formulation=args.formulation,
-                                pose_std=sigma) for qq, xx in designs]
-        if not rows:
-            rows = [[n, mech.units[n]] + [f"{d.parameter_std[i]:.3g}" for d in preds]
-                    for i, n in enumerate(mech.params)]
-        unit = mech.units[mech.pose[0]]
-        rows.append([f"position, worst ({label})", unit]
-                    + [f"{d.worst_position_std:.3g}" for d in preds])
-        rows.append([f"position, RMS ({label})", unit]
-                    + [f"{d.mean_position_std:.3g}" for d in preds])
+    reports = design.compare(
+        robot, {"uniform": (uni.joints, uni.poses), "uniform, guarded": (ug.joints, ug.poses),
+                strategy: (chosen.joints, chosen.poses)},
+        {region: cand, "usable workspace": usable}, formulation=args.formulation,
+        pose_std=sigma)
     print(f"\npredicted standard errors at σ = {sigma:g} (uniform grid: {len(uni)} poses, "
           f"step {uni.step:g}; the same rule on the guarded region: {len(ug)} poses; "
           f"position over the {len(cand)} guarded candidate poses and over the "
           f"{len(usable)} usable workspace poses)")
-    print(report.text_table(["", "unit", "uniform", "uniform, guarded", strategy], rows))
-    if strategy == "g-optimal":
+    print(report.text_table(*report.comparison_table(robot, reports)))
+    floor = chosen.position_floor(sigma)
+    if floor is not None:
         print(f"no {budget} candidate poses can give a worst position standard error over "
-              f"the usable workspace below {sigma * np.sqrt(approx.lower / budget):.3g} "
-              f"{mech.units[mech.pose[0]]} (minimax bound)")
+              f"the usable workspace below {floor:.3g} {report.position_unit(robot)} "
+              "(minimax bound)")
     return 0
 
 
@@ -244,12 +229,7 @@ def read_measurements(robot: Robot, path: str) -> io.Table:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import (
-        REPORT_FIGURES,
-        calibration_report,
-        final_std_errors,
-        result_document,
-    )
+    from pmcalib.experiment import REPORT_FIGURES, calibration_report, final_std_errors
     from pmcalib.validation import noise_floor, validate_measured
 
     robot = load_robot(args.robot)
@@ -273,27 +253,28 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise InputError(f"{args.measurements}: line(s) {lines}"
                          f"{' …' if len(exc.rows) > 10 else ''}: {exc.detail}") from None
     std = final_std_errors(result)
-    doc = result_document(robot, result, std, measurements=str(args.measurements))
+    pose_std = None
     if "pose_std" in options:  # the noise it was told, per coordinate (validate uses it)
         given = options["pose_std"]
-        doc["pose_std"] = {n: float(given.get(n, 0.0) if isinstance(given, dict) else given)
-                           for n in mech.pose}
-    if len(result.outliers):
-        doc["outlier_lines"] = [int(table.lines[i]) for i in result.outliers]
+        pose_std = {n: float(given.get(n, 0.0) if isinstance(given, dict) else given)
+                    for n in mech.pose}
+    outlier_lines = [int(table.lines[i]) for i in result.outliers]
     validation, floor = None, None
     if held is not None:
         validation = validate_measured(robot, result.values, held.stack(mech.joints),
                                        held.stack(mech.pose))
-        floor = noise_floor(robot, doc)
-        doc["validation"] = {**validation.as_dict(), "held_out": str(args.held_out)}
-        if floor is not None:
-            doc["validation"]["noise_floor_rms"] = floor[0]
+        floor = noise_floor(robot, {"pose_std": pose_std, "sigma": result.sigma,
+                                    "sigma_given": result.sigma_given})
+    doc = report.result_document(
+        robot, result, std_errors=std, measurements=str(args.measurements),
+        pose_std=pose_std, outlier_lines=outlier_lines, validation=validation,
+        held_out=args.held_out, noise_floor=None if floor is None else floor[0])
     report_files = None
     if args.report:  # everything is drawn before anything is written
         report_files = calibration_report(
             robot, result, std, q, x, measurements=str(args.measurements),
             result_file=str(args.out), validation=validation, held_out=args.held_out,
-            floor=floor, outlier_lines=doc.get("outlier_lines", []))
+            floor=floor, outlier_lines=outlier_lines)
     io.atomic_write(args.out, io.format_json(doc))
     _print_calibration(robot, result, std)
     _print_uncertainty(result, table)

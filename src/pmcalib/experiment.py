@@ -8,7 +8,7 @@ import numpy as np
 
 from pmcalib import figures, io, report
 from pmcalib.calibration import CalibrationResult, calibrate
-from pmcalib.design import grid_step, guard_text, tolerance_pair
+from pmcalib.design import Design, grid_step, guard_text, select, tolerance_pair
 from pmcalib.errors import InputError
 from pmcalib.robot import Robot
 from pmcalib.selection import (
@@ -41,9 +41,8 @@ def _figures(robot: Robot, result: CalibrationResult, joints, poses, measured, s
         out["error_map"] = figures.error_map_figure(robot, validation.poses,
                                                     validation.before, validation.after)
     if len(robot.mechanism.pose) == 2 and result.covariance is not None:
-        from pmcalib.design import figure_position_map
-
-        out["position_std"] = figure_position_map(robot, result.covariance, poses=measured)
+        out["position_std"] = figures.position_map_figure(robot, result.covariance,
+                                                          poses=measured)
     return out
 
 
@@ -86,16 +85,35 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
     return out
 
 
-def points_csv(robot: Robot, sel: Selection, strategy: str = "uniform") -> str:
+def points_csv(robot: Robot, joints, poses, description: str,
+               strategy: str = "uniform") -> str:
+    """points.csv: the joints and poses, with comments on how they were chosen
+    (``description``: uniform_description() or optimal_description())."""
     mech = robot.mechanism
-    where = (f"workspace grid step {sel.step:g} mm, {len(sel)} usable of {sel.grid_size} "
-             f"grid poses" if strategy == "uniform" else
-             f"{len(sel)} {strategy} poses of {sel.grid_size} candidates")
-    comments = [f"calibration points for {robot.name} ({mech.name})",
-                f"{where}, singularity margin > {sel.min_margin:g}",
+    what = "calibration points" if strategy == "uniform" else f"{strategy} calibration points"
+    comments = [f"{what} for {robot.name} ({mech.name})", description,
                 "joints from the analytic inverse kinematics at the nominal parameters"]
-    return io.format_csv(mech.joints + mech.pose, np.hstack([sel.joints, sel.poses]),
-                         comments)
+    return io.format_csv(mech.joints + mech.pose, np.hstack([joints, poses]), comments)
+
+
+def uniform_description(sel: Selection) -> str:
+    """How the seed's grid chose its poses, for points.csv."""
+    return (f"workspace grid step {sel.step:g} mm, {len(sel)} usable of {sel.grid_size} "
+            f"grid poses, singularity margin > {sel.min_margin:g}")
+
+
+def optimal_description(robot: Robot, chosen: Design, margin: float,
+                        tolerance: dict[str, float] | None) -> str:
+    """How an optimal design chose its poses, for points.csv."""
+    if chosen.strategy == "d-optimal":
+        what = f"maximising det(JᵀJ) of the {chosen.formulation} formulation"
+    else:
+        what = (f"minimising the worst predicted position variance over "
+                f"{len(chosen.targets)} usable workspace poses ({chosen.formulation} "
+                "formulation)")
+    return (f"{len(chosen)} poses {what} at the nominal parameters, from "
+            f"{len(chosen.candidates)} usable poses of a fine grid (singularity margin > "
+            f"{margin:g}, {guard_text(robot, tolerance)}); {chosen.distinct} distinct")
 
 
 def measurements_csv(robot: Robot, meas: Measurements, note: str) -> str:
@@ -124,19 +142,17 @@ def selection_text(sel: Selection, strategy: str = "uniform", guard: str = "") -
 
 
 def _optimal_selection(robot: Robot, uniform: Selection, strategy: str, budget: int | None,
-                       margin: float, tolerance, formulation) -> Selection:
-    """The ``budget`` optimal poses as a Selection (step: the uniform grid's, which the
-    validation grid is offset from; grid_size: the number of candidates)."""
-    from pmcalib import design
-
+                       margin: float, tolerance, formulation) -> tuple[Selection, Design]:
+    """The ``budget`` optimal poses (design.select) as a Selection (step: the uniform
+    grid's, which the validation grid is offset from; grid_size: the number of
+    candidates), and the Design."""
     if budget is None:
         raise InputError(f"strategy {strategy} picks --budget poses; --step is for uniform")
-    cand = design.candidates(robot, margin=margin, tolerance=tolerance)
     options = {} if formulation is None else {"formulation": formulation}
-    q, x = design.select(robot, budget, strategy, margin=margin, tolerance=tolerance,
-                         pool=cand, **options)
-    return Selection(uniform.step, x, q, singularity_margin(robot, q, x), len(cand), budget,
-                     margin)
+    chosen = select(robot, budget, strategy, margin=margin, tolerance=tolerance, **options)
+    q, x = chosen.joints, chosen.poses
+    return Selection(uniform.step, x, q, singularity_margin(robot, q, x),
+                     len(chosen.candidates), budget, margin), chosen
 
 
 @dataclass
@@ -148,19 +164,6 @@ class RunOutcome:
     validation: Validation | None
     std_errors: dict[str, float]
     files: list = field(default_factory=list)
-
-
-def result_document(robot: Robot, result: CalibrationResult, std_errors: dict[str, float],
-                    **extra) -> dict:
-    """result.json: DESIGN.md's fields plus what helps."""
-    doc = result.as_dict()
-    doc.setdefault("std_errors", std_errors)
-    doc["robot"] = {"name": robot.name, "source": robot.source}
-    if robot.true is not None:
-        doc["true"] = robot.by_name(robot.true)
-        doc["errors"] = robot.by_name(result.values - robot.true)
-    doc.update(extra)
-    return doc
 
 
 def final_std_errors(result: CalibrationResult) -> dict[str, float]:
@@ -184,10 +187,12 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     folder = io.OutputFolder(out)
     sel = select_uniform(robot, budget=budget, step=step, min_margin=margin)
     if strategy != "uniform":
-        sel = _optimal_selection(robot, sel, strategy, budget, margin, tolerance,
-                                 formulation)
+        sel, chosen = _optimal_selection(robot, sel, strategy, budget, margin, tolerance,
+                                         formulation)
+        description = optimal_description(robot, chosen, margin, tolerance)
         log(f"selected {len(sel)} {strategy} calibration poses")
     else:
+        description = uniform_description(sel)
         log(f"selected {len(sel)} calibration poses (grid step {sel.step:g} mm, "
             f"{sel.grid_size} grid poses)")
     meas = simulate(robot, sel.joints, noise_std=noise_std, seed=seed)
@@ -209,17 +214,17 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     for key, data in pngs.items():
         folder.add(REPORT_FIGURES[key], data)
     pngs = {key: REPORT_FIGURES[key] for key in pngs}
-    folder.add("points.csv", points_csv(robot, sel, strategy))
+    folder.add("points.csv", points_csv(robot, sel.joints, sel.poses, description, strategy))
     folder.add("measurements.csv", measurements_csv(robot, meas, note))
-    doc = result_document(
-        robot, result, std,
+    doc = report.result_document(
+        robot, result, std_errors=std,
         selection={"strategy": strategy, "step": sel.step, "n_points": len(sel),
                    "grid_size": sel.grid_size, "budget": sel.budget, "margin": margin,
                    **({} if strategy == "uniform" else {"tolerance": tolerance_pair(
                        robot, tolerance)})},
         measurement={"noise_std": sigma, "seed": seed,
                      "dropped_rows": [int(i) for i in meas.dropped]},
-        validation=val.as_dict(),
+        validation=val,
     )
     folder.add("result.json", io.format_json(doc))
     measurement_text = (f"Measured on the virtual robot's true parameters with noise "

@@ -1,4 +1,5 @@
-"""Text outputs of a run: the terminal tables, result.json's content and report.md."""
+"""Text outputs of a run: the terminal tables, result.json (result_document) and
+report.md."""
 
 from __future__ import annotations
 
@@ -78,6 +79,33 @@ def convergence_rows(result: CalibrationResult) -> list[list[str]]:
              _method(it)] for it in result.history]
     rows.append(["final", f"{result.residual_norm:.4e}", "", ""])
     return rows
+
+
+def position_unit(robot: Robot) -> str:
+    """The unit of the position coordinates of the pose (the first one not an angle)."""
+    mech = robot.mechanism
+    return next((mech.units[n] for n in mech.pose if n not in mech.angles),
+                mech.units[mech.pose[0]])
+
+
+def comparison_table(robot: Robot, reports: dict[str, dict]) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of design.compare()'s {region: {design: DesignReport}}: the
+    predicted standard error of every parameter by design, then the worst and RMS
+    position standard error over each region."""
+    mech = robot.mechanism
+    regions = list(reports)
+    first = reports[regions[0]]
+    designs = list(first)
+    rows = [[n, mech.units[n]] + [f"{first[d].parameter_std[i]:.3g}" for d in designs]
+            for i, n in enumerate(mech.params)]
+    unit = position_unit(robot)
+    for label in regions:
+        by = reports[label]
+        rows.append([f"position, worst ({label})", unit]
+                    + [f"{by[d].worst_position_std:.3g}" for d in designs])
+        rows.append([f"position, RMS ({label})", unit]
+                    + [f"{by[d].mean_position_std:.3g}" for d in designs])
+    return ["", "unit", *designs], rows
 
 
 CONVERGENCE_HEADER = ["iteration k", "‖r(d_k)‖", "‖Δd_k‖", "step"]
@@ -168,6 +196,44 @@ def validation_rows(validation: Validation) -> list[list[str]]:
 
 
 VALIDATION_HEADER = ["position error [mm]", "nominal", "calibrated"]
+
+
+def result_document(robot: Robot, result: CalibrationResult, *,
+                    std_errors: dict[str, float], measurements: str | None = None,
+                    pose_std: dict[str, float] | None = None,
+                    outlier_lines: list[int] | None = None, selection: dict | None = None,
+                    measurement: dict | None = None, validation: Validation | None = None,
+                    held_out: str | None = None,
+                    noise_floor: float | None = None) -> dict:
+    """result.json, built in one place: DESIGN.md's fields (the result's as_dict()),
+    the robot, and, for a virtual robot, the true parameters and the errors; then
+    what the command knows, each under its key when given: the measurements file,
+    the pose noise the calibration was told (validate reads it), the file lines of
+    outlier poses, how the poses were chosen and measured (pmcalib run), and the
+    validation (on the ``held_out`` file, with the ``noise_floor`` RMS)."""
+    doc = result.as_dict()
+    doc.setdefault("std_errors", std_errors)
+    doc["robot"] = {"name": robot.name, "source": robot.source}
+    if robot.true is not None:
+        doc["true"] = robot.by_name(robot.true)
+        doc["errors"] = robot.by_name(result.values - robot.true)
+    if measurements is not None:
+        doc["measurements"] = str(measurements)
+    if selection is not None:
+        doc["selection"] = selection
+    if measurement is not None:
+        doc["measurement"] = measurement
+    if pose_std is not None:
+        doc["pose_std"] = pose_std
+    if outlier_lines:
+        doc["outlier_lines"] = [int(i) for i in outlier_lines]
+    if validation is not None:
+        doc["validation"] = validation.as_dict()
+        if held_out is not None:
+            doc["validation"]["held_out"] = str(held_out)
+        if noise_floor is not None:
+            doc["validation"]["noise_floor_rms"] = noise_floor
+    return doc
 
 
 #: The files `pmcalib run` writes beside its report.
