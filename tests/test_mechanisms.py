@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import re
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +151,59 @@ def test_src_contains_no_mechanism_parameter_names():
         for name in sorted(used & set(params)):
             offenders.append(f"{path.relative_to(SRC)}: {name} (a parameter of {params[name]})")
     assert not offenders, "mechanism-specific names in src/pmcalib:\n" + "\n".join(offenders)
+
+
+def _builtin_names() -> dict[str, str]:
+    """Every name a built-in mechanism declares (parameters, joints, pose coordinates)
+    and the mechanism names, each with what it is.  Single-letter pose coordinates
+    (x, y, z) are every program's names and are left out."""
+    names: dict[str, str] = {}
+    for mech in MECHANISMS:
+        names.setdefault(mech, "a mechanism")
+        module = importlib.import_module(f"pmcalib.generated.{mech}")
+        for kind, group in (("parameter", module.PARAMS), ("joint", module.JOINTS),
+                            ("pose coordinate", module.POSE)):
+            for n in group:
+                if len(n) > 1:
+                    names.setdefault(n, f"a {kind} of {mech}")
+    return names
+
+
+def _string_words(tree: ast.AST) -> set[str]:
+    """The words of every string literal that is not a docstring: help texts, messages."""
+    docs = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+            first = node.body[0] if node.body else None
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                docs.add(id(first.value))
+    words: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) \
+                and id(node) not in docs:
+            words.update(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", node.value))
+    return words
+
+
+def test_src_names_no_joint_pose_coordinate_or_mechanism_of_a_builtin_even_in_help():
+    """Code and every string but docstrings (help texts, messages) are free of the
+    built-in mechanisms' parameters, joints, pose coordinates and names: what a
+    command prints about a mechanism comes from the mechanism."""
+    names = _builtin_names()
+    offenders = []
+    for path in sorted(SRC.rglob("*.py")):
+        if "generated" in path.relative_to(SRC).parts:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        for name in sorted((_code_names(tree) | _string_words(tree)) & set(names)):
+            offenders.append(f"{path.relative_to(SRC)}: {name} ({names[name]})")
+    assert not offenders, "built-in names in src/pmcalib:\n" + "\n".join(offenders)
+
+
+def test_the_help_check_reads_messages_but_not_docstrings():
+    code = ('def f(p):\n    """Uses theta2 and prrr in prose."""\n'
+            '    raise ValueError(f"bad {p}: e.g. d1=0.05,theta2=0.001")\n')
+    assert _string_words(ast.parse(code)) & set(_builtin_names()) == {"d1", "theta2"}
 
 
 def test_the_name_check_catches_a_parameter_in_code_but_not_in_prose():

@@ -134,7 +134,7 @@ def parse_side(text: str) -> ast.expr:
     except SyntaxError as exc:
         hint = ""
         if re.search(r"\d\s*[A-Za-z(]|\)\s*[A-Za-z0-9(]", text):
-            hint = " (write every product with '*', e.g. 2*l22)"
+            hint = " (write every product with '*', e.g. 2*a, not 2a)"
         raise Unreadable(f"cannot parse '{text.strip()}': {exc.msg}{hint}") from None
     except (ValueError, RecursionError, MemoryError):
         raise Unreadable(f"cannot parse '{text.strip()}'") from None
@@ -580,7 +580,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``pmcalib audit`` to the command line."""
     p = subparsers.add_parser(
         "audit", help="check hand-derived formulas against the derivation",
-        description="Check each claim in FILE (f1 = ..., df2/dP2x = ..., one per line, "
+        description="Check each claim in FILE (f1 = ..., df1/dNAME = ..., one per line, "
                     "# comments) against the machine derivation: correct, wrong (with the "
                     "correct expression and a numeric counterexample) or unreadable. "
                     "Exit 0 all correct, 1 some wrong, 2 unreadable file or claim. "

@@ -22,8 +22,8 @@ from pmcalib.calibration import (
     parameter_vector,
 )
 from pmcalib.errors import InputError, PmcalibError, SingularPoseError
-from pmcalib.robot import Robot, builtin_robots, default_robot, load_robot
-from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, select_uniform
+from pmcalib.robot import Robot, builtin_robots, default_robot, default_robot_name, load_robot
+from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, STRATEGIES, select_uniform
 from pmcalib.simulation import simulate
 
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
@@ -323,7 +323,7 @@ def estimator_options(args: argparse.Namespace, robot: Robot) -> dict:
 def pose_std_option(robot: Robot, text: str) -> dict[str, float] | float:
     """--pose-std: one SIGMA for every pose coordinate in mm, or NAME=STD per coordinate.
 
-    A single number is refused when the pose has an angle (rpr3's phi, in rad):
+    A single number is refused when the pose has an angle (in rad):
     millimetres and radians do not weigh alike, so the angle's noise must be named.
     Coordinates left out of NAME=STD are taken as noise-free.
     """
@@ -415,12 +415,13 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Exit codes: 0 success, 1 the data could not be calibrated, 2 bad input.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     robots = ", ".join(builtin_robots())
+    default = default_robot_name()
 
     def robot_arg(p, required: bool) -> None:
         p.add_argument("--robot", required=required, metavar="FILE",
                        help="robot TOML file, or a built-in robot by name "
                             f"({robots})" + ("" if required else
-                                             "; default: the embedded PR-RR robot"))
+                                             f"; default: the built-in robot {default}"))
 
     def estimator_args(p, full: bool = False) -> None:
         p.add_argument("--formulation", choices=FORMULATIONS, default=DEFAULT_FORMULATION,
@@ -436,16 +437,15 @@ def build_parser() -> argparse.ArgumentParser:
                            help="scale of the robust loss (default: estimated robustly)")
             p.add_argument("--pose-std", metavar="SIGMA|NAME=STD[,NAME=STD]",
                            help="pose measurement noise: one number in mm for every "
-                                "coordinate, or per coordinate, e.g. x=0.05,y=0.05,"
-                                "phi=0.001 (needed when the pose has an angle); default: "
+                                "coordinate, or NAME=STD per pose coordinate, in its unit "
+                                "(needed when the pose has an angle, in rad); default: "
                                 "estimated from the residuals")
             p.add_argument("--joint-std", metavar="NAME=STD[,NAME=STD]",
-                           help="joint reading noise, e.g. d1=0.05,theta2=0.001 (needs "
-                                "--pose-std)")
+                           help="joint reading noise, NAME=STD per joint in its unit (mm "
+                                "or rad; needs --pose-std)")
 
     def strategy_args(p) -> None:
-        p.add_argument("--strategy", choices=("uniform", "d-optimal", "g-optimal"),
-                       default="uniform",
+        p.add_argument("--strategy", choices=STRATEGIES, default="uniform",
                        help="uniform: the seed's grid (default); d-optimal: the --budget "
                             "poses of a fine grid that maximise det(JᵀJ) (Fedorov "
                             "exchange); g-optimal: those that minimise the worst predicted "

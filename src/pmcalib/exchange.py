@@ -353,9 +353,9 @@ def minimax_design(blocks: npt.ArrayLike, targets: npt.ArrayLike, *, iterations:
         a = (mu @ gram_g).reshape(p, p)
         b = minv @ a @ minv
         d = gram_j @ b.reshape(-1)
-        phi = float(np.sum(a * minv))
-        lower = max(lower, phi**2 / float(d.max()))
-        xi = xi * np.sqrt(np.clip(d, 0, None) / phi)
+        value = float(np.sum(a * minv))  # φ = tr(A M⁻¹)
+        lower = max(lower, value**2 / float(d.max()))
+        xi = xi * np.sqrt(np.clip(d, 0, None) / value)
         xi /= xi.sum()
     return MinimaxDesign(best_xi, best_mu, best, lower)
 

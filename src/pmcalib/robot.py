@@ -23,6 +23,9 @@ from pmcalib.errors import InputError
 from pmcalib.mechanisms import Mechanism, available, mechanism
 
 BUILTIN_DIR = "robots"
+#: In BUILTIN_DIR: which built-in robot is the default (its key ``default``).  Files
+#: whose name starts with "_" are not robots.
+BUILTIN_INDEX = "_index.toml"
 
 
 @dataclass(frozen=True)
@@ -119,12 +122,21 @@ def _arith(node: ast.AST) -> float:
 def builtin_robots() -> tuple[str, ...]:
     """Names of the robot files shipped inside the package."""
     folder = resources.files("pmcalib").joinpath(BUILTIN_DIR)
-    return tuple(sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml")))
+    return tuple(sorted(p.name[:-5] for p in folder.iterdir()
+                        if p.name.endswith(".toml") and not p.name.startswith("_")))
+
+
+def default_robot_name() -> str:
+    """The built-in robot used when a command is given none (BUILTIN_INDEX)."""
+    text = resources.files("pmcalib").joinpath(BUILTIN_DIR, BUILTIN_INDEX).read_text(
+        encoding="utf-8")
+    return str(tomllib.loads(text)["default"])
 
 
 def default_robot() -> Robot:
-    """The embedded virtual PR-RR robot of DESIGN.md."""
-    return load_robot("prrr")
+    """The default built-in robot (default_robot_name(); DESIGN.md's embedded virtual
+    robot)."""
+    return load_robot(default_robot_name())
 
 
 def load_robot(source: str | Path) -> Robot:

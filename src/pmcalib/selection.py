@@ -72,7 +72,7 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
 
     * the inverse condition number of the normalised ∂f/∂pose is 0 at a
       type-II (forward kinematic) singularity, where the legs stop holding the
-      end effector (for the PR-RR: X, O1 and O2 collinear);
+      end effector (for two legs: the end effector and both elbows collinear);
     * the inverse condition number of the normalised ∂f/∂joints, with each
       joint column scaled by its RMS over the given poses, is 0 at a type-I
       (inverse kinematic) singularity, where two working modes meet.

@@ -21,7 +21,7 @@ import numpy.typing as npt
 from pmcalib.calibration import DEFAULT_FORMULATION, FORMULATIONS, LOSSES, calibrate
 from pmcalib.errors import CalibrationError, InputError
 from pmcalib.io import OutputFolder, named_values, read_table
-from pmcalib.robot import Robot, default_robot, load_robot
+from pmcalib.robot import Robot, default_robot, default_robot_name, load_robot
 from pmcalib.selection import DEFAULT_BUDGET, select_uniform
 from pmcalib.simulation import simulate
 from pmcalib.stats import Z95, cramer_rao
@@ -240,7 +240,8 @@ def register(subparsers) -> None:
         description="Repeat simulate → calibrate on a virtual robot with fresh noise; report "
                     "per parameter bias, RMSE, the Cramér–Rao std, their ratio and the 95% "
                     "interval coverage.")
-    p.add_argument("--robot", help="robot TOML file (default: the embedded PR-RR robot)")
+    p.add_argument("--robot", help="robot TOML file, or a built-in robot by name (default: "
+                                   f"the built-in robot {default_robot_name()})")
     p.add_argument("--trials", type=int, default=100, help="number of trials (default 100)")
     p.add_argument("--formulation", default=DEFAULT_FORMULATION,
                    help=f"one or more of {', '.join(FORMULATIONS)}, comma separated "
@@ -254,7 +255,8 @@ def register(subparsers) -> None:
                         "d-optimal); default: the seed's grid")
     p.add_argument("--noise-std", type=float, help="pose noise in mm (default: the robot's)")
     p.add_argument("--joint-noise", metavar="NAME=STD[,NAME=STD]",
-                   help="joint noise, e.g. d1=0.05,theta2=0.001 (default: the robot's)")
+                   help="joint noise, NAME=STD per joint in its unit (default: the "
+                        "robot's)")
     p.add_argument("--estimate-noise", action="store_true",
                    help="do not tell the calibration the noise; estimate σ from residuals")
     p.add_argument("--seed", type=int, default=0)
