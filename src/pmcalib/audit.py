@@ -249,6 +249,27 @@ class Outcome:
     configurations: set[str] = field(default_factory=set)
 
 
+def _polish(f: Any, jx: Any, pose: list, fixed: dict, x: Sequence[float],
+            steps: int = 3) -> list:
+    """The pose ``x`` (a float solution of f = 0) refined to 30 significant digits.
+
+    This Newton polish stays in SymPy on purpose: a claim is judged at a relative
+    tolerance of 1e-12 (TOLERANCE), and at a valid configuration a formula that
+    differs from the truth by a multiple of a constraint must agree with it, so
+    the constraints must vanish far below that.  A float solution leaves them at
+    the rounding error of their terms, which cancel (squared lengths of 1e4 and
+    more), so a multiple of a constraint could come out near the tolerance.  Each
+    step squares the error: three take a float solution to 30 digits.  The float
+    solution comes from Newton in floats (the derivation's sampler)."""
+    import sympy as sp
+
+    xs = sp.Matrix([sp.Float(float(v), 30) for v in x])
+    for _ in range(steps):
+        at = {**fixed, **dict(zip(pose, xs, strict=True))}
+        xs = (xs - jx.xreplace(at).evalf(30).solve(f.xreplace(at).evalf(30))).evalf(30)
+    return list(xs)
+
+
 class Derivation:
     """One mechanism's derivation (derive/), with what a claim may name."""
 
@@ -284,7 +305,6 @@ class Derivation:
         self.configurations: list[tuple[str, dict, bool]] = []
         letters = iter("ABCDEFGHIJKLMNOPQRSTUVWXYZ")
         ordered = [q.symbol for q in mech.inputs]
-        # the loop is closed to 30 digits: Newton steps on the pose in exact arithmetic
         pose = [q.symbol for q in mech.pose]
         f = sp.Matrix([calculus.expand_steps(c.expr, mech.intermediates)
                        for c in mech.constraints])
@@ -293,15 +313,11 @@ class Derivation:
             p = np.round(sampler.random_params(rng), 3)
             q, x = sampler.poses(p, 2, rng)
             q = np.round(q, 3)
-            x = sampler.refine(p, q, x)
+            x = sampler.refine(p, q, x)  # Newton in floats, at the joints as printed
             for qi, xi in zip(q, x, strict=True):
                 fixed = {s: sp.Float(repr(float(v)), 30) for s, v in
                          zip(ordered, [*p, *qi], strict=False)}
-                xs = sp.Matrix([sp.Float(float(v), 30) for v in xi])
-                for _ in range(3):
-                    at = {**fixed, **dict(zip(pose, xs, strict=True))}
-                    xs = xs - jx.xreplace(at).evalf(30).solve(f.xreplace(at).evalf(30))
-                    xs = xs.evalf(30)
+                xs = _polish(f, jx, pose, fixed, xi)
                 values = {**fixed, **dict(zip(pose, xs, strict=True))}
                 self.configurations.append((next(letters), values, True))
         for _ in range(ARBITRARY):

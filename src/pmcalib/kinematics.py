@@ -242,11 +242,11 @@ def reference_configuration(robot: Robot, params: npt.ArrayLike | None = None,
     if q_ref is None or x_ref is None:
         raise KinematicsError(f"{where} needs both reference_joints and reference_pose for "
                               f"mechanism {mech.name}, which has no closed-form kinematics")
-    x, ok, _ = _newton(mech, p, "q", q_ref[None], np.array(x_ref, dtype=float)[None])
-    if not ok.all():
+    sol = newton(mech, p, "q", q_ref[None], np.array(x_ref, dtype=float)[None])
+    if not sol.ok.all():
         raise KinematicsError(f"{where} reference pose does not close the loop at the "
                               "reference joints")
-    return Configuration(np.array(q_ref, dtype=np.float64), x[0])
+    return Configuration(np.array(q_ref, dtype=np.float64), sol.values[0])
 
 
 # --- Internals ----------------------------------------------------------------------
