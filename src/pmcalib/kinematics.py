@@ -13,8 +13,8 @@ the tangent (−(∂f/∂u)⁻¹ ∂f/∂k dk) and corrected by Newton; a row fa
 reported, when Newton does not converge, when ∂f/∂u is numerically singular,
 when the sign of det ∂f/∂u changes (the path crossed a singularity into
 another branch), or when the corrector jumps far from the prediction.  Failing
-rows are retried with finer steps; what still fails is NaN with a status, never
-a wrong branch.
+rows are retried with finer steps, on the rest of the same path from the last
+point solved; what still fails is NaN with a status, never a wrong branch.
 
 Every solve is vectorised over the N rows (batched k×k solves).  Nothing here
 knows any mechanism: units decide the default step lengths (mm, rad).
@@ -411,26 +411,36 @@ def _continue(mech: Mechanism, p, known: str, k_target, ref: Configuration,
     span = np.abs(k_target - k0) / limit
     base = np.maximum(1, np.ceil(np.nan_to_num(span.max(axis=1, initial=0.0))))
     todo = np.flatnonzero(valid)
-    for attempt in range(RETRIES + 1):
+    k_start = np.tile(k0, (len(todo), 1))
+    u_start = np.tile(u_ref[0], (len(todo), 1))
+    count = base[todo]
+    for _ in range(RETRIES + 1):
         if len(todo) == 0:
             break
-        count = base[todo] * REFINE**attempt
-        u, code = _track(system, k0, u_ref[0], sign_ref[0], k_target[todo], count)
+        u, code, done, k_start, u_start = _track(system, k_start, u_start, sign_ref[0],
+                                                 k_target[todo], count)
         good = code == OK
         values[todo[good]] = u[good]
         status[todo] = code
-        todo = todo[~good]
+        # a failing row is retried from the last point of its path that was solved,
+        # with REFINE times finer steps over the rest of the same path
+        todo, count = todo[~good], (count - done)[~good] * REFINE
+        k_start, u_start = k_start[~good], u_start[~good]
     return Solution(values, status, "newton")
 
 
-def _track(system: _System, k0, u0, sign0, k1, count):
-    """Predictor-corrector from (k0, u0) to each row of k1 in count[i] equal steps."""
+def _track(system: _System, k_start, u_start, sign0, k1, count):
+    """Predictor-corrector from (k_start[i], u_start[i]) to k1[i] in count[i] equal steps.
+
+    Returns the solutions (NaN rows where failed), the status of each row, how many
+    steps it completed, and the last point (k, u) of its path that was solved."""
     n = len(k1)
-    k = np.tile(k0, (n, 1))
-    u = np.tile(u0, (n, 1))
-    dk = (k1 - k0) / count[:, None]
+    k = np.array(k_start, dtype=np.float64)
+    u = np.array(u_start, dtype=np.float64)
+    dk = (k1 - k) / count[:, None]
     code = np.full(n, OK, dtype=np.int8)
     alive = np.ones(n, dtype=bool)
+    done = np.zeros(n, dtype=count.dtype)
     for s in range(1, int(count.max(initial=0)) + 1):
         idx = np.flatnonzero(alive & (count >= s))
         if len(idx) == 0:
@@ -455,7 +465,9 @@ def _track(system: _System, k0, u0, sign0, k1, count):
         code[idx[crossed | jumped]] = BRANCH_CHANGE
         singular = conv & ~crossed & (rcond <= SINGULAR_TOLERANCE)
         code[idx[singular]] = SINGULAR
-        alive[idx[code[idx] != OK]] = False
-        k[idx], u[idx] = k_next, u_new
-    u[~alive] = np.nan
-    return u, code
+        solved = code[idx] == OK
+        alive[idx[~solved]] = False
+        step = idx[solved]
+        k[step], u[step] = k_next[solved], u_new[solved]
+        done[step] += 1
+    return np.where(alive[:, None], u, np.nan), code, done, k, u
