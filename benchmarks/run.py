@@ -16,6 +16,10 @@ in the test suite.
    child process.
 4. `python -m derive --out <tmp>` (what `make generate` runs) from clean, and
    `python -c "import pmcalib"`.
+5. `pmcalib select --robot prrr --strategy d-optimal --budget 250`, end to end in
+   a child process, beside the uniform select; and its exchange (design.d_optimal)
+   beside the plain exchange that evaluates every candidate's gain at every step
+   (pmcalib's algorithm before issue 11, kept here as the reference): the same poses.
 
     python benchmarks/run.py            # everything (a few minutes)
     python benchmarks/run.py --quick    # fewer repeats, N up to 10⁵
@@ -399,6 +403,91 @@ def bench_startup(repeats: int) -> None:
            fmt(t_imp[1]))
 
 
+# --- 5. optimal poses --------------------------------------------------------------------
+
+
+def plain_d_optimal(blocks, budget: int):
+    """The reference: greedy start and Fedorov exchange passes, every candidate's gain
+    det(I + Jᵢ M⁻¹ Jᵢᵀ) evaluated at every step (design.d_optimal before issue 11)."""
+    from pmcalib.exchange import _block_products, _exchange_pass
+    from pmcalib.stats import symmetric_inverse
+
+    def gain(j, minv):
+        n, k, p = j.shape
+        w, v = np.linalg.eigh(minv)
+        y = (j.reshape(n * k, p) @ (v * np.sqrt(np.clip(w, 0, None)))).reshape(n, k, p)
+        if k == 1:
+            return 1.0 + np.einsum("nip,nip->n", y, y)
+        s = _block_products(y, y)
+        if k == 2:
+            return (1 + s[:, 0, 0]) * (1 + s[:, 1, 1]) - s[:, 0, 1] * s[:, 1, 0]
+        return np.linalg.det(np.eye(k) + s)
+
+    j = blocks
+    n, _, p = j.shape
+    ridge = 1e-8 * np.trace(np.einsum("nip,niq->pq", j, j)) / n / p * np.eye(p)
+    count = np.zeros(n, np.int64)
+    info = ridge.copy()
+    for _ in range(budget):
+        g = gain(j, symmetric_inverse(info))
+        g[count > 0] = -np.inf
+        best = int(np.argmax(g))
+        count[best] += 1
+        info += j[best].T @ j[best]
+    info -= ridge
+    for _ in range(50):
+        info, swapped = _exchange_pass(j, info, count, ridge, lambda m: gain(j, m), True)
+        if not swapped:
+            break
+    return np.repeat(np.arange(n), count)
+
+
+def bench_select(repeats: int, budget: int = 250) -> None:
+    import pmcalib
+    from pmcalib import design
+
+    py = sys.executable
+    with tempfile.TemporaryDirectory() as tmp:
+        def select(strategy: str):
+            return lambda: subprocess.run(
+                [py, "-m", "pmcalib", "select", "--robot", "prrr", "--strategy", strategy,
+                 "--budget", str(budget), "--out", str(Path(tmp) / f"{strategy}.csv")],
+                check=True, capture_output=True)
+
+        t = compare({"d-optimal": select("d-optimal"), "uniform": select("uniform")},
+                    repeats, {"d-optimal": 1, "uniform": 1})
+    robot = pmcalib.default_robot()
+    cand = design.candidates(robot)
+    blocks = design.information_blocks(robot, cand.joints, cand.poses)
+    fast = design.d_optimal(blocks, budget)
+    plain = plain_d_optimal(blocks, budget)
+    e = compare({"fast": lambda: design.d_optimal(blocks, budget),
+                 "plain": lambda: plain_d_optimal(blocks, budget)},
+                max(2, repeats // 2), {"fast": 1, "plain": 1})
+
+    def logdet(idx):
+        return float(np.linalg.slogdet(np.einsum("nip,niq->pq", blocks[idx], blocks[idx]))[1])
+
+    name = f"5. select, K = {budget}"
+    row(name, "pmcalib select --strategy d-optimal", str(len(cand)), t["d-optimal"], "1",
+        "end to end, child process")
+    row(name, "pmcalib select --strategy uniform", "", t["uniform"],
+        f"{t['uniform'][1] / t['d-optimal'][1]:.2f}", "the peer: the seed's grid")
+    row(name, "design.d_optimal", str(len(cand)), e["fast"], "1",
+        "bounds: exact gains only where one can win")
+    row(name, "plain exchange, every gain", str(len(cand)), e["plain"],
+        f"{e['plain'][1] / e['fast'][1]:.2f}", "the reference (before issue 11)")
+    print(f"(5) d-optimal select {fmt(t['d-optimal'][1])}, uniform {fmt(t['uniform'][1])}; "
+          f"log det of the information: {logdet(fast):.10f} (plain exchange "
+          f"{logdet(plain):.10f})")
+    target(f"(5) select --strategy d-optimal --budget {budget} under 2 s",
+           t["d-optimal"][1] < 2.0, fmt(t["d-optimal"][1]))
+    target("(5) the same poses as the plain exchange (or a D-criterion at least as good)",
+           np.array_equal(fast, plain) or logdet(fast) >= logdet(plain),
+           "same poses" if np.array_equal(fast, plain) else
+           f"log det {logdet(fast):.6f} vs {logdet(plain):.6f}")
+
+
 # --- the table ----------------------------------------------------------------------------
 
 
@@ -435,6 +524,7 @@ def main() -> int:
     bench_scale([1_000, 10_000, 100_000] + ([] if args.quick else [1_000_000]),
                 max(3, repeats // 2))
     bench_startup(max(5, repeats // 2))
+    bench_select(max(3, repeats // 3))
     print_table()
     return 1 if args.strict and not all(ok for _, ok, _ in TARGETS) else 0
 

@@ -41,23 +41,32 @@ def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float
     return np.stack([m.reshape(-1) for m in mesh], axis=1).astype(np.float64)
 
 
+def within_limits(robot: Robot, joints: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    """Rows of joints that are finite and within the robot's joint limits."""
+    q = np.asarray(joints, dtype=np.float64)
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(q).all(axis=1) & ((q >= lo) & (q <= hi)).all(axis=1)
+
+
 def reachable(robot: Robot, poses: npt.ArrayLike, params: npt.ArrayLike | None = None,
+              joints: npt.ArrayLike | None = None,
               ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
     """Joints by IK in the robot's working modes, and which poses are usable.
 
     A pose is usable when its IK exists, the joints are within the joint limits
     and the forward kinematics in the robot's assembly mode gives the pose back.
+    ``joints``: the IK of ``poses`` at ``params``, if the caller has it.
     """
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     x = np.asarray(poses, dtype=np.float64)
-    q = inverse_kinematics(robot, p, x)
-    ok = np.isfinite(q).all(axis=1)
-    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
-    with np.errstate(invalid="ignore"):
-        ok &= ((q >= lo) & (q <= hi)).all(axis=1)
-        x_fk = forward_kinematics(robot, p, q)
-        scale = 1e-6 * (1.0 + np.abs(x).max(initial=1.0))
-        ok &= (np.abs(x_fk - x) <= scale).all(axis=1)
+    q = inverse_kinematics(robot, p, x) if joints is None else np.asarray(joints, np.float64)
+    ok = within_limits(robot, q)
+    if ok.any():
+        with np.errstate(invalid="ignore"):
+            x_fk = forward_kinematics(robot, p, q[ok])
+            scale = 1e-6 * (1.0 + np.abs(x).max(initial=1.0))
+            ok[ok] = (np.abs(x_fk - x[ok]) <= scale).all(axis=1)
     return q, ok
 
 
@@ -140,10 +149,11 @@ class Selection:
 
 
 def usable(robot: Robot, poses: npt.ArrayLike, min_margin: float = DEFAULT_MARGIN,
-           params: npt.ArrayLike | None = None):
-    """(poses, joints, margin) of the grid poses the robot can use, duplicates dropped."""
+           params: npt.ArrayLike | None = None, joints: npt.ArrayLike | None = None):
+    """(poses, joints, margin) of the grid poses the robot can use, duplicates dropped
+    (``joints``: the IK of ``poses``, if the caller has it)."""
     x = np.asarray(poses, dtype=np.float64)
-    q, ok = reachable(robot, x, params)
+    q, ok = reachable(robot, x, params, joints)
     x, q = x[ok], q[ok]
     margin = singularity_margin(robot, q, x, params)
     keep = margin > min_margin
@@ -211,9 +221,9 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
     if not min_margin >= 0:
         raise InputError(f"singularity margin must be >= 0, got {min_margin}")
 
-    def at(h: float) -> Selection:
-        g = grid(robot, h)
-        x, q, m = usable(robot, g, min_margin)
+    def at(h: float, g=None, q=None) -> Selection:
+        g = grid(robot, h) if g is None else g
+        x, q, m = usable(robot, g, min_margin, joints=q)
         return Selection(h, x, q, m, len(g), budget, min_margin)
 
     if step is not None:
@@ -228,6 +238,18 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
             cache[k] = at(round(k * lattice, 6))
         return cache[k]
 
+    def count(k: int, floor: int) -> int:
+        if k in cache:
+            return len(cache[k])
+        h = round(k * lattice, 6)
+        g = grid(robot, h)
+        q = inverse_kinematics(robot, robot.nominal, g)
+        bound = int(within_limits(robot, q).sum())  # before the FK round trip and margin
+        if bound <= floor:
+            return bound
+        cache[k] = at(h, g, q)
+        return len(cache[k])
+
     k = max(1, round(extent / 20.0 / lattice))
     probe = on(k)
     # finer probes, while the grid stays below MAX_PROBE poses
@@ -239,5 +261,4 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
         raise InputError(f"{robot.source}: no usable pose in the [workspace]: check the "
                          "workspace bounds, joint limits and modes")
     guess = max(1, round(k * (len(probe) / budget) ** (1.0 / dims)))
-    return on(lattice_rule(lambda k, floor: len(on(k)), budget, max(1, guess // 2),
-                           guess * 2))
+    return on(lattice_rule(count, budget, max(1, guess // 2), guess * 2))
