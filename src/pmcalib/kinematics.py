@@ -441,6 +441,7 @@ def _track(system: _System, k_start, u_start, sign0, k1, count):
     code = np.full(n, OK, dtype=np.int8)
     alive = np.ones(n, dtype=bool)
     done = np.zeros(n, dtype=count.dtype)
+    ju = None  # ∂f/∂u at (k, u) of every row, once a step has computed it
     for s in range(1, int(count.max(initial=0)) + 1):
         idx = np.flatnonzero(alive & (count >= s))
         if len(idx) == 0:
@@ -448,7 +449,7 @@ def _track(system: _System, k_start, u_start, sign0, k1, count):
         ki, ui = k[idx], u[idx]
         # predictor: the tangent du = -(∂f/∂u)⁻¹ ∂f/∂k dk
         rhs = -np.einsum("nij,nj->ni", system.jk(ki, ui), dk[idx])
-        du, ok = _solve(system.ju(ki, ui), rhs)
+        du, ok = _solve(system.ju(ki, ui) if ju is None else ju[idx], rhs)
         k_next = np.where(count[idx, None] == s, k1[idx], ki + dk[idx])
         u_pred = ui + np.where(ok[:, None], du, 0.0)
         u_new, conv, sing = _newton(system.mech, system.p, system.known, k_next, u_pred,
@@ -456,7 +457,8 @@ def _track(system: _System, k_start, u_start, sign0, k1, count):
         fail = ~conv
         code[idx[fail & sing]] = SINGULAR
         code[idx[fail & ~sing]] = NO_CONVERGENCE
-        sign, rcond = _health(system.ju(k_next, u_new))
+        ju_new = system.ju(k_next, u_new)
+        sign, rcond = _health(ju_new)
         crossed = conv & (sign != sign0)
         # the corrector may only refine the prediction, not jump to another branch
         size = np.abs(np.where(ok[:, None], du, u_new - ui)).max(axis=1)
@@ -469,5 +471,8 @@ def _track(system: _System, k_start, u_start, sign0, k1, count):
         alive[idx[~solved]] = False
         step = idx[solved]
         k[step], u[step] = k_next[solved], u_new[solved]
+        if ju is None:
+            ju = np.full((n, *ju_new.shape[1:]), np.nan)
+        ju[step] = ju_new[solved]  # the next step's predictor starts here
         done[step] += 1
     return np.where(alive[:, None], u, np.nan), code, done, k, u
