@@ -229,7 +229,8 @@ def read_measurements(robot: Robot, path: str) -> io.Table:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import REPORT_FIGURES, calibration_report, final_std_errors
+    from pmcalib.experiment import calibration_report, final_std_errors
+    from pmcalib.figures import REPORT_FIGURES
     from pmcalib.validation import noise_floor, validate_measured
 
     robot = load_robot(args.robot)

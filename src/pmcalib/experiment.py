@@ -23,28 +23,6 @@ from pmcalib.selection import (
 from pmcalib.simulation import Measurements, simulate
 from pmcalib.validation import Validation, validate_virtual, validation_poses
 
-#: The figures of a report, by what they show.
-REPORT_FIGURES = {"points": "fig1_points.png", "convergence": "fig2_convergence.png",
-                  "error_map": "fig3_error_map.png", "position_std": "fig4_position_std.png"}
-
-
-def _figures(robot: Robot, result: CalibrationResult, joints, poses, measured, step,
-             region, validation: Validation | None) -> dict[str, bytes]:
-    """The report's figures (PNG bytes by REPORT_FIGURES key): the calibration points,
-    the convergence, the error map if there is a validation, and the predicted
-    position standard error over a planar workspace."""
-    norms = [it.residual_norm for it in result.history] + [result.residual_norm]
-    steps = [it.step_norm for it in result.history]
-    out = {"points": figures.points_figure(robot, joints, poses, step, region),
-           "convergence": figures.convergence_figure(norms, steps)}
-    if validation is not None:
-        out["error_map"] = figures.error_map_figure(robot, validation.poses,
-                                                    validation.before, validation.after)
-    if len(robot.mechanism.pose) == 2 and result.covariance is not None:
-        out["position_std"] = figures.position_map_figure(robot, result.covariance,
-                                                          poses=measured)
-    return out
-
 
 def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, float],
                        joints, poses, *, measurements: str, result_file: str,
@@ -55,7 +33,8 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
     measurements (a real robot's, or any), validated on held-out ones if given."""
     # the usable workspace drawn faintly behind the points: a grid of at most 2e4 poses
     region, _, _ = usable(robot, grid(robot, grid_step(robot, 0.01, 20_000)), DEFAULT_MARGIN)
-    pngs = _figures(robot, result, joints, poses, poses, None, region, validation)
+    pngs = figures.report_figures(robot, result, joints, poses, poses, None, region,
+                                  validation)
     selection = {"text": f"The calibration used the {len(joints)} measured poses of "
                          f"`{measurements}` (the joints as read, the poses as measured)."}
     text = (f"The covariance of the estimate uses σ = {result.sigma:.3g} "
@@ -76,12 +55,12 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
         files.append((held_out, "the held-out measurements validated on"))
     md = report.report_markdown(
         robot, result, std_errors=std, selection=selection, measurement={"text": text},
-        validation=validation, figures={k: REPORT_FIGURES[k] for k in pngs},
+        validation=validation, figures={k: figures.REPORT_FIGURES[k] for k in pngs},
         uncertainty=report.uncertainty_markdown(robot, result),
         validation_where=f"held-out measured poses (`{held_out}`)", validation_note=note,
         files=tuple(files))
     out: dict[str, str | bytes] = {"report.md": md}
-    out.update({REPORT_FIGURES[k]: data for k, data in pngs.items()})
+    out.update({figures.REPORT_FIGURES[k]: data for k, data in pngs.items()})
     return out
 
 
@@ -209,11 +188,11 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     val = validate_virtual(robot, result.values, validation_poses(robot, sel.step))
 
     region, _, _ = usable(robot, grid(robot, sel.step / 3), margin)
-    pngs = _figures(robot, result, sel.joints, sel.poses, meas.poses,
+    pngs = figures.report_figures(robot, result, sel.joints, sel.poses, meas.poses,
                     sel.step if strategy == "uniform" else None, region, val)
     for key, data in pngs.items():
-        folder.add(REPORT_FIGURES[key], data)
-    pngs = {key: REPORT_FIGURES[key] for key in pngs}
+        folder.add(figures.REPORT_FIGURES[key], data)
+    pngs = {key: figures.REPORT_FIGURES[key] for key in pngs}
     folder.add("points.csv", points_csv(robot, sel.joints, sel.poses, description, strategy))
     folder.add("measurements.csv", measurements_csv(robot, meas, note))
     doc = report.result_document(

@@ -14,7 +14,13 @@ from pmcalib.errors import InputError
 from pmcalib.robot import Robot
 
 if TYPE_CHECKING:
+    from pmcalib.calibration import CalibrationResult
     from pmcalib.study import StudyResult
+    from pmcalib.validation import Validation
+
+#: The figures of a report, by what they show: their file names.
+REPORT_FIGURES = {"points": "fig1_points.png", "convergence": "fig2_convergence.png",
+                  "error_map": "fig3_error_map.png", "position_std": "fig4_position_std.png"}
 
 LINK_STYLES = {
     "rail": {"color": "0.35", "linewidth": 5, "alpha": 0.5, "solid_capstyle": "butt"},
@@ -220,3 +226,21 @@ def study_figure(results: Sequence[StudyResult]) -> bytes:
                  f"σ = {res.noise_std:g} mm")
     fig.tight_layout()
     return png_bytes(fig)
+
+
+def report_figures(robot: Robot, result: CalibrationResult, joints, poses, measured,
+                   step: float | None, region, validation: Validation | None,
+                   ) -> dict[str, bytes]:
+    """A report's figures (PNG bytes by REPORT_FIGURES key): the calibration points,
+    the convergence, the error map if there is a validation, and the predicted
+    position standard error over a planar workspace."""
+    norms = [it.residual_norm for it in result.history] + [result.residual_norm]
+    steps = [it.step_norm for it in result.history]
+    out = {"points": points_figure(robot, joints, poses, step, region),
+           "convergence": convergence_figure(norms, steps)}
+    if validation is not None:
+        out["error_map"] = error_map_figure(robot, validation.poses, validation.before,
+                                            validation.after)
+    if len(robot.mechanism.pose) == 2 and result.covariance is not None:
+        out["position_std"] = position_map_figure(robot, result.covariance, poses=measured)
+    return out
