@@ -56,6 +56,20 @@ def _factor(minv: Array) -> tuple[Array, Array]:
     return root, (v / np.sqrt(np.where(w > 0, w, np.inf))).T
 
 
+#: Rows per matrix product in _times: small enough that BLAS runs each on one thread
+#: (a (k·n, P) × (P, P) product of tiny P gains nothing from threads, and loses
+#: much when another process holds the other core), large enough to amortise the call.
+CHUNK = 4096
+
+
+def _times(stack: Array, root: Array) -> Array:
+    """(k, n, P) stack times (P, P) root, in chunks of CHUNK rows (the same numbers)."""
+    out = np.empty(stack.shape[:2] + (root.shape[1],))
+    for s in range(0, stack.shape[1], CHUNK):
+        np.matmul(stack[:, s:s + CHUNK], root, out=out[:, s:s + CHUNK])
+    return out
+
+
 def _products(y: Array) -> Array:
     """(n, k, k) y[:, i] y[:, i]ᵀ of a (k, n, P) stack (each y[r] contiguous)."""
     k, n, _ = y.shape
@@ -97,7 +111,8 @@ def _gain(blocks: Array, minv: Array) -> Array:
     """det(I + Jᵢ M⁻¹ Jᵢᵀ) for every block Jᵢ (k, P): det M grows by this factor when Jᵢ
     is added."""
     root, _ = _factor(minv)
-    y = np.ascontiguousarray(np.asarray(blocks, dtype=np.float64).transpose(1, 0, 2)) @ root
+    y = _times(np.ascontiguousarray(np.asarray(blocks, dtype=np.float64).transpose(1, 0, 2)),
+               root)
     return _det_eye_plus(_products(y))
 
 
@@ -130,11 +145,11 @@ class _Gains:
         self.trace: Array | None = None  # −e₁ in that order (rising)
 
     def exact(self, root: Array, idx: npt.ArrayLike | None = None) -> Array:
-        y = (self.stack if idx is None else self.stack[:, idx]) @ root
+        y = _times(self.stack if idx is None else self.stack[:, idx], root)
         return _det_eye_plus(_products(y))
 
     def _refresh(self, root: Array, root_inv: Array) -> Array:
-        s = _products(self.stack @ root)
+        s = _products(_times(self.stack, root))
         self.coef, self.ref_inv = _symmetric_functions(s), root_inv
         self.order = self.trace = None  # sorted when first needed
         return _det_eye_plus(s)
