@@ -408,20 +408,13 @@ def bench_startup(repeats: int) -> None:
 
 def plain_d_optimal(blocks, budget: int):
     """The reference: greedy start and Fedorov exchange passes, every candidate's gain
-    det(I + Jᵢ M⁻¹ Jᵢᵀ) evaluated at every step (design.d_optimal before issue 11)."""
-    from pmcalib.exchange import _block_products, _exchange_pass
+    det(I + Jᵢ M⁻¹ Jᵢᵀ) evaluated at every step (design.d_optimal before issue 11),
+    with the same products as d_optimal (exchange._gain: chunked, one BLAS thread),
+    so that the ratio is the algorithm's."""
+    from pmcalib.exchange import _exchange_pass, _gain
     from pmcalib.stats import symmetric_inverse
 
-    def gain(j, minv):
-        n, k, p = j.shape
-        w, v = np.linalg.eigh(minv)
-        y = (j.reshape(n * k, p) @ (v * np.sqrt(np.clip(w, 0, None)))).reshape(n, k, p)
-        if k == 1:
-            return 1.0 + np.einsum("nip,nip->n", y, y)
-        s = _block_products(y, y)
-        if k == 2:
-            return (1 + s[:, 0, 0]) * (1 + s[:, 1, 1]) - s[:, 0, 1] * s[:, 1, 0]
-        return np.linalg.det(np.eye(k) + s)
+    gain = _gain
 
     j = blocks
     n, _, p = j.shape
