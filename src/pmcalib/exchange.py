@@ -135,6 +135,9 @@ class _Gains:
     SLACK = 1e-9
     #: candidates evaluated exactly to set a threshold when none is given
     TOP = 64
+    #: all candidates are evaluated (a new reference) when more than 1/FULL of them
+    #: could win
+    FULL = 4
 
     def __init__(self, blocks: Array) -> None:
         self.n, self.k, self.p = blocks.shape
@@ -200,7 +203,7 @@ class _Gains:
                 look = np.flatnonzero(bound >= tau)
             if len(look) == 0:
                 return -1, -np.inf
-            if len(look) <= self.n // 4:
+            if len(look) <= self.n // self.FULL:
                 g = self.exact(root, look)
                 if upper is not None:
                     upper[look] = g
