@@ -347,3 +347,36 @@ def test_run_with_d_optimal_poses(tmp_path):
     assert main(["run", "--out", str(tmp_path / "o2"), "--strategy", "d-optimal",
                  "--step", "10"]) == 2
     assert not (tmp_path / "o2").exists()
+
+
+def test_the_default_robot_is_declared_beside_the_built_in_robots():
+    from pmcalib.robot import default_robot_name
+
+    name = default_robot_name()
+    assert name in pmcalib.builtin_robots() and "_index" not in pmcalib.builtin_robots()
+    assert pmcalib.default_robot().source == pmcalib.load_robot(name).source
+
+
+def test_result_json_is_built_in_one_place_from_what_the_command_knows():
+    """report.result_document takes everything by keyword: nothing is patched in later."""
+    from pmcalib import report
+    from pmcalib.experiment import final_std_errors
+    from pmcalib.selection import select_uniform
+    from pmcalib.validation import validate_measured
+
+    robot = pmcalib.default_robot()
+    q = select_uniform(robot, budget=30).joints
+    meas = pmcalib.simulate(robot, q, seed=1)
+    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    v = validate_measured(robot, result.values, meas.joints, meas.poses)
+    doc = report.result_document(robot, result, std_errors=final_std_errors(result),
+                                 measurements="m.csv", pose_std={"x": 0.05, "y": 0.05},
+                                 outlier_lines=[7], validation=v, held_out="h.csv",
+                                 noise_floor=0.07)
+    assert doc["measurements"] == "m.csv" and doc["outlier_lines"] == [7]
+    assert doc["pose_std"] == {"x": 0.05, "y": 0.05} and doc["robot"]["name"] == robot.name
+    assert doc["validation"]["held_out"] == "h.csv"
+    assert doc["validation"]["noise_floor_rms"] == 0.07
+    assert "selection" not in doc and set(doc["errors"]) == set(robot.mechanism.params)
+    bare = report.result_document(robot, result, std_errors=final_std_errors(result))
+    assert not {"measurements", "pose_std", "outlier_lines", "validation"} & set(bare)
