@@ -126,7 +126,8 @@ class Guard:
         tol = parameter_tolerance(robot, tolerance)
         self.robot = robot
         self.active = bool(np.any(tol > 0)) and mech.has_forward_kinematics
-        self.corners = p + tolerance_corners(len(p)) * tol  # (C, P) parameter vectors
+        # (C, P) parameter vectors; a parameter with no tolerance makes corners repeat
+        self.corners = np.unique(p + tolerance_corners(len(p)) * tol, axis=0)
         self.refused = np.zeros(len(self.corners), np.int64)
 
     def passes(self, joints: npt.ArrayLike, stop_at: int | None = None,
