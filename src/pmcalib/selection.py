@@ -114,10 +114,25 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
         jq_n = jq_n / np.where(cols > 0, cols, 1.0)
     margin = np.zeros(len(q))
     if finite.any():
-        sx = np.linalg.svd(jx_n[finite], compute_uv=False)
-        sq = np.linalg.svd(jq_n[finite], compute_uv=False)
-        margin[finite] = np.minimum(sx[:, -1] / sx[:, 0], sq[:, -1] / sq[:, 0])
+        margin[finite] = np.minimum(inverse_condition(jx_n[finite]),
+                                    inverse_condition(jq_n[finite]))
     return margin
+
+
+def inverse_condition(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """σ_min / σ_max of each matrix of an (N, r, c) stack of finite matrices.
+
+    A 2 × 2 one in closed form (σ_max σ_min = |det|, σ_max² + σ_min² = ‖A‖²_F, so
+    with t = |det| / ‖A‖²_F ≤ ½ the ratio is 2t / (1 + √(1 − 4t²))), which is what
+    a batched SVD costs most on; any other through the SVD."""
+    if a.shape[1:] != (2, 2):
+        s = np.linalg.svd(a, compute_uv=False)
+        return s[:, -1] / s[:, 0]
+    det = np.abs(a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0])
+    norm2 = np.einsum("nij,nij->n", a, a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(norm2 > 0, det / norm2, 0.0)
+    return 2 * t / (1 + np.sqrt(np.clip(1 - 4 * t * t, 0, None)))
 
 
 #: Default singularity margin (see singularity_margin): poses closer than this
