@@ -134,7 +134,7 @@ def parse_side(text: str) -> ast.expr:
     except SyntaxError as exc:
         hint = ""
         if re.search(r"\d\s*[A-Za-z(]|\)\s*[A-Za-z0-9(]", text):
-            hint = " (write every product with '*', e.g. 2*l22)"
+            hint = " (write every product with '*', e.g. 2*a, not 2a)"
         raise Unreadable(f"cannot parse '{text.strip()}': {exc.msg}{hint}") from None
     except (ValueError, RecursionError, MemoryError):
         raise Unreadable(f"cannot parse '{text.strip()}'") from None
@@ -249,6 +249,27 @@ class Outcome:
     configurations: set[str] = field(default_factory=set)
 
 
+def _polish(f: Any, jx: Any, pose: list, fixed: dict, x: Sequence[float],
+            steps: int = 3) -> list:
+    """The pose ``x`` (a float solution of f = 0) refined to 30 significant digits.
+
+    This Newton polish stays in SymPy on purpose: a claim is judged at a relative
+    tolerance of 1e-12 (TOLERANCE), and at a valid configuration a formula that
+    differs from the truth by a multiple of a constraint must agree with it, so
+    the constraints must vanish far below that.  A float solution leaves them at
+    the rounding error of their terms, which cancel (squared lengths of 1e4 and
+    more), so a multiple of a constraint could come out near the tolerance.  Each
+    step squares the error: three take a float solution to 30 digits.  The float
+    solution comes from Newton in floats (the derivation's sampler)."""
+    import sympy as sp
+
+    xs = sp.Matrix([sp.Float(float(v), 30) for v in x])
+    for _ in range(steps):
+        at = {**fixed, **dict(zip(pose, xs, strict=True))}
+        xs = (xs - jx.xreplace(at).evalf(30).solve(f.xreplace(at).evalf(30))).evalf(30)
+    return list(xs)
+
+
 class Derivation:
     """One mechanism's derivation (derive/), with what a claim may name."""
 
@@ -292,15 +313,11 @@ class Derivation:
             p = np.round(sampler.random_params(rng), 3)
             q, x = sampler.poses(p, 2, rng)
             q = np.round(q, 3)
-            x = sampler.refine(p, q, x)
+            x = sampler.refine(p, q, x)  # Newton in floats, at the joints as printed
             for qi, xi in zip(q, x, strict=True):
                 fixed = {s: sp.Float(repr(float(v)), 30) for s, v in
                          zip(ordered, [*p, *qi], strict=False)}
-                xs = sp.Matrix([sp.Float(float(v), 30) for v in xi])
-                for _ in range(3):
-                    at = {**fixed, **dict(zip(pose, xs, strict=True))}
-                    xs = xs - jx.xreplace(at).evalf(30).solve(f.xreplace(at).evalf(30))
-                    xs = xs.evalf(30)
+                xs = _polish(f, jx, pose, fixed, xi)
                 values = {**fixed, **dict(zip(pose, xs, strict=True))}
                 self.configurations.append((next(letters), values, True))
         for _ in range(ARBITRARY):
@@ -579,7 +596,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``pmcalib audit`` to the command line."""
     p = subparsers.add_parser(
         "audit", help="check hand-derived formulas against the derivation",
-        description="Check each claim in FILE (f1 = ..., df2/dP2x = ..., one per line, "
+        description="Check each claim in FILE (f1 = ..., df1/dNAME = ..., one per line, "
                     "# comments) against the machine derivation: correct, wrong (with the "
                     "correct expression and a numeric counterexample) or unreadable. "
                     "Exit 0 all correct, 1 some wrong, 2 unreadable file or claim. "

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,26 +36,37 @@ def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float
             continue
         n = int(np.floor((hi - lo - o) / h + 1e-9)) + 1
         axes.append(lo + o + h * np.arange(max(n, 0)))
-    return np.array(list(itertools.product(*axes)), dtype=np.float64).reshape(-1, len(axes))
+    # the Cartesian product, the first coordinate varying slowest
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return np.stack([m.reshape(-1) for m in mesh], axis=1).astype(np.float64)
+
+
+def within_limits(robot: Robot, joints: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    """Rows of joints that are finite and within the robot's joint limits."""
+    q = np.asarray(joints, dtype=np.float64)
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(q).all(axis=1) & ((q >= lo) & (q <= hi)).all(axis=1)
 
 
 def reachable(robot: Robot, poses: npt.ArrayLike, params: npt.ArrayLike | None = None,
+              joints: npt.ArrayLike | None = None,
               ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
     """Joints by IK in the robot's working modes, and which poses are usable.
 
     A pose is usable when its IK exists, the joints are within the joint limits
     and the forward kinematics in the robot's assembly mode gives the pose back.
+    ``joints``: the IK of ``poses`` at ``params``, if the caller has it.
     """
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     x = np.asarray(poses, dtype=np.float64)
-    q = inverse_kinematics(robot, p, x)
-    ok = np.isfinite(q).all(axis=1)
-    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
-    with np.errstate(invalid="ignore"):
-        ok &= ((q >= lo) & (q <= hi)).all(axis=1)
-        x_fk = forward_kinematics(robot, p, q)
-        scale = 1e-6 * (1.0 + np.abs(x).max(initial=1.0))
-        ok &= (np.abs(x_fk - x) <= scale).all(axis=1)
+    q = inverse_kinematics(robot, p, x) if joints is None else np.asarray(joints, np.float64)
+    ok = within_limits(robot, q)
+    if ok.any():
+        with np.errstate(invalid="ignore"):
+            x_fk = forward_kinematics(robot, p, q[ok])
+            scale = 1e-6 * (1.0 + np.abs(x).max(initial=1.0))
+            ok[ok] = (np.abs(x_fk - x[ok]) <= scale).all(axis=1)
     return q, ok
 
 
@@ -70,7 +81,7 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
 
     * the inverse condition number of the normalised ∂f/∂pose is 0 at a
       type-II (forward kinematic) singularity, where the legs stop holding the
-      end effector (for the PR-RR: X, O1 and O2 collinear);
+      end effector (for two legs: the end effector and both elbows collinear);
     * the inverse condition number of the normalised ∂f/∂joints, with each
       joint column scaled by its RMS over the given poses, is 0 at a type-I
       (inverse kinematic) singularity, where two working modes meet.
@@ -103,16 +114,35 @@ def singularity_margin(robot: Robot, q: npt.ArrayLike, x: npt.ArrayLike,
         jq_n = jq_n / np.where(cols > 0, cols, 1.0)
     margin = np.zeros(len(q))
     if finite.any():
-        sx = np.linalg.svd(jx_n[finite], compute_uv=False)
-        sq = np.linalg.svd(jq_n[finite], compute_uv=False)
-        margin[finite] = np.minimum(sx[:, -1] / sx[:, 0], sq[:, -1] / sq[:, 0])
+        margin[finite] = np.minimum(inverse_condition(jx_n[finite]),
+                                    inverse_condition(jq_n[finite]))
     return margin
+
+
+def inverse_condition(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """σ_min / σ_max of each matrix of an (N, r, c) stack of finite matrices.
+
+    A 2 × 2 one in closed form (σ_max σ_min = |det|, σ_max² + σ_min² = ‖A‖²_F, so
+    with t = |det| / ‖A‖²_F ≤ ½ the ratio is 2t / (1 + √(1 − 4t²))), which is what
+    a batched SVD costs most on; any other through the SVD."""
+    if a.shape[1:] != (2, 2):
+        s = np.linalg.svd(a, compute_uv=False)
+        return s[:, -1] / s[:, 0]
+    det = np.abs(a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0])
+    norm2 = np.einsum("nij,nij->n", a, a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(norm2 > 0, det / norm2, 0.0)
+    return 2 * t / (1 + np.sqrt(np.clip(1 - 4 * t * t, 0, None)))
 
 
 #: Default singularity margin (see singularity_margin): poses closer than this
 #: to a type-I or type-II singularity are not used for calibration.
 DEFAULT_MARGIN = 0.05
+#: Default number of calibration poses (the seed's "fewer than 250 points").
 DEFAULT_BUDGET = 250
+#: How calibration poses are chosen: the seed's grid (here) or an optimal design
+#: (pmcalib.design).
+STRATEGIES = ("uniform", "d-optimal", "g-optimal")
 #: Largest grid probed when looking for any usable pose at all.
 MAX_PROBE = 200_000
 
@@ -134,10 +164,11 @@ class Selection:
 
 
 def usable(robot: Robot, poses: npt.ArrayLike, min_margin: float = DEFAULT_MARGIN,
-           params: npt.ArrayLike | None = None):
-    """(poses, joints, margin) of the grid poses the robot can use, duplicates dropped."""
+           params: npt.ArrayLike | None = None, joints: npt.ArrayLike | None = None):
+    """(poses, joints, margin) of the grid poses the robot can use, duplicates dropped
+    (``joints``: the IK of ``poses``, if the caller has it)."""
     x = np.asarray(poses, dtype=np.float64)
-    q, ok = reachable(robot, x, params)
+    q, ok = reachable(robot, x, params, joints)
     x, q = x[ok], q[ok]
     margin = singularity_margin(robot, q, x, params)
     keep = margin > min_margin
@@ -147,16 +178,55 @@ def usable(robot: Robot, poses: npt.ArrayLike, min_margin: float = DEFAULT_MARGI
     return x[first], q[first], margin[first]
 
 
+def lattice_unit(robot: Robot) -> float:
+    """The grid rule's lattice of steps (mm): 0.01 mm per 200 mm of the largest
+    workspace range (never finer than 0.01 mm)."""
+    extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
+    return 0.01 * max(1.0, extent / 200.0)
+
+
+def lattice_rule(count: Callable[[int, int], int], budget: int, lo: int, hi: int) -> int:
+    """The seed's grid rule: the lattice index k whose grid has the most usable poses
+    not over ``budget``.
+
+    ``count(k, floor)`` is the number of usable poses of the grid at step index k
+    (the step is k lattice units); it may stop counting and return any number not
+    above ``floor`` once it knows the count is not above it.  The bracket
+    [``lo``, ``hi``] is widened until the count at lo is over the budget and at hi
+    not, the smallest step within the budget is found by bisection (the count
+    falls with the step), then the next steps up (to 5% and 8 units further) are
+    searched for one that fits more poses: the count is not quite monotonic, so
+    where the bracket starts matters, and the caller chooses it.
+    """
+    while count(lo, budget) <= budget and lo > 1:
+        lo = max(1, lo // 2)
+    while count(hi, budget) > budget:
+        hi *= 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if count(mid, budget) > budget:
+            lo = mid
+        else:
+            hi = mid
+    best, most = hi, count(hi, -1)
+    for k in np.unique(np.round(np.linspace(hi, hi * 1.05 + 8, 25)).astype(int)):
+        if most >= budget:  # nothing can fit more
+            break
+        n = count(int(k), most)
+        if budget >= n > most:
+            best, most = int(k), n
+    return best
+
+
 def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
                    step: float | None = None, min_margin: float = DEFAULT_MARGIN,
                    ) -> Selection:
     """The seed's method: grid the workspace, keep poses the robot can use.
 
-    With ``step`` given, that grid step is used.  Otherwise the step is chosen
-    on a 0.01 mm lattice so that the number of usable poses is the largest not
-    over ``budget``: the smallest lattice step within the budget is found by
-    bisection (the count falls with the step), then the next steps up are
-    searched for one that fits more poses (the count is not quite monotonic).
+    With ``step`` given, that grid step is used.  Otherwise the step is the one
+    of lattice_rule() on the lattice_unit() lattice: the number of usable poses
+    is the largest not over ``budget``; the search starts from a probe grid,
+    bracketing the step the count predicts (it falls roughly as step^-dims).
     """
     if step is None and budget is None:
         raise InputError("give a point budget or a grid step")
@@ -166,22 +236,34 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
     if not min_margin >= 0:
         raise InputError(f"singularity margin must be >= 0, got {min_margin}")
 
-    def at(h: float) -> Selection:
-        g = grid(robot, h)
-        x, q, m = usable(robot, g, min_margin)
+    def at(h: float, g=None, q=None) -> Selection:
+        g = grid(robot, h) if g is None else g
+        x, q, m = usable(robot, g, min_margin, joints=q)
         return Selection(h, x, q, m, len(g), budget, min_margin)
 
     if step is not None:
         return at(float(step))
     extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
     dims = len(robot.mechanism.pose)
-    lattice = 0.01 * max(1.0, extent / 200.0)
+    lattice = lattice_unit(robot)
     cache: dict[int, Selection] = {}
 
     def on(k: int) -> Selection:  # the grid at step k·lattice
         if k not in cache:
             cache[k] = at(round(k * lattice, 6))
         return cache[k]
+
+    def count(k: int, floor: int) -> int:
+        if k in cache:
+            return len(cache[k])
+        h = round(k * lattice, 6)
+        g = grid(robot, h)
+        q = inverse_kinematics(robot, robot.nominal, g)
+        bound = int(within_limits(robot, q).sum())  # before the FK round trip and margin
+        if bound <= floor:
+            return bound
+        cache[k] = at(h, g, q)
+        return len(cache[k])
 
     k = max(1, round(extent / 20.0 / lattice))
     probe = on(k)
@@ -193,25 +275,5 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
     if len(probe) == 0:
         raise InputError(f"{robot.source}: no usable pose in the [workspace]: check the "
                          "workspace bounds, joint limits and modes")
-    # the count falls roughly as step^-dims: bracket the budget, then bisect
     guess = max(1, round(k * (len(probe) / budget) ** (1.0 / dims)))
-    lo, hi = max(1, guess // 2), guess * 2
-    while len(on(lo)) <= budget and lo > 1:
-        lo = max(1, lo // 2)
-    while len(on(hi)) > budget:
-        hi *= 2
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if len(on(mid)) > budget:
-            lo = mid
-        else:
-            hi = mid
-    # the count is not monotonic in the step: look a little further for more poses
-    best: Selection | None = None
-    for kk in np.unique(np.round(np.linspace(hi, hi * 1.05 + 8, 25)).astype(int)):
-        s = on(int(kk))
-        if len(s) <= budget and (best is None or len(s) > len(best)):
-            best = s
-    if best is None:
-        raise InputError(f"could not find a grid step with at most {budget} usable poses")
-    return best
+    return on(lattice_rule(count, budget, max(1, guess // 2), guess * 2))
