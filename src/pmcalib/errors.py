@@ -1,6 +1,7 @@
 """Exceptions.  Each message names the file, row, column or parameter at fault.
 
-``InputError`` means the input is bad (exit code 2 on the command line);
+``InputError`` means the input is bad (exit code 2 on the command line), and so
+does its kind ``OutputError``, an output path that cannot be written;
 ``CalibrationError`` means valid data could not be calibrated (exit code 1).
 """
 
@@ -17,6 +18,12 @@ class InputError(PmcalibError, ValueError):
     """A file, argument or array is missing, malformed or inconsistent."""
 
     exit_code = 2
+
+
+class OutputError(InputError):
+    """An output path cannot be written: a device, FIFO or folder where a file is
+    meant, an input of the same command, a folder pmcalib did not write, a folder
+    that cannot be written, or another pmcalib writing it (exit code 2)."""
 
 
 class CalibrationError(PmcalibError):
