@@ -1,16 +1,16 @@
-"""Reading and writing pmcalib's files: CSV tables, JSON results, atomic writes.
+"""Reading and writing pmcalib's files: CSV tables, JSON results.
 
-Every write goes to a temporary file in the target's folder and is renamed into
-place, so a failed run never leaves a half-written file; a write never replaces
-a file the same command read.
+Every input is read with a size limit and its numbers checked by pmcalib.values;
+every write goes through pmcalib.outputs (checked before the command computes,
+written whole at its end, never over an input).
 """
 
 from __future__ import annotations
 
+import codecs
 import json
 import math
-import os
-import tempfile
+from array import array
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +19,17 @@ import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import InputError
+from pmcalib.outputs import write_file, write_folder
+from pmcalib.values import (
+    MAX_ABS,
+    MAX_RESULT_BYTES,
+    MAX_ROWS,
+    MAX_TABLE_BYTES,
+    decimal,
+    json_integer,
+    parse_decimal,
+    shown,
+)
 
 
 @dataclass(frozen=True)
@@ -38,26 +49,64 @@ class Table:
         return np.column_stack([self.columns[n] for n in names])
 
 
+def read_text(path: str | Path, what: str, limit: int) -> str:
+    """The text of an input file, read with a size limit: UTF-8, a leading byte-order
+    mark dropped; errors name the file (and, for bytes that are not UTF-8, the line
+    and column)."""
+    path = Path(path)
+    if str(path) == "" or "\0" in str(path):
+        raise InputError(f"{what} file name {shown(str(path))} is not a path")
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(limit + 1)
+    except FileNotFoundError:
+        raise InputError(f"{path}: {what} file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a {what} file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read {what} file ({exc.strerror or exc})") from None
+    if len(data) > limit:
+        raise InputError(f"{path}: {what} file is larger than {limit / 2**20:g} MB, the "
+                         f"limit for one; not read")
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8):]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        begin = data.rfind(b"\n", 0, exc.start) + 1
+        column = len(data[begin:exc.start].decode("utf-8", errors="replace")) + 1
+        raise InputError(f"{path}: line {line}, column {column}: not UTF-8 text (byte "
+                         f"0x{data[exc.start]:02x}); save the file as UTF-8") from None
+
+
+def _lines(text: str):
+    """(number, line) of a text, one at a time (a large file is not split at once)."""
+    start, number = 0, 1
+    while start < len(text):
+        end = text.find("\n", start)
+        if end < 0:
+            end = len(text)
+        yield number, text[start:end]
+        start, number = end + 1, number + 1
+
+
 def read_table(path: str | Path, required: Sequence[str], optional: Sequence[str] = (),
                *, what: str = "table", min_rows: int = 1) -> Table:
     """Read a CSV with a header naming its columns; ``#`` starts a comment.
 
     Every column must be in ``required`` or ``optional`` and every required one
-    present; every value must be a finite number.  Errors name the file, the
-    line and the column.
+    present; every value a number as pmcalib.values reads one (ASCII decimal,
+    finite, within ±MAX_ABS).  At most MAX_ROWS rows of a file of at most
+    MAX_TABLE_BYTES.  Errors name the file, the line and the column.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{path}: {what} file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read {what} file ({exc})") from None
+    text = read_text(path, what, MAX_TABLE_BYTES)
     header: list[str] | None = None
     header_line = 0
-    values: list[list[float]] = []
-    lines: list[int] = []
-    for number, raw in enumerate(text.splitlines(), start=1):
+    values = array("d")
+    lines = array("q")
+    for number, raw in _lines(text):
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
@@ -69,26 +118,23 @@ def read_table(path: str | Path, required: Sequence[str], optional: Sequence[str
         if len(cells) != len(header):
             raise InputError(f"{path}: line {number} has {len(cells)} values but the header "
                              f"(line {header_line}) names {len(header)} columns")
-        row = []
+        if len(lines) == MAX_ROWS:
+            raise InputError(f"{path}: more than {MAX_ROWS:,} rows, the limit for a {what} "
+                             "file; split it")
         for name, cell in zip(header, cells, strict=True):
-            try:
-                value = float(cell)
-            except ValueError:
-                raise InputError(f"{path}: line {number}, column {name}: {cell!r} is not a "
-                                 "number") from None
-            if not math.isfinite(value):
-                raise InputError(f"{path}: line {number}, column {name}: {cell!r} is not a "
-                                 "finite number")
-            row.append(value)
-        values.append(row)
+            value = decimal(cell)
+            if value is None or not -MAX_ABS <= value <= MAX_ABS:  # NaN fails too
+                parse_decimal(cell, f"{path}: line {number}, column {name}")
+            values.append(value)
         lines.append(number)
     if header is None:
         raise InputError(f"{path}: {what} file is empty (expected a header naming the "
                          f"columns {', '.join(required)})")
-    if len(values) < min_rows:
-        raise InputError(f"{path}: {len(values)} data row(s); need at least {min_rows}")
-    data = np.array(values, dtype=np.float64).reshape(len(values), len(header))
-    return Table(path, {n: data[:, i] for i, n in enumerate(header)}, np.array(lines))
+    if len(lines) < min_rows:
+        raise InputError(f"{path}: {len(lines)} data row(s); need at least {min_rows}")
+    data = np.frombuffer(values, dtype=np.float64).reshape(len(lines), len(header)).copy()
+    return Table(path, {n: data[:, i] for i, n in enumerate(header)},
+                 np.frombuffer(lines, dtype=np.int64).copy())
 
 
 def _check_header(path: Path, number: int, header: list[str], required: Sequence[str],
@@ -96,7 +142,7 @@ def _check_header(path: Path, number: int, header: list[str], required: Sequence
     allowed = list(required) + list(optional)
     for name in header:
         if name not in allowed:
-            raise InputError(f"{path}: line {number}: unknown column {name!r}; expected "
+            raise InputError(f"{path}: line {number}: unknown column {shown(name)}; expected "
                              f"{', '.join(allowed)}")
     seen = set()
     for name in header:
@@ -112,11 +158,17 @@ def _check_header(path: Path, number: int, header: list[str], required: Sequence
 def format_csv(header: Sequence[str], rows: npt.ArrayLike,
                comments: Iterable[str] = ()) -> str:
     """CSV text with ``#`` comment lines first; numbers printed to full precision."""
-    out = [f"# {c}" if c else "#" for c in comments]
+    out = [f"# {c}" if c else "#" for c in map(_comment, comments)]
     out.append(",".join(header))
     for row in np.asarray(rows, dtype=np.float64).reshape(-1, len(header)):
         out.append(",".join(repr(float(v)) for v in row))
     return "\n".join(out) + "\n"
+
+
+def _comment(text: str) -> str:
+    """A comment on one line: line breaks and other control characters become spaces,
+    so a robot's name can never end the comment and start a row."""
+    return "".join(c if c.isprintable() else " " for c in str(text))
 
 
 def _jsonable(value):
@@ -138,36 +190,27 @@ def format_json(data: dict) -> str:
 
 
 def read_json(path: str | Path, what: str = "result") -> dict:
+    """A JSON object from a file of at most MAX_RESULT_BYTES; errors name the file and
+    the line and column.  NaN, Infinity and integers beyond MAX_DIGITS digits are kept
+    for pmcalib.values.number to refuse at their key."""
     path = Path(path)
+    text = read_text(path, what, MAX_RESULT_BYTES)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: {what} file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: cannot read {what} file ({exc})") from None
+        data = json.loads(text, parse_int=json_integer, parse_constant=float)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: line {exc.lineno}, column {exc.colno}: not valid JSON "
+                         f"({exc.msg})") from None
+    except RecursionError:
+        raise InputError(f"{path}: nested too deeply to be a pmcalib {what} file") from None
     if not isinstance(data, dict):
         raise InputError(f"{path}: {what} file must hold a JSON object")
     return data
 
 
 def atomic_write(path: str | Path, data: str | bytes) -> Path:
-    """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data.encode("utf-8") if isinstance(data, str) else data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write one file whole (pmcalib.outputs.write_file: checked, locked, renamed into
+    place); commands declare all their outputs with pmcalib.outputs.Outputs instead."""
+    return write_file(path, data)
 
 
 def refuse_overwrite(out: str | Path, *inputs: str | Path | None) -> None:
@@ -180,43 +223,37 @@ def refuse_overwrite(out: str | Path, *inputs: str | Path | None) -> None:
 
 
 class OutputFolder:
-    """Collects a run's files and puts them in place only when all are ready.
+    """Collects a folder's files and writes the folder whole at ``commit()``
+    (pmcalib.outputs.write_folder: a folder pmcalib did not write is refused unless
+    ``force``)."""
 
-    ``add(name, data)`` keeps the content in memory; ``commit()`` writes each
-    file atomically into the folder.  If the run fails before ``commit``,
-    nothing is written.
-    """
-
-    def __init__(self, folder: str | Path) -> None:
+    def __init__(self, folder: str | Path, force: bool = False) -> None:
         self.folder = Path(folder)
-        if self.folder.exists() and not self.folder.is_dir():
-            raise InputError(f"{self.folder}: output path exists and is not a folder")
+        self.force = force
         self.files: dict[str, str | bytes] = {}
 
     def add(self, name: str, data: str | bytes) -> None:
         self.files[name] = data
 
     def commit(self) -> list[Path]:
-        return [atomic_write(self.folder / name, data) for name, data in self.files.items()]
+        write_folder(self.folder, self.files, force=self.force)
+        return [self.folder / name for name in self.files]
 
 
 def named_values(option: str, text: str, names: tuple[str, ...], kind: str,
                  ) -> dict[str, float]:
-    """{name: value} from ``NAME=STD[,NAME=STD]``, each name one of ``names``, each
-    value a non-negative number; the error names the option and the bad part."""
+    """{name: value} from ``NAME=STD[,NAME=STD]``, each name one of ``names`` (once),
+    each value a non-negative number (pmcalib.values); the error names the option
+    and the bad part."""
     values: dict[str, float] = {}
     for part in text.split(","):
         name, eq, value = (t.strip() for t in part.partition("="))
         if not eq:
-            raise InputError(f"{option}: {part.strip()!r} is not NAME=STD")
+            raise InputError(f"{option}: {shown(part.strip())} is not NAME=STD")
         if name not in names:
-            raise InputError(f"{option}: unknown {kind} {name!r} ({kind}s: "
+            raise InputError(f"{option}: unknown {kind} {shown(name)} ({kind}s: "
                              f"{', '.join(names)})")
-        try:
-            number = float(value)
-        except ValueError:
-            raise InputError(f"{option}: {part.strip()!r} is not NAME=STD") from None
-        if not (np.isfinite(number) and number >= 0):
-            raise InputError(f"{option}: {name} = {value} must be a non-negative number")
-        values[name] = number
+        if name in values:
+            raise InputError(f"{option}: {name} is given twice")
+        values[name] = parse_decimal(value, f"{option} {name}", nonnegative=True)
     return values

@@ -8,6 +8,7 @@ numbers or short arithmetic strings using ``pi`` (``"pi/2 + 0.015"``).
 from __future__ import annotations
 
 import ast
+import json
 import math
 import operator
 import tomllib
@@ -21,6 +22,7 @@ import numpy.typing as npt
 
 from pmcalib.errors import CalibrationError, InputError
 from pmcalib.mechanisms import Mechanism, available, mechanism
+from pmcalib.values import MAX_ROBOT_BYTES, number, shown
 
 if TYPE_CHECKING:
     from pmcalib.result import CalibrationResult
@@ -88,22 +90,48 @@ _BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
 _UNARY = {ast.UAdd: operator.pos, ast.USub: operator.neg}
 
 
-def parse_number(value: Any, where: str) -> float:
-    """A float from a TOML number or an arithmetic string with ``pi`` (never eval'd)."""
-    if isinstance(value, bool):
-        raise InputError(f"{where}: expected a number, got {value!r}")
-    if isinstance(value, int | float):
-        number = float(value)
-    elif isinstance(value, str):
+#: The characters a number written as arithmetic may use (never ``_`` or non-ASCII
+#: digits, which Python's own syntax would take).
+_ARITHMETIC = set("0123456789.eE+-*/() \tpi")
+
+
+def parse_number(value: Any, where: str, **bounds: bool) -> float:
+    """A float from a TOML number, or an arithmetic string with ``pi`` (never eval'd),
+    checked as every number pmcalib reads (pmcalib.values.number)."""
+    if isinstance(value, str):
+        if len(value) > 200 or not set(value) <= _ARITHMETIC:
+            raise InputError(f"{where}: cannot read {shown(value)} as a number (only ASCII "
+                             "numbers, pi, + - * / and parentheses are allowed)")
         try:
-            number = _arith(ast.parse(value, mode="eval").body)
-        except (SyntaxError, ValueError, ZeroDivisionError) as exc:
-            raise InputError(f"{where}: cannot read {value!r} as a number ({exc})") from None
-    else:
-        raise InputError(f"{where}: expected a number, got {value!r}")
-    if not math.isfinite(number):
-        raise InputError(f"{where}: {value!r} is not finite")
-    return number
+            return number(_arith(ast.parse(value, mode="eval").body), where, **bounds)
+        except (SyntaxError, ValueError, ZeroDivisionError, OverflowError,
+                RecursionError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"{where}: cannot read {shown(value)} as a number "
+                             f"({exc.msg if isinstance(exc, SyntaxError) else exc})") from None
+    return number(value, where, **bounds)
+
+
+def parameter_values(mech: Mechanism, values: dict[str, Any], where: str,
+                     read=number) -> npt.NDArray[np.float64]:
+    """Parameters in PARAMS order from ``values`` (every one present, by name), each a
+    number (``read``: pmcalib.values.number, or parse_number in a robot file), a length
+    declared positive > 0: the one check of a robot file's [nominal] and [true] and of
+    a result's ``parameters``.  ``where`` names the file and the table."""
+    for n in values:
+        if n not in mech.params:
+            raise InputError(f"{where} names parameter {shown(n)}, which mechanism "
+                             f"{mech.name} does not have (parameters: {', '.join(mech.params)})")
+    missing = [n for n in mech.params if n not in values]
+    if missing:
+        raise InputError(f"{where} is missing parameter(s) {', '.join(missing)}")
+    out = np.array([read(values[n], f"{where} {n}") for n in mech.params])
+    for n in mech.positive:
+        if not out[mech.params.index(n)] > 0:
+            raise InputError(f"{where} {n} = {out[mech.params.index(n)]:g}: "
+                             f"{mech.descriptions[n]} must be positive")
+    return out
 
 
 def _arith(node: ast.AST) -> float:
@@ -144,27 +172,33 @@ def default_robot() -> Robot:
 
 def load_robot(source: str | Path) -> Robot:
     """A robot from a TOML file, or a built-in robot by name (see builtin_robots())."""
+    from pmcalib.io import read_text
+
+    if str(source).strip() == "":
+        raise InputError("the robot is empty: give a robot TOML file or a built-in robot "
+                         f"({', '.join(builtin_robots())})")
     path = Path(source)
     if isinstance(source, str) and not path.suffix and source in builtin_robots():
         text = resources.files("pmcalib").joinpath(BUILTIN_DIR, f"{source}.toml").read_text(
             encoding="utf-8")
         return parse_robot(text, f"<built-in robot {source}>")
-    if not path.is_file():
-        hint = f"; built-in robots: {', '.join(builtin_robots())}" if not path.suffix else ""
-        raise InputError(f"{path}: robot file not found{hint}")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read robot file ({exc})") from None
-    return parse_robot(text, str(path))
+    if not path.exists() and not path.suffix and "/" not in str(source):
+        raise InputError(f"{path}: robot file not found; built-in robots: "
+                         f"{', '.join(builtin_robots())}")
+    return parse_robot(read_text(path, "robot", MAX_ROBOT_BYTES), str(path))
 
 
 def parse_robot(text: str, source: str) -> Robot:
     """Validate a robot description; every error names ``source`` and the key."""
     try:
-        data = tomllib.loads(text)
+        data = tomllib.loads(text.removeprefix("\ufeff"))
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{source}: not valid TOML ({exc})") from None
+    except RecursionError:
+        raise InputError(f"{source}: not a robot file (nested too deeply)") from None
+    except ValueError:  # an integer of thousands of digits
+        raise InputError(f"{source}: not a robot file (it holds an integer of over 4300 "
+                         "digits)") from None
     known = {"mechanism", "name", "nominal", "true", "joint_limits", "modes", "workspace",
              "measurement"}
     for key in data:
@@ -175,7 +209,7 @@ def parse_robot(text: str, source: str) -> Robot:
         raise InputError(f"{source}: missing 'mechanism' (one of {', '.join(available())})")
     name = data["mechanism"]
     if not isinstance(name, str) or name not in available():
-        raise InputError(f"{source}: unknown mechanism {name!r}; available: "
+        raise InputError(f"{source}: unknown mechanism {shown(name)}; available: "
                          f"{', '.join(available())}")
     mech = mechanism(name)
 
@@ -194,7 +228,7 @@ def parse_robot(text: str, source: str) -> Robot:
         assert values is not None
         for n in values:
             if n not in names:
-                raise InputError(f"{source}: [{key}] names {kind} {n!r}, which mechanism "
+                raise InputError(f"{source}: [{key}] names {kind} {shown(n)}, which mechanism "
                                  f"{mech.name} does not have ({kind}s: {', '.join(names)})")
         for n in names:
             if n not in values:
@@ -202,13 +236,8 @@ def parse_robot(text: str, source: str) -> Robot:
         return values
 
     def vector(key: str) -> npt.NDArray[np.float64]:
-        values = by_names(key, mech.params, "parameter")
-        out = np.array([parse_number(values[n], f"{source}: [{key}] {n}") for n in mech.params])
-        for n in mech.positive:
-            if not out[mech.params.index(n)] > 0:
-                raise InputError(f"{source}: [{key}] {n} = {out[mech.params.index(n)]:g}: "
-                                 f"{mech.descriptions[n]} must be positive")
-        return out
+        return parameter_values(mech, by_names(key, mech.params, "parameter"),
+                                f"{source}: [{key}]", parse_number)
 
     def intervals(key: str, names: tuple[str, ...], kind: str) -> npt.NDArray[np.float64]:
         values = by_names(key, names, kind)
@@ -288,16 +317,14 @@ def parse_robot(text: str, source: str) -> Robot:
     if measurement is not None:
         for key in measurement:
             if key not in ("noise_std", "angle_noise_std", "joint_noise_std"):
-                raise InputError(f"{source}: [measurement] has unknown key {key!r}")
+                raise InputError(f"{source}: [measurement] has unknown key {shown(key)}")
         if "noise_std" in measurement:
-            noise = parse_number(measurement["noise_std"], f"{source}: [measurement] noise_std")
-            if noise < 0:
-                raise InputError(f"{source}: [measurement] noise_std must be >= 0")
+            noise = parse_number(measurement["noise_std"], f"{source}: [measurement] noise_std",
+                                 nonnegative=True)
         if "angle_noise_std" in measurement:
             angle_noise = parse_number(measurement["angle_noise_std"],
-                                       f"{source}: [measurement] angle_noise_std")
-            if angle_noise < 0:
-                raise InputError(f"{source}: [measurement] angle_noise_std must be >= 0")
+                                       f"{source}: [measurement] angle_noise_std",
+                                       nonnegative=True)
         if "joint_noise_std" in measurement:
             jn = measurement["joint_noise_std"]
             if not isinstance(jn, dict):
@@ -309,8 +336,11 @@ def parse_robot(text: str, source: str) -> Robot:
                     raise InputError(f"{source}: [measurement] joint_noise_std names joint "
                                      f"{key!r}, which mechanism {mech.name} does not have")
                 joint_noise[mech.joints.index(key)] = parse_number(
-                    v, f"{source}: [measurement] joint_noise_std {key}")
+                    v, f"{source}: [measurement] joint_noise_std {key}", nonnegative=True)
     label = data.get("name", Path(source).stem if not source.startswith("<") else name)
+    if not isinstance(label, str) or not label.isprintable() or len(label) > 200:
+        raise InputError(f"{source}: name must be one line of text (at most 200 printable "
+                         f"characters), got {shown(label)}")
     return Robot(mech, source, str(label), nominal, limits, working, assembly, workspace,
                  true, noise, joint_noise, data, reference_pose, reference_joints, angle_noise)
 
@@ -323,8 +353,8 @@ def _toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, int | float):
         return repr(float(value)) if isinstance(value, float) else str(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, str):  # a TOML basic string: JSON's escapes are TOML's
+        return json.dumps(value, ensure_ascii=False)
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise InputError(f"cannot write {value!r} to a robot file")
@@ -371,7 +401,7 @@ def calibrated_robot_toml(robot: Robot, result: CalibrationResult) -> str:
 def write_robot(robot: Robot, result: CalibrationResult, path: str | Path) -> Path:
     """Write calibrated_robot_toml() to ``path`` atomically, never over the robot file
     it came from, and only for a fit that is believed (``result.converged``)."""
-    from pmcalib import io
+    from pmcalib.outputs import write_file
 
     out = Path(path)
     src = Path(robot.source)
@@ -382,4 +412,5 @@ def write_robot(robot: Robot, result: CalibrationResult, path: str | Path) -> Pa
     if not result.converged:
         raise CalibrationError(f"{out}: will not write a robot file from a calibration that is "
                                f"not believed ({result.status}: {result.message})")
-    return io.atomic_write(out, calibrated_robot_toml(robot, result))
+    inputs = {"--robot": None if robot.source.startswith("<") else robot.source}
+    return write_file(out, calibrated_robot_toml(robot, result), "--write-robot", inputs)
