@@ -12,6 +12,7 @@ import pytest
 
 import pmcalib
 from pmcalib.cli import main
+from pmcalib.outputs import MANIFEST
 from pmcalib.robot import BUILTIN_DIR
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -304,7 +305,7 @@ def test_calibrate_report_for_a_real_robot(tmp_path, capsys):
     v = doc["validation"]
     assert v["after"]["rms"] < v["before"]["rms"] / 10
     assert 0.9 * v["noise_floor_rms"] < v["after"]["rms"] < 1.3 * v["noise_floor_rms"]
-    names = sorted(p.name for p in rep.iterdir())
+    names = sorted(p.name for p in rep.iterdir() if p.name != MANIFEST)
     assert names == ["fig1_points.png", "fig2_convergence.png", "fig3_error_map.png",
                      "fig4_position_std.png", "report.md"]
     text = (rep / "report.md").read_text()

@@ -8,20 +8,30 @@ believed (not converged, a declared constraint broken, residuals far beyond the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
+import warnings
 from pathlib import Path
 
-import numpy as np
-
-from pmcalib import io, report
-from pmcalib.calibration import calibrate, parameter_vector
+from pmcalib import io, report, values
+from pmcalib.calibration import calibrate
 from pmcalib.errors import InputError, PmcalibError, SingularPoseError
 from pmcalib.losses import LOSSES
 from pmcalib.options import DEFAULT_FORMULATION, FORMULATIONS, Estimator, Noise, Stopping
-from pmcalib.robot import Robot, builtin_robots, default_robot, default_robot_name, load_robot
+from pmcalib.outputs import Outputs
+from pmcalib.robot import (
+    Robot,
+    builtin_robots,
+    default_robot,
+    default_robot_name,
+    load_robot,
+    parameter_values,
+)
 from pmcalib.selection import DEFAULT_BUDGET, DEFAULT_MARGIN, STRATEGIES, select_uniform
 from pmcalib.simulation import simulate
+from pmcalib.values import MAX_DESIGN_POSES, MAX_ITERATIONS, MAX_POSES, shown
 
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
@@ -32,33 +42,46 @@ def _robot(arg: str | None) -> Robot:
     return default_robot() if arg is None else load_robot(arg)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+def count_type(lo: int, hi: int, why: str = ""):
+    """An argparse type: a whole number in [lo, hi] (pmcalib.values.parse_count); ``why``
+    says what the upper limit protects."""
+    def parse(text: str) -> int:
+        try:
+            return values.parse_count(text, "", lo, hi, why)
+        except InputError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(": ")) from None
+    parse.__name__ = "whole number"
+    return parse
+
+
+def number_type(*, positive: bool = False, nonnegative: bool = False, hi: float | None = None):
+    """An argparse type: a number as pmcalib.values reads one (ASCII decimal, finite,
+    within ±MAX_ABS), > 0 or ≥ 0 if asked, at most ``hi``."""
+    def parse(text: str) -> float:
+        try:
+            value = values.parse_decimal(text, "", positive=positive, nonnegative=nonnegative)
+        except InputError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(": ")) from None
+        if hi is not None and value > hi:
+            raise argparse.ArgumentTypeError(f"must be at most {hi:g}, got {value:g}")
+        return value
+    parse.__name__ = "number"
+    return parse
+
+
+_positive_int = count_type(1, 2**31)
+_positive_float = number_type(positive=True)
+_nonneg_float = number_type(nonnegative=True)
+_margin = number_type(nonnegative=True, hi=1.0)
+_seed = count_type(0, 2**63 - 1)
+_budget = count_type(1, MAX_POSES, f"selecting {MAX_POSES:,} poses takes seconds and hundreds "
+                                   "of MB; the cost grows with the budget")
+_iterations = count_type(1, MAX_ITERATIONS, "a fit settles in a handful; more only spends "
+                                            "time on one that does not")
 
 
 def _float(text: str, *, zero_ok: bool) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not np.isfinite(value) or value < 0 or (value == 0 and not zero_ok):
-        kind = "a number >= 0" if zero_ok else "a positive number"
-        raise argparse.ArgumentTypeError(f"must be {kind}, got {text}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    return _float(text, zero_ok=False)
-
-
-def _nonneg_float(text: str) -> float:
-    return _float(text, zero_ok=True)
+    return (_nonneg_float if zero_ok else _positive_float)(text)
 
 
 def _print_calibration(robot: Robot, result, std_errors) -> None:
@@ -81,20 +104,44 @@ def _print_calibration(robot: Robot, result, std_errors) -> None:
 # --- commands ----------------------------------------------------------------------
 
 
+def _check_budget(strategy: str, budget: int, step: float | None) -> None:
+    """--strategy and --budget/--step together, before anything is computed."""
+    if strategy == "uniform":
+        return
+    if step:
+        raise InputError(f"--strategy {strategy} picks --budget poses; --step is for uniform")
+    if budget > MAX_DESIGN_POSES:
+        raise InputError(f"--budget {budget}: a {strategy} design of more than "
+                         f"{MAX_DESIGN_POSES:,} poses is over the limit (the exchange takes "
+                         "about 2 ms per pose); use --strategy uniform for more")
+
+
+def _no_poses(robot: Robot, sel, how: str) -> InputError:
+    return InputError(f"{robot.source}: no usable pose on the workspace grid at step "
+                      f"{sel.step:g} mm ({sel.grid_size} grid poses, {how}): choose a smaller "
+                      "--step or check the workspace, joint limits and modes")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import run
+    from pmcalib.experiment import RUN_FOLDER, run
 
     robot = _robot(args.robot)
     if robot.true is None:
         raise InputError(f"{robot.source}: `run` simulates the measurements, so the robot "
                          "needs a [true] section; for a real robot use select → measure → "
                          "calibrate → validate")
-    print(f"robot: {robot.name} ({robot.mechanism.title}) from {robot.source}")
+    _check_budget(args.strategy, args.budget, args.step)
     estimator, _ = estimator_options(args, robot)
-    outcome = run(robot, args.out, budget=None if args.step else args.budget, step=args.step,
-                  margin=args.margin, seed=args.seed, noise_std=args.noise,
-                  estimator=estimator, stopping=Stopping(args.max_iterations),
-                  strategy=args.strategy, tolerance=tolerance_option(robot, args.tolerance))
+    tolerance = tolerance_option(robot, args.tolerance)
+    with Outputs("run", {"--robot": args.robot}) as outputs:
+        folder = outputs.folder(args.out, "--out", force=args.force, names=RUN_FOLDER)
+        print(f"robot: {robot.name} ({robot.mechanism.title}) from {robot.source}")
+        outcome = run(robot, None, budget=None if args.step else args.budget, step=args.step,
+                      margin=args.margin, seed=args.seed, noise_std=args.noise,
+                      estimator=estimator, stopping=Stopping(args.max_iterations),
+                      strategy=args.strategy, tolerance=tolerance)
+        folder.set_files(outcome.contents)
+        outputs.commit()
     print()
     _print_calibration(robot, outcome.result, outcome.std_errors)
     _print_uncertainty(outcome.result)
@@ -112,32 +159,38 @@ def cmd_select(args: argparse.Namespace) -> int:
     from pmcalib.experiment import points_csv, uniform_description
 
     robot = load_robot(args.robot)
-    io.refuse_overwrite(args.out, args.robot)
-    if args.strategy != "uniform":
-        return _select_optimal(robot, args)
-    sel = select_uniform(robot, budget=None if args.step else args.budget, step=args.step,
-                         min_margin=args.margin)
-    io.atomic_write(args.out, points_csv(robot, sel.joints, sel.poses,
-                                         uniform_description(sel)))
-    how = "given" if args.step else f"largest count not over the budget {args.budget}"
+    _check_budget(args.strategy, args.budget, args.step)
+    tol = tolerance_option(robot, args.tolerance)
+    with Outputs("select", {"--robot": args.robot}) as outputs:
+        target = outputs.file(args.out, "--out")
+        if args.strategy != "uniform":
+            return _select_optimal(robot, args, outputs, target, tol)
+        sel = select_uniform(robot, budget=None if args.step else args.budget, step=args.step,
+                             min_margin=args.margin)
+        how = "given" if args.step else f"largest count not over the budget {args.budget}"
+        if len(sel) == 0:
+            raise _no_poses(robot, sel, how)
+        target.set(points_csv(robot, sel.joints, sel.poses, uniform_description(sel)))
+        outputs.commit()
     print(f"{len(sel)} calibration poses at grid step {sel.step:g} mm ({how}; "
           f"{sel.grid_size} grid poses) -> {args.out}")
     return 0
 
 
-def _select_optimal(robot: Robot, args: argparse.Namespace) -> int:
+def _select_optimal(robot: Robot, args: argparse.Namespace, outputs: Outputs, target,
+                    tol: dict[str, float] | None) -> int:
     """select --strategy d-optimal|g-optimal: the poses (design.select), then their
     predicted accuracy beside the seed's grid and the guarded grid (design.compare)."""
     from pmcalib import design
     from pmcalib.experiment import optimal_description, points_csv
 
     strategy, budget = args.strategy, args.budget
-    if args.step:
-        raise InputError(f"--strategy {strategy} picks --budget poses; --step is for uniform")
-    tol = tolerance_option(robot, args.tolerance)
     cand = design.candidates(robot, margin=args.margin, tolerance=tol)
     if len(cand) == 0:
         raise InputError(f"{robot.source}: no usable pose in the [workspace]")
+    if not args.replicates and budget > len(cand):
+        raise InputError(f"--budget {budget}: only {len(cand)} candidate poses are usable "
+                         "and guarded; ask for fewer, or allow --replicates")
     usable = design.workspace(robot, margin=args.margin)
     print(f"choosing {budget} {strategy} poses from {len(cand)} candidates"
           + (" (this takes a while)" if strategy == "g-optimal" else "") + " …",
@@ -145,11 +198,6 @@ def _select_optimal(robot: Robot, args: argparse.Namespace) -> int:
     chosen = design.select(robot, budget, strategy, formulation=args.formulation,
                            distinct=not args.replicates, margin=args.margin, tolerance=tol,
                            targets=usable, pool=cand)
-    io.atomic_write(args.out, points_csv(robot, chosen.joints, chosen.poses,
-                                         optimal_description(robot, chosen, args.margin, tol),
-                                         strategy))
-    print(f"{budget} {strategy} calibration poses ({chosen.distinct} distinct) from "
-          f"{len(cand)} candidates -> {args.out}")
     # predicted accuracy against the seed's grid at the same budget, and against the
     # same grid rule on the guarded region (README: the workspace of the comparison)
     sigma = robot.noise_std if robot.noise_std > 0 else 1.0
@@ -161,6 +209,11 @@ def _select_optimal(robot: Robot, args: argparse.Namespace) -> int:
                 strategy: (chosen.joints, chosen.poses)},
         {region: cand, "usable workspace": usable}, formulation=args.formulation,
         pose_std=sigma)
+    target.set(points_csv(robot, chosen.joints, chosen.poses,
+                          optimal_description(robot, chosen, args.margin, tol), strategy))
+    outputs.commit()
+    print(f"{budget} {strategy} calibration poses ({chosen.distinct} distinct) from "
+          f"{len(cand)} candidates -> {args.out}")
     print(f"\npredicted standard errors at σ = {sigma:g} (uniform grid: {len(uni)} poses, "
           f"step {uni.step:g}; the same rule on the guarded region: {len(ug)} poses; "
           f"position over the {len(cand)} guarded candidate poses and over the "
@@ -183,20 +236,18 @@ def tolerance_option(robot: Robot, text: str | None) -> dict[str, float] | None:
     if text is None:
         return None
     parts = [t.strip() for t in text.split(",")]
-    try:
-        values = [float(t) for t in parts]
-    except ValueError:
-        raise InputError(f"--tolerance: {text!r} is not MM,RAD (two numbers, or 0)") from None
-    if not all(np.isfinite(v) and v >= 0 for v in values):
-        raise InputError(f"--tolerance: {text!r}: the tolerances must be >= 0")
-    if values == [0.0]:
-        values = [0.0, 0.0]
-    if len(values) != 2:
-        raise InputError(f"--tolerance: {text!r}: give the length and the angle tolerance, "
+    if len(parts) > 2:
+        raise InputError(f"--tolerance: {shown(text)} is not MM,RAD (two numbers, or 0)")
+    where = f"--tolerance: {shown(text)} is not MM,RAD"
+    numbers = [values.parse_decimal(t, where, nonnegative=True) for t in parts]
+    if numbers == [0.0]:
+        numbers = [0.0, 0.0]
+    if len(numbers) != 2:
+        raise InputError(f"--tolerance: {shown(text)}: give the length and the angle tolerance, "
                          f"e.g. {design.PARAMETER_TOLERANCE['length']:g},"
                          f"{design.PARAMETER_TOLERANCE['rad']:g} (mm, rad), or 0 for no guard")
     mech = robot.mechanism
-    return {n: values[1] if n in mech.angles else values[0] for n in mech.params}
+    return {n: numbers[1] if n in mech.angles else numbers[0] for n in mech.params}
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -204,21 +255,23 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
-    io.refuse_overwrite(args.out, args.robot, args.points)
-    table = io.read_table(args.points, mech.joints, mech.pose, what="points",
-                          min_rows=1)
-    meas = simulate(robot, table.stack(mech.joints), noise_std=args.noise, seed=args.seed)
-    sigma = robot.noise_std if args.noise is None else args.noise
-    note = f"simulated on the [true] parameters, noise σ = {sigma:g} mm, seed {args.seed}"
-    if len(meas.dropped):
-        lines = ", ".join(str(int(table.lines[i])) for i in meas.dropped[:20])
-        msg = (f"dropped {len(meas.dropped)} pose(s) the true robot cannot reach "
-               f"({args.points} lines {lines}{' …' if len(meas.dropped) > 20 else ''})")
-        print(msg, file=sys.stderr)
-        note += "; " + msg
-    if len(meas) == 0:
-        raise InputError(f"{args.points}: the true robot reaches none of the poses")
-    io.atomic_write(args.out, measurements_csv(robot, meas, note))
+    with Outputs("simulate", {"--robot": args.robot, "--points": args.points}) as outputs:
+        target = outputs.file(args.out, "--out")
+        table = io.read_table(args.points, mech.joints, mech.pose, what="points",
+                              min_rows=1)
+        meas = simulate(robot, table.stack(mech.joints), noise_std=args.noise, seed=args.seed)
+        sigma = robot.noise_std if args.noise is None else args.noise
+        note = f"simulated on the [true] parameters, noise σ = {sigma:g} mm, seed {args.seed}"
+        if len(meas.dropped):
+            lines = ", ".join(str(int(table.lines[i])) for i in meas.dropped[:20])
+            msg = (f"dropped {len(meas.dropped)} pose(s) the true robot cannot reach "
+                   f"({args.points} lines {lines}{' …' if len(meas.dropped) > 20 else ''})")
+            print(msg, file=sys.stderr)
+            note += "; " + msg
+        if len(meas) == 0:
+            raise InputError(f"{args.points}: the true robot reaches none of the poses")
+        target.set(measurements_csv(robot, meas, note))
+        outputs.commit()
     print(f"{len(meas)} measured poses -> {args.out}")
     return 0
 
@@ -236,54 +289,59 @@ def read_measurements(robot: Robot, path: str) -> io.Table:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from pmcalib.experiment import calibration_report, final_std_errors
     from pmcalib.figures import REPORT_FIGURES
+    from pmcalib.robot import calibrated_robot_toml
     from pmcalib.validation import noise_floor, validate_measured
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
-    inputs = (args.robot, args.measurements, args.held_out)
-    io.refuse_overwrite(args.out, *inputs)
-    if args.write_robot:
-        io.refuse_overwrite(args.write_robot, *inputs, args.out)
-    if args.report:
-        for name in ("report.md", *REPORT_FIGURES.values()):
-            io.refuse_overwrite(Path(args.report) / name, *inputs, args.out, args.write_robot)
-    table = read_measurements(robot, args.measurements)
-    q, x = table.stack(mech.joints), table.stack(mech.pose)
-    held = read_measurements(robot, args.held_out) if args.held_out else None
-    estimator, noise = estimator_options(args, robot)
-    try:
-        result = calibrate(robot, robot.nominal, q, x, estimator=estimator, noise=noise,
-                           stopping=Stopping(args.max_iterations))
-    except SingularPoseError as exc:
-        lines = ", ".join(str(int(table.lines[i])) for i in exc.rows[:10])
-        raise InputError(f"{args.measurements}: line(s) {lines}"
-                         f"{' …' if len(exc.rows) > 10 else ''}: {exc.detail}") from None
-    std = final_std_errors(result)
-    pose_std = None
-    if noise.pose_std is not None:  # the noise it was told, per coordinate (validate uses it)
-        given = noise.pose_std
-        pose_std = {n: float(given.get(n, 0.0) if isinstance(given, dict) else given)
-                    for n in mech.pose}
-    outlier_lines = [int(table.lines[i]) for i in result.outliers]
-    validation, floor = None, None
-    if held is not None:
-        validation = validate_measured(robot, result.values, held.stack(mech.joints),
-                                       held.stack(mech.pose))
-        floor = noise_floor(robot, {"pose_std": pose_std, "sigma": result.sigma,
-                                    "sigma_given": result.sigma_given})
-    doc = report.result_document(
-        robot, result, std_errors=std, measurements=str(args.measurements),
-        pose_std=pose_std, outlier_lines=outlier_lines, validation=validation,
-        held_out=args.held_out, noise_floor=None if floor is None else floor[0])
-    report_files = None
-    if args.report:  # everything is drawn before anything is written
-        report_files = calibration_report(
-            robot, result, std, q, x, measurements=str(args.measurements),
-            result_file=str(args.out), validation=validation, held_out=args.held_out,
-            floor=floor, outlier_lines=outlier_lines)
-    io.atomic_write(args.out, io.format_json(doc))
+    inputs = {"--robot": args.robot, "--measurements": args.measurements,
+              "--held-out": args.held_out}
+    with Outputs("calibrate", inputs) as outputs:
+        result_file = outputs.file(args.out, "--out")
+        report_folder = None if args.report is None else outputs.folder(
+            args.report, "--report", force=args.force,
+            names=("report.md", *REPORT_FIGURES.values()))
+        robot_file = None if args.write_robot is None else outputs.file(
+            args.write_robot, "--write-robot")
+        table = read_measurements(robot, args.measurements)
+        q, x = table.stack(mech.joints), table.stack(mech.pose)
+        held = read_measurements(robot, args.held_out) if args.held_out else None
+        estimator, noise = estimator_options(args, robot)
+        try:
+            result = calibrate(robot, robot.nominal, q, x, estimator=estimator, noise=noise,
+                               stopping=Stopping(args.max_iterations))
+        except SingularPoseError as exc:
+            lines = ", ".join(str(int(table.lines[i])) for i in exc.rows[:10])
+            raise InputError(f"{args.measurements}: line(s) {lines}"
+                             f"{' …' if len(exc.rows) > 10 else ''}: {exc.detail}") from None
+        std = final_std_errors(result)
+        pose_std = None
+        if noise.pose_std is not None:  # the noise it was told, per coordinate (validate uses it)
+            given = noise.pose_std
+            pose_std = {n: float(given.get(n, 0.0) if isinstance(given, dict) else given)
+                        for n in mech.pose}
+        outlier_lines = [int(table.lines[i]) for i in result.outliers]
+        validation, floor = None, None
+        if held is not None:
+            validation = validate_measured(robot, result.values, held.stack(mech.joints),
+                                           held.stack(mech.pose))
+            floor = noise_floor(robot, {"pose_std": pose_std, "sigma": result.sigma,
+                                        "sigma_given": result.sigma_given})
+        doc = report.result_document(
+            robot, result, std_errors=std, measurements=str(args.measurements),
+            pose_std=pose_std, outlier_lines=outlier_lines, validation=validation,
+            held_out=args.held_out, noise_floor=None if floor is None else floor[0])
+        result_file.set(io.format_json(doc))
+        if report_folder is not None:  # everything is drawn before anything is written
+            report_folder.set_files(calibration_report(
+                robot, result, std, q, x, measurements=str(args.measurements),
+                result_file=str(args.out), validation=validation, held_out=args.held_out,
+                floor=floor, outlier_lines=outlier_lines, pose_std=pose_std))
+        if robot_file is not None and result.converged:
+            robot_file.set(calibrated_robot_toml(robot, result))
+        outputs.commit()
     _print_calibration(robot, result, std)
-    _print_uncertainty(result, table)
+    _print_uncertainty(result, table, pose_std)
     if validation is not None:
         print()
         print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(validation)))
@@ -293,18 +351,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
               + (f"; the measurement noise alone gives about {floor[0]:.4f} mm"
                  if floor is not None else ""))
     print(f"\nresult -> {args.out}")
-    if report_files is not None:
-        folder = io.OutputFolder(args.report)
-        for name, data in report_files.items():
-            folder.add(name, data)
-        folder.commit()
-        print(f"report -> {Path(args.report) / 'report.md'} (and "
-              f"{', '.join(n for n in report_files if n != 'report.md')})")
-    if args.write_robot:
+    if report_folder is not None:
+        names = [n for n in report_folder.files if n != "report.md"]
+        print(f"report -> {Path(args.report) / 'report.md'} (and {', '.join(names)})")
+    if robot_file is not None:
         if result.converged:
-            from pmcalib.robot import write_robot
-
-            write_robot(robot, result, args.write_robot)
             print(f"calibrated robot file -> {args.write_robot}")
         else:
             print(f"pmcalib: {args.write_robot} not written: the fit is not believed",
@@ -353,12 +404,27 @@ def pose_std_option(robot: Robot, text: str) -> dict[str, float] | float:
     return sigma
 
 
-def _print_uncertainty(result, table: io.Table | None = None) -> None:
+def noise_text(result, pose_std: dict[str, float] | None = None, units=None) -> str:
+    """What the covariance's noise scale was: the pose noise given (``pose_std``, per
+    coordinate, and the variance factor the fit found against it), or σ estimated."""
+    if not result.sigma_given:
+        return f"σ = {result.sigma:.3g} estimated from the residuals"
+    given = ""
+    if pose_std:
+        given = ", ".join(f"{n} {v:g}" + (f" {units[n]}" if units else "")
+                          for n, v in pose_std.items())
+        given = f" ({given})"
+    return (f"the pose noise as given{given}, variance factor "
+            f"{result.variance_factor:.3g} (≈ 1 when it is right)")
+
+
+def _print_uncertainty(result, table: io.Table | None = None,
+                       pose_std: dict[str, float] | None = None) -> None:
     ident = result.identifiability
     if ident is not None:
-        print(f"\n{result.formulation} formulation, {result.loss} loss; σ = {result.sigma:.3g}"
-              f" ({'given' if result.sigma_given else 'estimated'}); scaled condition number "
-              f"{ident.condition:.3g}, rank {ident.rank} of {len(ident.names)}"
+        print(f"\n{result.formulation} formulation, {result.loss} loss; "
+              f"{noise_text(result, pose_std, result.mechanism.units)}; scaled condition "
+              f"number {ident.condition:.3g}, rank {ident.rank} of {len(ident.names)}"
               + (f"; fixed: {', '.join(result.fixed)}" if result.fixed else ""))
     if len(result.outliers):
         rows = (", ".join(str(int(table.lines[i])) for i in result.outliers[:20])
@@ -367,6 +433,37 @@ def _print_uncertainty(result, table: io.Table | None = None) -> None:
         print(f"{len(result.outliers)} outlier pose(s) ({where} {rows}"
               f"{' …' if len(result.outliers) > 20 else ''})"
               + ("" if result.loss != "linear" else "; consider --loss huber or cauchy"))
+
+
+def result_fields(robot: Robot, doc: dict, path: str) -> tuple:
+    """(parameters, converged, the noise fields) of a result file, each value checked as
+    in a robot file (pmcalib.robot.parameter_values); errors name the file and key."""
+    mech = robot.mechanism
+    if doc.get("mechanism") != mech.name:
+        raise InputError(f"{path}: result is for mechanism {shown(doc.get('mechanism'))} "
+                         f"but the robot is a {mech.name}")
+    params = doc.get("parameters")
+    if not isinstance(params, dict):
+        raise InputError(f"{path}: 'parameters' must be an object of parameter values, got "
+                         f"{shown(params)}")
+    vector = parameter_values(mech, params, f"{path}: parameters")
+    converged = doc.get("converged")
+    if not isinstance(converged, bool):
+        raise InputError(f"{path}: 'converged' must be true or false, got {shown(converged)}")
+    noise: dict = {}
+    given = doc.get("pose_std")
+    if given is not None:
+        if not isinstance(given, dict):
+            raise InputError(f"{path}: 'pose_std' must be an object of pose noise values")
+        noise["pose_std"] = {n: values.number(v, f"{path}: pose_std {n}", nonnegative=True)
+                             for n, v in given.items() if n in mech.pose}
+    if doc.get("sigma") is not None:
+        noise["sigma"] = values.number(doc["sigma"], f"{path}: sigma", nonnegative=True)
+    if "sigma_given" in doc:
+        if not isinstance(doc["sigma_given"], bool):
+            raise InputError(f"{path}: 'sigma_given' must be true or false")
+        noise["sigma_given"] = doc["sigma_given"]
+    return vector, converged, noise
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -379,37 +476,42 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
-    doc = io.read_json(args.result)
-    if doc.get("mechanism") != mech.name:
-        raise InputError(f"{args.result}: result is for mechanism {doc.get('mechanism')!r} "
-                         f"but {args.robot} is a {mech.name}")
-    params = doc.get("parameters")
-    if not isinstance(params, dict):
-        raise InputError(f"{args.result}: missing 'parameters'")
-    values = parameter_vector(mech, params, what=f"{args.result} parameters")
-    if args.measurements:
-        table = read_measurements(robot, args.measurements)
-        v = validate_measured(robot, values, table.stack(mech.joints), table.stack(mech.pose))
-    else:
-        if robot.true is None:
-            raise InputError(f"{args.robot}: a real robot (no [true] section) is validated "
-                             "against held-out measurements: pass --measurements FILE")
-        step = args.step if args.step else select_uniform(robot, budget=args.budget).step
-        v = validate_virtual(robot, values, validation_poses(robot, step))
+    inputs = {"--robot": args.robot, "--result": args.result,
+              "--measurements": args.measurements}
+    with Outputs("validate", inputs) as outputs:
+        target = None if args.out is None else outputs.file(args.out, "--out")
+        doc = io.read_json(args.result)
+        params, converged, noise = result_fields(robot, doc, args.result)
+        if args.measurements:
+            table = read_measurements(robot, args.measurements)
+            v = validate_measured(robot, params, table.stack(mech.joints),
+                                  table.stack(mech.pose))
+        else:
+            if robot.true is None:
+                raise InputError(f"{args.robot}: a real robot (no [true] section) is validated "
+                                 "against held-out measurements: pass --measurements FILE")
+            step = args.step if args.step else select_uniform(robot, budget=args.budget).step
+            v = validate_virtual(robot, params, validation_poses(robot, step))
+        stats = v.as_dict()
+        stats["result_converged"] = converged
+        floor = noise_floor(robot, noise) if args.measurements else None
+        if floor is not None:
+            stats["noise_floor_rms"] = floor[0]
+        if target is not None:
+            target.set(io.format_json(stats))
+            outputs.commit()
     print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(v)))
     print(f"\n{v.method} at {v.before_stats.n} poses: RMS {v.before_stats.rms:.4f} mm "
           f"(nominal) -> {v.after_stats.rms:.4f} mm (calibrated)")
-    stats = v.as_dict()
-    if args.measurements:
-        floor = noise_floor(robot, doc)
-        if floor is not None:
-            rms, how = floor
-            stats["noise_floor_rms"] = rms
-            print(f"the measurement noise alone gives an RMS of about {rms:.4f} mm ({how}); "
-                  "what is above it is model error and the calibration's own uncertainty")
-    if args.out:
-        io.refuse_overwrite(args.out, args.robot, args.result, args.measurements)
-        io.atomic_write(args.out, io.format_json(stats))
+    if floor is not None:
+        rms, how = floor
+        print(f"the measurement noise alone gives an RMS of about {rms:.4f} mm ({how}); "
+              "what is above it is model error and the calibration's own uncertainty")
+    if not converged:
+        print(f"pmcalib: {args.result}: the calibration did not converge (status "
+              f"{shown(doc.get('status'), 40)}): its parameters are not believed, and neither "
+              "is this validation", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -417,7 +519,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="pmcalib", description=__doc__.split("\n\n")[0],
         epilog="Exit codes: 0 success, 1 the data could not be calibrated, 2 bad input.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -451,6 +553,11 @@ def build_parser() -> argparse.ArgumentParser:
                            help="joint reading noise, NAME=STD per joint in its unit (mm "
                                 "or rad; needs --pose-std)")
 
+    def force_arg(p, option: str) -> None:
+        p.add_argument("--force", action="store_true",
+                       help=f"replace the {option} folder even if it holds files pmcalib did "
+                            "not write (they are removed with it)")
+
     def strategy_args(p) -> None:
         p.add_argument("--strategy", choices=STRATEGIES, default="uniform",
                        help="uniform: the seed's grid (default); d-optimal: the --budget "
@@ -464,8 +571,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     def budget_args(p) -> None:
         g = p.add_mutually_exclusive_group()
-        g.add_argument("--budget", type=_positive_int, default=DEFAULT_BUDGET, metavar="N",
-                       help=f"largest number of calibration poses (default {DEFAULT_BUDGET})")
+        g.add_argument("--budget", type=_budget, default=DEFAULT_BUDGET, metavar="N",
+                       help=f"largest number of calibration poses (default {DEFAULT_BUDGET}, "
+                            f"at most {MAX_POSES:,}; {MAX_DESIGN_POSES:,} for an optimal "
+                            "design)")
         g.add_argument("--step", type=_positive_float, metavar="H",
                        help="fixed grid step in mm instead of a budget")
 
@@ -476,14 +585,15 @@ def build_parser() -> argparse.ArgumentParser:
                                      "figures and files into the output folder.")
     robot_arg(run, required=False)
     run.add_argument("--out", default="out", metavar="DIR",
-                     help="output folder (default: out)")
+                     help="output folder (default: out), written whole at the end")
+    force_arg(run, "--out")
     budget_args(run)
-    run.add_argument("--margin", type=_nonneg_float, default=DEFAULT_MARGIN,
+    run.add_argument("--margin", type=_margin, default=DEFAULT_MARGIN,
                      help=f"singularity margin in [0, 1] (default {DEFAULT_MARGIN})")
-    run.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    run.add_argument("--seed", type=_seed, default=0, help="noise seed (default 0)")
     run.add_argument("--noise", type=_nonneg_float, metavar="SIGMA",
                      help="measurement noise in mm (default: the robot's noise_std)")
-    run.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
+    run.add_argument("--max-iterations", type=_iterations, default=20, metavar="K")
     strategy_args(run)
     estimator_args(run)
     run.set_defaults(func=cmd_run)
@@ -496,7 +606,7 @@ def build_parser() -> argparse.ArgumentParser:
     robot_arg(sel, required=True)
     sel.add_argument("--out", required=True, metavar="FILE", help="points CSV to write")
     budget_args(sel)
-    sel.add_argument("--margin", type=_nonneg_float, default=DEFAULT_MARGIN,
+    sel.add_argument("--margin", type=_margin, default=DEFAULT_MARGIN,
                      help=f"singularity margin in [0, 1] (default {DEFAULT_MARGIN})")
     strategy_args(sel)
     sel.add_argument("--formulation", choices=FORMULATIONS, default=DEFAULT_FORMULATION,
@@ -513,7 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", required=True, metavar="FILE", help="measurements CSV to write")
     sim.add_argument("--noise", type=_nonneg_float, metavar="SIGMA",
                      help="noise std in mm (default: the robot's noise_std)")
-    sim.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    sim.add_argument("--seed", type=_seed, default=0, help="noise seed (default 0)")
     sim.set_defaults(func=cmd_simulate)
 
     cal = sub.add_parser("calibrate", help="calibrate from measurements",
@@ -526,13 +636,14 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--measurements", required=True, metavar="FILE",
                      help="CSV with the joint and pose columns")
     cal.add_argument("--out", required=True, metavar="FILE", help="result JSON to write")
-    cal.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
+    cal.add_argument("--max-iterations", type=_iterations, default=20, metavar="K")
     estimator_args(cal, full=True)
     cal.add_argument("--held-out", metavar="FILE",
                      help="measurements not used to calibrate: the position error before "
                           "and after at them goes into result.json and the report")
     cal.add_argument("--report", metavar="DIR",
-                     help="also write report.md and its figures into this folder")
+                     help="also write report.md and its figures: this folder, written whole")
+    force_arg(cal, "--report")
     cal.add_argument("--write-robot", metavar="FILE",
                      help="also write a robot file whose [nominal] values are the calibrated "
                           "ones (never over an input)")
@@ -556,17 +667,80 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser, whose usage errors are one line (and exit code 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {values.one_line(message)} (see {self.prog} "
+                     "--help)\n")
+
+
+class _QuietPipe:
+    """sys.stdout that goes quiet once its reader has gone (``pmcalib … | head -1``):
+    the command runs to its end, writing its files, and exits as it would have."""
+
+    def __init__(self, stream) -> None:
+        self.stream, self.closed_pipe = stream, False
+
+    def write(self, text: str) -> int:
+        if not self.closed_pipe:
+            try:
+                return self.stream.write(text)
+            except BrokenPipeError:
+                self._gone()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.closed_pipe:
+            try:
+                self.stream.flush()
+            except BrokenPipeError:
+                self._gone()
+
+    def _gone(self) -> None:
+        self.closed_pipe = True
+        with contextlib.suppress(OSError, ValueError, AttributeError):  # no more flushes
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self.stream.fileno())
+            os.close(devnull)
+
+    def __getattr__(self, name: str):
+        return getattr(self.stream, name)
+
+
+def _report_warnings(caught: list[warnings.WarningMessage]) -> None:
+    """NumPy's floating-point warnings, said once in pmcalib's words."""
+    numeric = [w for w in caught if issubclass(w.category, RuntimeWarning)]
+    if numeric:
+        print("pmcalib: warning: some arithmetic overflowed or had no defined value "
+              f"({values.one_line(str(numeric[0].message), 60)}); the numbers may not be "
+              "reliable: check the input values and units", file=sys.stderr)
+    for w in caught:
+        if not issubclass(w.category, RuntimeWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The command line; returns the exit code (0, 1 or 2; 130 when interrupted)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    stdout, sys.stdout = sys.stdout, _QuietPipe(sys.stdout)
+    caught: list[warnings.WarningMessage] = []
     try:
-        return args.func(args)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("default", RuntimeWarning)
+            return args.func(args)
     except PmcalibError as exc:
-        print(f"pmcalib: error: {exc}", file=sys.stderr)
+        print(f"pmcalib: error: {values.one_line(str(exc))}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("pmcalib: interrupted", file=sys.stderr)
         return 130
+    finally:
+        _report_warnings(caught)
+        with contextlib.suppress(BrokenPipeError):
+            sys.stdout.flush()
+        sys.stdout = stdout
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -11,6 +12,7 @@ from pmcalib.calibration import calibrate
 from pmcalib.design import Design, grid_step, guard_text, select, tolerance_pair
 from pmcalib.errors import InputError
 from pmcalib.options import Estimator, Noise, Stopping
+from pmcalib.outputs import Outputs
 from pmcalib.result import CalibrationResult
 from pmcalib.robot import Robot
 from pmcalib.selection import (
@@ -30,17 +32,26 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
                        joints, poses, *, measurements: str, result_file: str,
                        validation: Validation | None = None, held_out: str | None = None,
                        floor: tuple[float, str] | None = None,
-                       outlier_lines: list[int] | None = None) -> dict[str, str | bytes]:
+                       outlier_lines: list[int] | None = None,
+                       pose_std: dict[str, float] | None = None) -> dict[str, str | bytes]:
     """report.md and its figures for ``pmcalib calibrate --report``: a calibration from
-    measurements (a real robot's, or any), validated on held-out ones if given."""
+    measurements (a real robot's, or any), validated on held-out ones if given
+    (``pose_std``: the pose noise the calibration was given, per coordinate)."""
     # the usable workspace drawn faintly behind the points: a grid of at most 2e4 poses
     region, _, _ = usable(robot, grid(robot, grid_step(robot, 0.01, 20_000)), DEFAULT_MARGIN)
     pngs = figures.report_figures(robot, result, joints, poses, poses, None, region,
                                   validation)
     selection = {"text": f"The calibration used the {len(joints)} measured poses of "
                          f"`{measurements}` (the joints as read, the poses as measured)."}
-    text = (f"The covariance of the estimate uses σ = {result.sigma:.3g} "
-            f"({'given' if result.sigma_given else 'estimated from the residuals'}).")
+    units = robot.mechanism.units
+    if result.sigma_given:
+        given = ", ".join(f"{n} {v:g} {units[n]}" for n, v in (pose_std or {}).items())
+        text = ("The covariance of the estimate uses the pose noise as given"
+                + (f" ({given})" if given else "")
+                + f"; the fit's variance factor against it is {result.variance_factor:.3g}.")
+    else:
+        text = (f"The covariance of the estimate uses σ = {result.sigma:.3g}, estimated "
+                "from the residuals.")
     if outlier_lines:
         shown = ", ".join(map(str, outlier_lines[:20]))
         text += (f" {len(outlier_lines)} pose(s) look like outliers (lines {shown}"
@@ -136,8 +147,16 @@ def _optimal_selection(robot: Robot, uniform: Selection, strategy: str, budget: 
                      len(chosen.candidates), budget, margin), chosen
 
 
+#: The files of `pmcalib run`'s folder.
+RUN_FOLDER = ("report.md", "points.csv", "measurements.csv", "result.json",
+              *figures.REPORT_FIGURES.values())
+
+
 @dataclass
 class RunOutcome:
+    """What run() did: ``contents`` are the folder's files (name → data), ``files``
+    their paths if it wrote them."""
+
     robot: Robot
     selection: Selection
     measurements: Measurements
@@ -145,6 +164,7 @@ class RunOutcome:
     validation: Validation | None
     std_errors: dict[str, float]
     files: list = field(default_factory=list)
+    contents: dict[str, str | bytes] = field(default_factory=dict, repr=False)
 
 
 def final_std_errors(result: CalibrationResult) -> dict[str, float]:
@@ -152,12 +172,15 @@ def final_std_errors(result: CalibrationResult) -> dict[str, float]:
     return dict(zip(result.mechanism.params, map(float, result.std_errors), strict=True))
 
 
-def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
+def run(robot: Robot, out: str | None, *, budget: int | None = DEFAULT_BUDGET,
         step: float | None = None, margin: float = DEFAULT_MARGIN, seed: int = 0,
         noise_std: float | None = None, estimator: Estimator | None = None,
         stopping: Stopping | None = None, strategy: str = "uniform",
-        tolerance: dict[str, float] | None = None, log=print) -> RunOutcome:
-    """The whole experiment on a virtual robot; writes everything into ``out`` at the end.
+        tolerance: dict[str, float] | None = None, force: bool = False,
+        log=print) -> RunOutcome:
+    """The whole experiment on a virtual robot; writes the folder ``out`` whole at the end
+    (pmcalib.outputs: checked first; ``force`` replaces a folder pmcalib did not write),
+    or nothing if ``out`` is None (the files are in the outcome's ``contents``).
 
     ``strategy`` picks the calibration poses: the seed's uniform grid, or the
     ``budget`` d-optimal / g-optimal poses of pmcalib.design (reachable with the
@@ -166,9 +189,30 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     and ``stopping`` are calibrate()'s; the fit is judged against the noise the
     measurements were simulated with.
     """
+    if out is None:
+        return _run(robot, budget, step, margin, seed, noise_std, estimator, stopping,
+                    strategy, tolerance, log)
+    inputs = {"--robot": None if robot.source.startswith("<") else robot.source}
+    with Outputs("run", inputs) as outputs:
+        folder = outputs.folder(out, "--out", force=force, names=RUN_FOLDER)
+        outcome = _run(robot, budget, step, margin, seed, noise_std, estimator, stopping,
+                       strategy, tolerance, log)
+        folder.set_files(outcome.contents)
+        outcome.files = [Path(out) / name for name in outcome.contents]
+        outputs.commit()
+    return outcome
+
+
+def _run(robot, budget, step, margin, seed, noise_std, estimator, stopping, strategy,
+         tolerance, log) -> RunOutcome:
     formulation = None if estimator is None else estimator.formulation
-    folder = io.OutputFolder(out)
+    folder: dict[str, str | bytes] = {}
     sel = select_uniform(robot, budget=budget, step=step, min_margin=margin)
+    if strategy == "uniform" and len(sel) < robot.mechanism.min_poses:
+        raise InputError(f"{robot.source}: {len(sel)} usable pose(s) on the workspace grid at "
+                         f"step {sel.step:g} mm ({sel.grid_size} grid poses), too few to "
+                         f"calibrate (at least {robot.mechanism.min_poses}); choose a smaller "
+                         "--step")
     if strategy != "uniform":
         sel, chosen = _optimal_selection(robot, sel, strategy, budget, margin, tolerance,
                                          formulation)
@@ -189,14 +233,16 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     std = final_std_errors(result)
     val = validate_virtual(robot, result.values, validation_poses(robot, sel.step))
 
-    region, _, _ = usable(robot, grid(robot, sel.step / 3), margin)
+    # the usable region drawn behind the points: a grid three times finer, of at most 4e4
+    region, _, _ = usable(robot, grid(robot, max(sel.step / 3, grid_step(robot, 0, 40_000))),
+                          margin)
     pngs = figures.report_figures(robot, result, sel.joints, sel.poses, meas.poses,
                                   sel.step if strategy == "uniform" else None, region, val)
     for key, data in pngs.items():
-        folder.add(figures.REPORT_FIGURES[key], data)
+        folder[figures.REPORT_FIGURES[key]] = data
     pngs = {key: figures.REPORT_FIGURES[key] for key in pngs}
-    folder.add("points.csv", points_csv(robot, sel.joints, sel.poses, description, strategy))
-    folder.add("measurements.csv", measurements_csv(robot, meas, note))
+    folder["points.csv"] = points_csv(robot, sel.joints, sel.poses, description, strategy)
+    folder["measurements.csv"] = measurements_csv(robot, meas, note)
     doc = report.result_document(
         robot, result, std_errors=std,
         selection={"strategy": strategy, "step": sel.step, "n_points": len(sel),
@@ -207,15 +253,14 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
                      "dropped_rows": [int(i) for i in meas.dropped]},
         validation=val,
     )
-    folder.add("result.json", io.format_json(doc))
+    folder["result.json"] = io.format_json(doc)
     measurement_text = (f"Measured on the virtual robot's true parameters with noise "
                         f"σ = {sigma:g} mm (seed {seed}): {len(meas)} poses"
                         + (f"; {meas.dropped_message('calibration pose')}."
                            if len(meas.dropped) else "; all reachable."))
-    folder.add("report.md", report.report_markdown(
+    folder["report.md"] = report.report_markdown(
         robot, result, std_errors=std,
         selection={"text": selection_text(sel, strategy, guard_text(robot, tolerance))},
         measurement={"text": measurement_text}, validation=val, figures=pngs,
-        uncertainty=report.uncertainty_markdown(robot, result)))
-    files = folder.commit()
-    return RunOutcome(robot, sel, meas, result, val, std, files)
+        uncertainty=report.uncertainty_markdown(robot, result))
+    return RunOutcome(robot, sel, meas, result, val, std, contents=folder)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -11,6 +12,7 @@ import numpy.typing as npt
 from pmcalib.errors import InputError
 from pmcalib.kinematics import forward_kinematics, inverse_kinematics
 from pmcalib.robot import Robot
+from pmcalib.values import MAX_GRID
 
 
 def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float64]:
@@ -27,15 +29,22 @@ def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float
     ranges = robot.workspace[:, 1] - robot.workspace[:, 0]
     mm = mech.length_mask(mech.pose)
     reference = float(np.mean(ranges[mm])) if mm.any() and np.mean(ranges[mm]) > 0 else 1.0
-    axes = []
+    spans = []  # (start, step, count) of each axis
     for (lo, hi), span, is_mm in zip(robot.workspace, ranges, mm, strict=True):
         factor = 1.0 if is_mm else span / reference
         h, o = step * factor, offset * factor
         if h <= 0:  # a coordinate held at one value
-            axes.append(np.array([lo]))
+            spans.append((lo, 0.0, 1))
             continue
-        n = int(np.floor((hi - lo - o) / h + 1e-9)) + 1
-        axes.append(lo + o + h * np.arange(max(n, 0)))
+        n = float(np.floor((hi - lo - o) / h + 1e-9)) + 1  # a float: it may be huge
+        spans.append((lo + o, h, max(n, 0.0)))
+    size = math.prod(n for _, _, n in spans)
+    if size > MAX_GRID:
+        many = f"{size:.3g}" if math.isfinite(size) else "more than 1e308"
+        raise InputError(f"grid step {step:g} mm: the workspace grid would have {many} "
+                         f"poses, over the limit of {MAX_GRID:,} (each costs about 0.5 kB "
+                         "while the usable ones are sorted out); choose a larger step")
+    axes = [start + h * np.arange(int(n)) for start, h, n in spans]
     # the Cartesian product, the first coordinate varying slowest
     mesh = np.meshgrid(*axes, indexing="ij")
     return np.stack([m.reshape(-1) for m in mesh], axis=1).astype(np.float64)

@@ -14,19 +14,21 @@ import json
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from pmcalib.calibration import calibrate
 from pmcalib.errors import CalibrationError, InputError
-from pmcalib.io import OutputFolder, named_values, read_table
+from pmcalib.io import named_values, read_table
 from pmcalib.losses import LOSSES
 from pmcalib.options import DEFAULT_FORMULATION, FORMULATIONS, Estimator, Noise
 from pmcalib.robot import Robot, default_robot, default_robot_name, load_robot
 from pmcalib.selection import DEFAULT_BUDGET, select_uniform
 from pmcalib.simulation import simulate
 from pmcalib.stats import Z95, cramer_rao
+from pmcalib.values import shown
 
 Array = npt.NDArray[np.float64]
 
@@ -203,15 +205,33 @@ def _joint_noise(text: str | None, robot: Robot) -> Array | None:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from pmcalib.figures import study_figure
+    from pmcalib.outputs import Outputs
 
-    robot = load_robot(args.robot) if args.robot else default_robot()
+    with Outputs("study", {"--robot": args.robot, "--points": args.points}) as outputs:
+        folder = None if args.out is None else outputs.folder(
+            args.out, "--out", force=args.force, names=("study.json", "study.png"))
+        results = _study(args)
+        if folder is not None:
+            from pmcalib.figures import study_figure
+
+            folder.set_files({"study.json": json.dumps([r.as_dict() for r in results], indent=2)
+                              + "\n", "study.png": study_figure(results)})
+            outputs.commit()
+            print(f"\nwrote {Path(args.out) / 'study.json'} and "
+                  f"{Path(args.out) / 'study.png'}")
+    return 0
+
+
+def _study(args: argparse.Namespace) -> list[StudyResult]:
+    """The studies ``pmcalib study`` asks for, printed as they finish."""
+    robot = load_robot(args.robot) if args.robot is not None else default_robot()
     formulations = args.formulation.split(",")
     for f in formulations:
         if f not in FORMULATIONS:
-            raise InputError(f"--formulation: unknown {f!r}; choose from {', '.join(FORMULATIONS)}")
+            raise InputError(f"--formulation: unknown {shown(f)}; choose from "
+                             f"{', '.join(FORMULATIONS)}")
     joints = None
-    if args.points:  # any pose set: `pmcalib select --strategy d-optimal`'s, or the user's
+    if args.points is not None:  # any pose set: select --strategy d-optimal's, or yours
         if args.step:
             raise InputError("--points gives the poses; --step is for the seed's grid")
         mech = robot.mechanism
@@ -228,17 +248,14 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(f"\n{f} formulation, loss {args.loss}: {res.trials - res.failed} of "
               f"{res.trials} trials calibrated, {res.n_poses} poses, σ = {res.noise_std:g}")
         print(res.table())
-    if args.out:
-        out = OutputFolder(args.out)
-        out.add("study.json", json.dumps([r.as_dict() for r in results], indent=2) + "\n")
-        out.add("study.png", study_figure(results))
-        out.commit()
-        print(f"\nwrote {out.folder / 'study.json'} and {out.folder / 'study.png'}")
-    return 0
+    return results
 
 
 def register(subparsers) -> None:
     """Add ``pmcalib study`` to the command line."""
+    from pmcalib.cli import count_type, number_type
+    from pmcalib.values import MAX_TRIALS
+
     p = subparsers.add_parser(
         "study", help="Monte Carlo study of the estimator against the Cramér–Rao bound",
         description="Repeat simulate → calibrate on a virtual robot with fresh noise; report "
@@ -246,25 +263,30 @@ def register(subparsers) -> None:
                     "interval coverage.")
     p.add_argument("--robot", help="robot TOML file, or a built-in robot by name (default: "
                                    f"the built-in robot {default_robot_name()})")
-    p.add_argument("--trials", type=int, default=100, help="number of trials (default 100)")
+    p.add_argument("--trials", type=count_type(2, MAX_TRIALS, "each trial is a calibration"),
+                   default=100, help="number of trials (default 100)")
     p.add_argument("--formulation", default=DEFAULT_FORMULATION,
                    help=f"one or more of {', '.join(FORMULATIONS)}, comma separated "
                         f"(default {DEFAULT_FORMULATION})")
     p.add_argument("--loss", default="linear", choices=LOSSES)
-    p.add_argument("--step", type=float,
+    p.add_argument("--step", type=number_type(positive=True),
                    help=f"grid step in mm (default: the finest grid with at most "
                         f"{DEFAULT_BUDGET} usable poses, as pmcalib run selects)")
     p.add_argument("--points", metavar="FILE",
                    help="calibration poses from a points CSV (e.g. pmcalib select --strategy "
                         "d-optimal); default: the seed's grid")
-    p.add_argument("--noise-std", type=float, help="pose noise in mm (default: the robot's)")
+    p.add_argument("--noise-std", type=number_type(positive=True),
+                   help="pose noise in mm (default: the robot's)")
     p.add_argument("--joint-noise", metavar="NAME=STD[,NAME=STD]",
                    help="joint noise, NAME=STD per joint in its unit (default: the "
                         "robot's)")
     p.add_argument("--estimate-noise", action="store_true",
                    help="do not tell the calibration the noise; estimate σ from residuals")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="folder for study.json and study.png")
+    p.add_argument("--seed", type=count_type(0, 2**63 - 1), default=0)
+    p.add_argument("--out", help="folder for study.json and study.png, written whole")
+    p.add_argument("--force", action="store_true",
+                   help="replace the --out folder even if it holds files pmcalib did not "
+                        "write (they are removed with it)")
     p.set_defaults(func=cmd_study)
 
 
