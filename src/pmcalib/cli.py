@@ -251,7 +251,7 @@ def tolerance_option(robot: Robot, text: str | None) -> dict[str, float] | None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import measurements_csv
+    from pmcalib.experiment import check_measured, measurements_csv
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
@@ -260,6 +260,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         table = io.read_table(args.points, mech.joints, mech.pose, what="points",
                               min_rows=1)
         meas = simulate(robot, table.stack(mech.joints), noise_std=args.noise, seed=args.seed)
+        check_measured(meas, args.noise)
         sigma = robot.noise_std if args.noise is None else args.noise
         note = f"simulated on the [true] parameters, noise σ = {sigma:g} mm, seed {args.seed}"
         if len(meas.dropped):
@@ -671,7 +672,7 @@ class ArgumentParser(argparse.ArgumentParser):
     """argparse's parser, whose usage errors are one line (and exit code 2)."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {values.one_line(message)} (see {self.prog} "
+        self.exit(2, f"{self.prog}: error: {values.one_line(message, 300)} (see {self.prog} "
                      "--help)\n")
 
 

@@ -26,6 +26,7 @@ from pmcalib.selection import (
 )
 from pmcalib.simulation import Measurements, simulate
 from pmcalib.validation import Validation, validate_virtual, validation_poses
+from pmcalib.values import MAX_ABS
 
 
 def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, float],
@@ -106,6 +107,15 @@ def optimal_description(robot: Robot, chosen: Design, margin: float,
     return (f"{len(chosen)} poses {what} at the nominal parameters, from "
             f"{len(chosen.candidates)} usable poses of a fine grid (singularity margin > "
             f"{margin:g}, {guard_text(robot, tolerance)}); {chosen.distinct} distinct")
+
+
+def check_measured(meas: Measurements, noise_std: float | None) -> None:
+    """Simulated measurements must be numbers pmcalib reads back (pmcalib.values)."""
+    big = max(float(np.abs(meas.joints).max(initial=0)), float(np.abs(meas.poses).max(initial=0)))
+    if not big <= MAX_ABS:
+        raise InputError(f"the simulated measurements reach {big:.3g}, beyond the ±{MAX_ABS:g} "
+                         "pmcalib reads" + (f": --noise {noise_std:g} is too large"
+                                            if noise_std else ""))
 
 
 def measurements_csv(robot: Robot, meas: Measurements, note: str) -> str:
@@ -209,10 +219,12 @@ def _run(robot, budget, step, margin, seed, noise_std, estimator, stopping, stra
     folder: dict[str, str | bytes] = {}
     sel = select_uniform(robot, budget=budget, step=step, min_margin=margin)
     if strategy == "uniform" and len(sel) < robot.mechanism.min_poses:
+        fix = ("choose a smaller --step" if sel.budget is None else
+               "the grid rule found no finer grid within the budget: check the [workspace] "
+               "against where the robot reaches")
         raise InputError(f"{robot.source}: {len(sel)} usable pose(s) on the workspace grid at "
                          f"step {sel.step:g} mm ({sel.grid_size} grid poses), too few to "
-                         f"calibrate (at least {robot.mechanism.min_poses}); choose a smaller "
-                         "--step")
+                         f"calibrate (at least {robot.mechanism.min_poses}); {fix}")
     if strategy != "uniform":
         sel, chosen = _optimal_selection(robot, sel, strategy, budget, margin, tolerance,
                                          formulation)
@@ -223,6 +235,7 @@ def _run(robot, budget, step, margin, seed, noise_std, estimator, stopping, stra
         log(f"selected {len(sel)} calibration poses (grid step {sel.step:g} mm, "
             f"{sel.grid_size} grid poses)")
     meas = simulate(robot, sel.joints, noise_std=noise_std, seed=seed)
+    check_measured(meas, noise_std)
     sigma = robot.noise_std if noise_std is None else noise_std
     note = f"simulated on the [true] parameters, noise σ = {sigma:g} mm, seed {seed}"
     if len(meas.dropped):

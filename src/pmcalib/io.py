@@ -26,6 +26,7 @@ from pmcalib.values import (
     MAX_ROWS,
     MAX_TABLE_BYTES,
     decimal,
+    file_float,
     json_integer,
     parse_decimal,
     shown,
@@ -53,9 +54,9 @@ def read_text(path: str | Path, what: str, limit: int) -> str:
     """The text of an input file, read with a size limit: UTF-8, a leading byte-order
     mark dropped; errors name the file (and, for bytes that are not UTF-8, the line
     and column)."""
-    path = Path(path)
-    if str(path) == "" or "\0" in str(path):
+    if str(path).strip() == "" or "\0" in str(path):
         raise InputError(f"{what} file name {shown(str(path))} is not a path")
+    path = Path(path)
     try:
         with open(path, "rb") as fh:
             data = fh.read(limit + 1)
@@ -100,8 +101,8 @@ def read_table(path: str | Path, required: Sequence[str], optional: Sequence[str
     finite, within ±MAX_ABS).  At most MAX_ROWS rows of a file of at most
     MAX_TABLE_BYTES.  Errors name the file, the line and the column.
     """
-    path = Path(path)
     text = read_text(path, what, MAX_TABLE_BYTES)
+    path = Path(path)
     header: list[str] | None = None
     header_line = 0
     values = array("d")
@@ -193,10 +194,11 @@ def read_json(path: str | Path, what: str = "result") -> dict:
     """A JSON object from a file of at most MAX_RESULT_BYTES; errors name the file and
     the line and column.  NaN, Infinity and integers beyond MAX_DIGITS digits are kept
     for pmcalib.values.number to refuse at their key."""
-    path = Path(path)
     text = read_text(path, what, MAX_RESULT_BYTES)
+    path = Path(path)
     try:
-        data = json.loads(text, parse_int=json_integer, parse_constant=float)
+        data = json.loads(text, parse_int=json_integer, parse_float=file_float,
+                          parse_constant=float)
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: line {exc.lineno}, column {exc.colno}: not valid JSON "
                          f"({exc.msg})") from None

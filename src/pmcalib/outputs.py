@@ -417,10 +417,9 @@ class Outputs:
                     _remove(tmp)
                 raise OutputError(f"{t.label}: cannot put it in place ({_why(exc)}); "
                                   "nothing was written") from None
-        for t, tmp, old, _ in done:
-            for leftover in (tmp, old):
-                if leftover is not None:
-                    _remove(leftover)
+        for t, tmp, old, _ in done:  # the old versions (exchanged into tmp, or aside)
+            for leftover in {tmp, old} - {None}:
+                _remove(leftover)
             _fsync_dir(t.path.parent)
         self.committed = True
         return [t.path for t in self.targets if t.ready]

@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from pmcalib.errors import CalibrationError, InputError
 from pmcalib.mechanisms import Mechanism, available, mechanism
-from pmcalib.values import MAX_ROBOT_BYTES, number, shown
+from pmcalib.values import MAX_ROBOT_BYTES, file_float, number, shown
 
 if TYPE_CHECKING:
     from pmcalib.result import CalibrationResult
@@ -191,7 +191,7 @@ def load_robot(source: str | Path) -> Robot:
 def parse_robot(text: str, source: str) -> Robot:
     """Validate a robot description; every error names ``source`` and the key."""
     try:
-        data = tomllib.loads(text.removeprefix("\ufeff"))
+        data = tomllib.loads(text.removeprefix("\ufeff"), parse_float=file_float)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{source}: not valid TOML ({exc})") from None
     except RecursionError:

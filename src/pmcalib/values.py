@@ -71,11 +71,25 @@ class LongInteger(int):
     count; number() refuses it as out of range)."""
 
 
+class Overflow(float):
+    """A finite number written in a file that a float cannot hold (``1e999``): infinite,
+    but number() refuses it as out of range, not as non-finite."""
+
+
 def json_integer(text: str) -> int:
     """``parse_int`` of json.loads: a LongInteger instead of a huge int."""
     if len(text) > MAX_DIGITS:
         return LongInteger(len(text.lstrip("-")))
     return int(text)
+
+
+def file_float(text: str) -> float:
+    """``parse_float`` of json.loads and tomllib.loads: an Overflow for a written number
+    too large for a float (``inf`` and ``nan`` as such stay what they are)."""
+    value = float(text)
+    if math.isinf(value) and "inf" not in text.lower():
+        return Overflow(value)
+    return value
 
 
 def _reason(text: str) -> str:
@@ -128,7 +142,7 @@ def parse_decimal(text: str, where: str, **bounds: bool) -> float:
     value = decimal(text)
     if value is None:
         raise InputError(f"{where}: {shown(text)} is not a number{_reason(text)}")
-    return in_range(value, where, **bounds)
+    return number(file_float(text) if math.isinf(value) else value, where, **bounds)
 
 
 def parse_count(text: str, where: str, lo: int, hi: int, why: str = "") -> int:
@@ -149,6 +163,9 @@ def number(value: Any, where: str, **bounds: bool) -> float:
     null or a list), then in_range()."""
     if isinstance(value, LongInteger):
         raise InputError(f"{where}: an integer of {int(value):,} digits is out of range")
+    if isinstance(value, Overflow):
+        raise InputError(f"{where}: a number beyond ±1e308 is out of range (|value| ≤ "
+                         f"{MAX_ABS:g})")
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         if value is None or isinstance(value, bool):
             got = {None: "null", True: "true", False: "false"}[value]
