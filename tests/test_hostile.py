@@ -516,6 +516,8 @@ CSV_CASES = {
     "too-few-poses": (b"d1,theta2,x,y\n1,2,3,4\n", "too few to calibrate"),
     "not-utf8-line-3": (b"d1,theta2,x,y\n1,2,3,4\n1,\xe9,3,4\n",
                         ("line 3, column 3", "not UTF-8")),
+    "line-too-long": (b"d1,theta2,x,y\n" + b"1," * 40_000 + b"\n",
+                      "line 2 is longer than 65,536 characters"),
     "too-large": (None, "larger than 1 MB, the limit"),  # the limit made 1 MB for speed
 }
 

@@ -102,7 +102,7 @@ def test_requests_that_once_ran_away_end_at_once_with_a_message(tmp_path):
         cases["zero-device-robot"] = (("select", "--robot", zero, "--out", "p.csv"),
                                       "larger than 1 MB")
         cases["zero-device-result"] = (("validate", "--robot", "prrr", "--result", zero),
-                                       "larger than 64 MB")
+                                       "larger than 16 MB")
     start = time.monotonic()
     child = subprocess.run([sys.executable, "-c", _CHILD,
                             json.dumps([list(argv) for argv, _ in cases.values()])],

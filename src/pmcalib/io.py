@@ -22,6 +22,7 @@ from pmcalib.errors import InputError
 from pmcalib.outputs import write_file, write_folder
 from pmcalib.values import (
     MAX_ABS,
+    MAX_LINE,
     MAX_RESULT_BYTES,
     MAX_ROWS,
     MAX_TABLE_BYTES,
@@ -108,6 +109,9 @@ def read_table(path: str | Path, required: Sequence[str], optional: Sequence[str
     values = array("d")
     lines = array("q")
     for number, raw in _lines(text):
+        if len(raw) > MAX_LINE:
+            raise InputError(f"{path}: line {number} is longer than {MAX_LINE:,} characters, "
+                             f"the limit for a line of a {what} file")
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue

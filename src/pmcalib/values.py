@@ -47,10 +47,12 @@ MAX_TRIALS = 100_000
 #: Gauss-Newton iterations (``--max-iterations``): a fit settles in a handful.
 MAX_ITERATIONS = 1_000
 #: Largest input files read, in bytes: a CSV table (10⁶ rows of full-precision
-#: numbers), a robot file, a result.
+#: numbers), a robot file, a result (its outlier list grows with the poses).
 MAX_TABLE_BYTES = 128 * 2**20
 MAX_ROBOT_BYTES = 2**20
-MAX_RESULT_BYTES = 64 * 2**20
+MAX_RESULT_BYTES = 16 * 2**20
+#: Longest line of a CSV table (a row of a few dozen numbers is a few hundred).
+MAX_LINE = 65_536
 #: Longest integer (digits) a JSON file may hold; Python refuses beyond 4300.
 MAX_DIGITS = 400
 
