@@ -752,3 +752,60 @@ def test_outputs_refuse_early_on_their_own(tmp_path):
         experiment.run(pmcalib.default_robot(), str(tmp_path / "f"))
     assert stat.S_ISFIFO(os.lstat(tmp_path / "f").st_mode)
     assert sorted(os.listdir(tmp_path)) == ["f"]
+
+
+def test_a_full_disk_while_writing_leaves_everything_as_it_was(tmp_path, monkeypatch):
+    """ENOSPC on the third file written: one line naming the output, exit 2 on the
+    command line, the old folder and file untouched, nothing left beside them."""
+    outputs.write_folder(tmp_path / "rep", {"a.txt": "old"})
+    (tmp_path / "r.json").write_text("old")
+    before = snapshot(tmp_path)
+    real, calls = outputs._write_file, [0]
+
+    def full(path, data, umask):
+        calls[0] += 1
+        if calls[0] == 3:
+            raise OSError(28, "No space left on device")
+        return real(path, data, umask)
+
+    monkeypatch.setattr(outputs, "_write_file", full)
+    with Outputs("t") as out:
+        out.file(tmp_path / "r.json").set("new")
+        out.folder(tmp_path / "rep").set_files({"a.txt": "new", "b.txt": "new"})
+        with pytest.raises(OutputError, match="rep: cannot write .No space left on device.; "
+                                              "nothing was written"):
+            out.commit()
+    assert snapshot(tmp_path) == before
+
+
+def test_a_failed_swap_undoes_the_swaps_before_it(tmp_path, monkeypatch):
+    """The second output cannot be put in place: the first goes back to what it was."""
+    outputs.write_folder(tmp_path / "rep", {"a.txt": "old"})
+    (tmp_path / "r.json").write_text("old")
+    before = snapshot(tmp_path)
+    real = outputs._renameat2
+
+    def refuse_files(src, dst, flags):
+        if Path(dst).name == "r.json":
+            raise OSError(16, "Device or resource busy")
+        return real(src, dst, flags)
+
+    monkeypatch.setattr(outputs, "_renameat2", refuse_files)
+    with Outputs("t") as out:
+        out.folder(tmp_path / "rep").set_files({"a.txt": "new"})
+        out.file(tmp_path / "r.json").set("new")
+        with pytest.raises(OutputError, match="r.json: cannot put it in place"):
+            out.commit()
+    assert snapshot(tmp_path) == before
+
+
+def test_a_users_folder_inside_an_output_folder_is_theirs(tmp_path):
+    rep = tmp_path / "rep"
+    outputs.write_folder(rep, {"a.txt": "ours", "sub/b.txt": "ours"})
+    (rep / "mine").mkdir()
+    with pytest.raises(OutputError, match="did not write.*'mine/'"):
+        outputs.write_folder(rep, {"a.txt": "new"})
+    (rep / "mine").rmdir()
+    (tmp_path / ".rep.pmcalib-notes").write_text("a user's file named like ours")
+    outputs.write_folder(rep, {"a.txt": "new"})
+    assert (tmp_path / ".rep.pmcalib-notes").exists() and not (rep / "sub").exists()

@@ -369,6 +369,11 @@ def estimator_options(args: argparse.Namespace, robot: Robot) -> tuple[Estimator
     (--pose-std, --joint-std) of a command; the robot's assembly mode and stated
     noise travel with the robot itself (calibrate(robot, ...))."""
     mech = robot.mechanism
+    fix = tuple(n.strip() for n in args.fix.split(",") if n.strip()) if args.fix else ()
+    for name in fix:
+        if name not in mech.params:
+            raise InputError(f"--fix: mechanism {mech.name} has no parameter {shown(name)} "
+                             f"(parameters: {', '.join(mech.params)})")
     estimator = Estimator(args.formulation, args.loss, getattr(args, "loss_scale", None),
                           args.fix or ())
     pose_std = joint_std = None
@@ -732,7 +737,7 @@ def main(argv: list[str] | None = None) -> int:
             warnings.simplefilter("default", RuntimeWarning)
             return args.func(args)
     except PmcalibError as exc:
-        print(f"pmcalib: error: {values.one_line(str(exc))}", file=sys.stderr)
+        print(f"pmcalib: error: {values.one_line(str(exc), 380)}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("pmcalib: interrupted", file=sys.stderr)

@@ -351,7 +351,7 @@ class Outputs:
         prefix = f".{t.path.name}.pmcalib-"
         try:
             leftovers = [e for e in os.listdir(t.path.parent)
-                         if e.startswith(prefix) and e != t.sibling("lock")]
+                         if e.startswith((prefix + "new-", prefix + "old-"))]
         except OSError:
             return
         exists = _stat_quietly(t.path) is not None
@@ -436,6 +436,8 @@ class Outputs:
             files = dict(t.files or {})
             for name, data in files.items():
                 dest = tmp / name
+                if not dest.resolve().is_relative_to(tmp.resolve()) or name == MANIFEST:
+                    raise OSError(errno.EINVAL, f"{name!r} is not a name inside the folder")
                 if dest.parent != tmp:
                     dest.parent.mkdir(parents=True, exist_ok=True)
                 _write_file(dest, data, umask)
@@ -575,7 +577,12 @@ def _foreign(folder: Path, entries: list[str]) -> list[str]:
     except (OSError, ValueError, AttributeError, RecursionError):
         return [e for e in entries if e != MANIFEST][:4] or entries[:1]
     foreign: list[str] = []
+    holders = {p.as_posix() for n in listed for p in Path(n).parents}  # folders of files
     for root, dirs, files in os.walk(folder):
+        for name in dirs:  # a folder none of pmcalib's files is in is the user's
+            rel = (Path(root) / name).relative_to(folder).as_posix()
+            if rel not in holders and not os.path.islink(Path(root) / name):
+                foreign.append(rel + "/")
         for name in files + [d for d in dirs if os.path.islink(Path(root) / d)]:
             rel = (Path(root) / name).relative_to(folder).as_posix()
             if rel == MANIFEST:
