@@ -159,6 +159,11 @@ def _covariance_rows(plan: _Plan, noise: NoiseModel) -> tuple:
     return out
 
 
+def _weighted_sum(f: Array, w: Array) -> float:
+    """Σₙ fₙᵀ Wₙ fₙ for f (m, N) and W (m, m, N)."""
+    return float(np.vdot(f[:, None] * f, w))
+
+
 @dataclass(eq=False)
 class _SparseState:
     rows: Array | None  # R of the one chunk (None with several)
@@ -266,20 +271,15 @@ class SparseProvider:
         if self.single:
             return self._evaluate_one(d, frozen)
         products, frozen_cost, finite = None, 0.0, True
-        single = False
-        inverse = None if single or not self.weighted else \
-            np.empty((self.plan.m, self.plan.m, self.n))
-        rows = inv = None
+        inverse = np.empty((self.plan.m, self.plan.m, self.n)) if self.weighted else None
+        inv = None
         for part in self.parts:
             rows = self.kernel(d, self.q[part], self.x[part])
             if self.weighted:
                 inv, good = self._inverse(rows)
                 finite = finite and good
                 if frozen is not None:  # Σ fᵀ W f with the whitening of the last point
-                    old = frozen.state.inverse
-                    f = self._f(rows)
-                    frozen_cost += float(np.einsum("in,jn,ijn->", f, f, old if single else
-                                                   old[:, :, part], optimize=False))
+                    frozen_cost += _weighted_sum(self._f(rows), frozen.state.inverse[:, :, part])
                 if inverse is not None:
                     inverse[:, :, part] = inv
             block = self._products(rows, inv)
@@ -289,8 +289,8 @@ class SparseProvider:
         if frozen is None or not self.weighted:
             frozen_cost = cost
         finite = finite and math.isfinite(cost) and math.isfinite(frozen_cost)
-        state = _SparseState(rows if single else None, inv if single else inverse)
-        return Linearization(d, jtj, jtr, cost, cost, frozen_cost, finite, state=state)
+        return Linearization(d, jtj, jtr, cost, cost, frozen_cost, finite,
+                             state=_SparseState(None, inverse))
 
     def _evaluate_one(self, d: Array, frozen: Linearization | None) -> Linearization:
         """_evaluate for one chunk: the same operations, without the bookkeeping."""
@@ -299,9 +299,7 @@ class SparseProvider:
             inv, finite = self._inverse(rows)
             jtj, jtr, cost = self._sums(self._products(rows, inv), True)
             if frozen is not None:  # Σ fᵀ W f with the whitening of the last point
-                f = rows[: self.plan.m] if self.plan.unit_f else self._f(rows)
-                frozen_cost = float(np.einsum("in,jn,ijn->", f, f, frozen.state.inverse,
-                                              optimize=False))
+                frozen_cost = _weighted_sum(self._f(rows), frozen.state.inverse)
             else:
                 frozen_cost = cost
         else:

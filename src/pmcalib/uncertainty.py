@@ -63,11 +63,13 @@ def identifiability_of(step, rows: int, names: tuple[str, ...]) -> Identifiabili
 
 
 def bread_inverse(ident: Identifiability) -> Array:
-    """(JᵀWJ)⁻¹ from the column-scaled SVD of √W J."""
+    """(JᵀWJ)⁻¹ = U Uᵀ, U = D⁻¹ V diag(1/s), from the column-scaled SVD of √W J
+    (U Uᵀ is exactly symmetric: NumPy computes the product of a matrix with its
+    own transpose as one triangle)."""
     if ident.rank < len(ident.names):
         raise CalibrationError("the identification Jacobian lost rank at the solution")
-    v = ident.vt.T / ident.singular_values
-    return (v @ v.T) / ident.scale / ident.scale[:, None]
+    u = ident.vt.T / (ident.scale[:, None] * ident.singular_values)
+    return u @ u.T
 
 
 def sigma_hat(fit: LocalFit, norms: Array | None, loss: str, k: int, dof: int) -> float:
@@ -104,9 +106,12 @@ def uncertainty(fit: LocalFit, norms: Array, meat: Array | None, *, loss: str,
         variance = float(s) ** 2
     sigma2 = 1.0 if sigma_given else variance
     bread_inv = bread_inverse(ident)
-    c_free = bread_inv * sigma2 if meat is None else bread_inv @ meat @ bread_inv * sigma2
-    c_free += c_free.T
-    c_free *= 0.5
+    if meat is None:
+        c_free = bread_inv * sigma2
+    else:  # the sandwich, symmetrised (its two products round apart)
+        c_free = bread_inv @ meat @ bread_inv * sigma2
+        c_free += c_free.T
+        c_free *= 0.5
     if len(names) == len(free):
         covariance = c_free
     else:

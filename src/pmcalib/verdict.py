@@ -90,8 +90,8 @@ def pose_spread(mech: Mechanism, x: Array) -> float:
     xs = x[:: max(1, len(x) // SPREAD_POSES)]
     if len(lengths) < x.shape[1]:
         xs = xs[:, lengths]
-    xs = xs - xs.mean(axis=0)
-    return math.sqrt(float(np.einsum("ij,ij->", xs, xs)) / xs.size)
+    xs = xs - xs.sum(axis=0) / len(xs)  # the mean, without np.mean's checks
+    return math.sqrt(float(np.vdot(xs, xs)) / xs.size)
 
 
 @functools.lru_cache(maxsize=256)
