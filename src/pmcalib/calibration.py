@@ -71,9 +71,10 @@ def parameter_vector(mech: Mechanism, values: Mapping[str, float] | npt.ArrayLik
         if vec.shape != (len(mech.params),):
             raise InputError(f"{what}: expected {len(mech.params)} values in the order "
                              f"{', '.join(mech.params)}; got shape {vec.shape}")
-    if not np.isfinite(vec).all():
+    if not math.isfinite(vec.sum()):  # one reduction; find the culprits only if needed
         bad = [n for n, ok in zip(mech.params, np.isfinite(vec), strict=True) if not ok]
-        raise InputError(f"{what}: parameter(s) {', '.join(bad)} not finite")
+        if bad:
+            raise InputError(f"{what}: parameter(s) {', '.join(bad)} not finite")
     return vec
 
 
@@ -86,7 +87,7 @@ def check_rows(mech: Mechanism, joints: npt.ArrayLike, poses: npt.ArrayLike,
         if arr.ndim != 2 or arr.shape[1] != len(names):
             raise InputError(f"{label} must be (N, {len(names)}) with columns "
                              f"{', '.join(names)}; got shape {arr.shape}")
-        if not np.isfinite(arr.sum()):  # one reduction; find the culprit only if needed
+        if not math.isfinite(arr.sum()):  # one reduction; find the culprit only if needed
             finite = np.isfinite(arr)
             if not finite.all():
                 row, col = map(int, np.argwhere(~finite)[0])

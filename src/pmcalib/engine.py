@@ -189,7 +189,7 @@ def _solve(provider: Provider, d: Array, free: npt.NDArray[np.bool_], names: tup
                                 math.sqrt(lin.rr), exc, free)
         history.append(Iteration(
             iteration=it, residual_norm=math.sqrt(lin.rr),
-            step_norm=math.sqrt(float(delta @ delta)),
+            step_norm=gn_norm if used == 0.0 else math.sqrt(float(delta @ delta)),
             method="gauss-newton" if used == 0.0 else "levenberg-marquardt",
             damping=used, scale=lin.scale, formulation=formulation))
         d, lin = trial_d, trial

@@ -113,7 +113,7 @@ def damped_step(scale: npt.NDArray[np.float64], jtj: npt.NDArray[np.float64],
     return np.linalg.solve(a, -(jtr / scale)) / scale
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class NormalStep:
     """A least-squares step from the normal equations, by one symmetric eigensolve.
 
@@ -183,10 +183,10 @@ def normal_equations_step(
         return None
     scale = np.sqrt(diag)
     try:
-        w, v = np.linalg.eigh(jtj / scale / scale[:, None])
+        w, v = np.linalg.eigh(jtj / np.outer(scale, scale))
     except np.linalg.LinAlgError:
         return None
-    lo, hi = float(w[0]), float(w[-1])
+    lo, hi = w[0], w[-1]
     if not (lo > 0 and hi <= condition_limit * lo):
         return None
     delta = (v @ (((jtr / scale) @ v) / w)) / -scale

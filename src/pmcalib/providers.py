@@ -42,7 +42,7 @@ Array = npt.NDArray[np.float64]
 CHUNK = 20_000
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class Linearization:
     """The normal equations at ``d`` over the free parameters, and the costs.
 

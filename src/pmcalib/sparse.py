@@ -164,7 +164,7 @@ def _weighted_sum(f: Array, w: Array) -> float:
     return float(np.vdot(f[:, None] * f, w))
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class _SparseState:
     rows: Array | None  # R of the one chunk (None with several)
     inverse: Array | None  # (m, m, N) Wₙ = Cₙ⁻¹ of every pose (weighted only)
@@ -245,7 +245,7 @@ class SparseProvider:
         right = rows[: plan.right]
         if inv is None:
             return (right @ right.T).reshape(-1)
-        left = rows[plan.left_rows] * inv.reshape(plan.m * plan.m, -1)[plan.left_w]
+        left = rows[plan.left_rows] * inv.reshape(plan.m * plan.m, -1).take(plan.left_w, axis=0)
         return (left @ right.T).reshape(-1)
 
     def _sums(self, products: Array, weighted: bool) -> tuple[Array, Array, float]:
