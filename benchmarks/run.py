@@ -6,11 +6,12 @@ in the test suite.
 
 1. Calibrating the default robot (the ≈250 poses `pmcalib select` picks,
    σ = 0.05 mm, seed 0): the default call pmcalib.calibrate(mech, nominal, q, x)
-   (weighted formulation, statistics on), the same without statistics, and the
-   implicit residuals, against scipy.optimize.least_squares(method="lm") on the
-   implicit residuals, (a) with the generated analytic Jacobian, (b) with its
-   own finite differences; the implicit solutions must agree to 1e-8 (relative
-   to 1 + |p|).
+   (weighted formulation, statistics on), the same without statistics, the
+   implicit residuals, and one call of the generated linearize_full (each of the
+   default call's iterations starts with one: the floor), against
+   scipy.optimize.least_squares(method="lm") on the implicit residuals, (a) with
+   the generated analytic Jacobian, (b) with its own finite differences; the
+   implicit solutions must agree to 1e-8 (relative to 1 + |p|).
 2. Constraints + parameter Jacobian at N = 10⁵: the generated module against
    sympy.lambdify of the same expressions (vectorised, cse=True) and against
    a per-pose loop.
@@ -159,6 +160,9 @@ def bench_default(repeats: int) -> None:
     def same_residuals():  # the seed's (implicit) residuals, the ones scipy is given
         return pmcalib.calibrate(mech, p0, q, x, estimator=implicit, statistics=False)
 
+    def kernel():  # what each of the default call's iterations starts with
+        return gen.linearize_full(p0, q, x)
+
     def fun(p):
         return gen.constraints(p, q, x).reshape(-1)
 
@@ -188,9 +192,9 @@ def bench_default(repeats: int) -> None:
         j = jac(p)
         return float(np.linalg.norm((j.T @ fun(p)) / np.linalg.norm(j, axis=0)))
     t = compare({"default": default, "bare": bare, "implicit": same_residuals,
-                 "an": scipy_analytic, "fd": scipy_fd}, repeats)
-    t_def, t_bare, t_imp, t_an, t_fd = (t[k] for k in ("default", "bare", "implicit", "an",
-                                                       "fd"))
+                 "an": scipy_analytic, "fd": scipy_fd, "kernel": kernel}, repeats)
+    t_def, t_bare, t_imp, t_an, t_fd, t_ker = (t[k] for k in ("default", "bare", "implicit",
+                                                              "an", "fd", "kernel"))
     sa, sf = scipy_analytic(), scipy_fd()
     bench = "1. calibrate default robot"
     row(bench, "pmcalib.calibrate(mech, nominal, q, x)", n, t_def, "1",
@@ -199,6 +203,8 @@ def bench_default(repeats: int) -> None:
         "parameters and history only")
     row(bench, "  implicit residuals, statistics=False", n, t_imp,
         f"{t_imp[1] / t_def[1]:.2f}", f"what scipy solves; {imp.iterations} iterations")
+    row(bench, "  generated linearize_full, one call", n, t_ker,
+        f"{t_ker[1] / t_def[1]:.2f}", f"the default call makes {res.iterations} of them")
     row(bench, "scipy least_squares lm, generated J", n, t_an, f"{t_an[1] / t_def[1]:.1f}",
         f"implicit residuals; {sa.nfev} f, {sa.njev} J evaluations")
     row(bench, "scipy least_squares lm, finite diff.", n, t_fd, f"{t_fd[1] / t_def[1]:.1f}",
