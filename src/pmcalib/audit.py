@@ -583,7 +583,8 @@ def _there(d: Derivation, values: dict, label: str | None) -> str:
             i += 1
     of = (label or "").split("/")[0].lstrip("d") if label and "/" in label else label
     for dd in d.diffs.get(of or "", []):
-        parts.append(f"{dd.symbol.name.strip('()')} = {_number(d.value(d.full(dd.expr), values))}")
+        value = _number(d.value(d.full(dd.expr), values))
+        parts.append(f"{dd.symbol.name.strip('()')} = {value}")
     return ", ".join(parts)
 
 
@@ -642,14 +643,16 @@ def check_claim(d: Derivation, number: int, raw: str,
         if len(sides) > 2:
             out.messages.append(f"wrong side: {side.text}")
         if side.label:
-            out.messages.append(f"{side.label} = {_plain(d.readable(side.label, side.truth), caret)}")
+            out.messages.append(
+                f"{side.label} = {_plain(d.readable(side.label, side.truth), caret)}")
         findings = diagnose(d, reference.label, reference.truth, claimed)
         if side.chain is not None and reference.label and "/" in reference.label:
             findings = _chain_findings(d, reference.label, side.chain) or findings
         for f in findings:
             out.kinds.append(f.kind)
             out.messages.append(f"mistake: {f.message}")
-        correct = f"{reference.label} = {_plain(d.readable(reference.label, reference.truth), caret)}"
+        truth_text = _plain(d.readable(reference.label, reference.truth), caret)
+        correct = f"{reference.label} = {truth_text}"
         out.correct = correct
         out.messages.append(f"correct: {correct}")
         # the counterexample: the valid configuration where the claim is furthest off
@@ -737,6 +740,8 @@ def audit_text(d: Derivation, lines: list[str], rename: Mapping[str, str] | None
     """Audit ``lines`` (a file's) against ``d``, with the student's ``rename``s."""
     import numpy as np
 
+    d.shown.clear()
+    d._shown_by.clear()
     given: dict[str, str] = {}
     lists: list[tuple[int, list[str]]] = []
     claims: list[tuple[int, str]] = []
@@ -1155,6 +1160,9 @@ def _print(text: str) -> None:
         os.dup2(devnull, sys.stdout.fileno())
 
 
+_DERIVATIONS: dict[str, Derivation] = {}  # built once per process (a Derivation samples)
+
+
 def cmd_audit(args: argparse.Namespace) -> int:
     try:
         text = read_claims(args.file)
@@ -1180,7 +1188,7 @@ def cmd_audit(args: argparse.Namespace) -> int:
         print(f"pmcalib audit: {args.file}: {exc}", file=sys.stderr)
         return 2
     try:
-        derivation = Derivation(name)
+        derivation = _DERIVATIONS.get(name) or _DERIVATIONS.setdefault(name, Derivation(name))
     except KeyError:
         print(f"pmcalib audit: unknown mechanism {cut(name, 40)!r}; available: "
               f"{', '.join(_mechanism_names())}", file=sys.stderr)

@@ -149,7 +149,7 @@ def latex_to_plain(text: str) -> str:
             den, i = _braced(text, _skip(text, i))
             d_num = re.fullmatch(r"\s*(\\partial|\\mathrm\{d\}|d)\s*(.+)", num, re.S)
             d_den = re.fullmatch(r"\s*(\\partial|\\mathrm\{d\}|d)\s*(.+)", den, re.S)
-            name = r"[A-Za-z][\w{}\\,]*"
+            name = r"\\?[A-Za-z][\w{}\\,]*"
             if d_num and d_den and re.fullmatch(name, d_num.group(2).strip()) and \
                     re.fullmatch(name, d_den.group(2).strip()):
                 out.append(f" ∂{latex_to_plain(d_num.group(2)).strip()}"
@@ -327,7 +327,7 @@ def tokenize(text: str, vocab: Vocabulary) -> list[Token]:
             i = m.end()
             # a declared symbol whose LaTeX has a comma: θ1,0 (theta_{1,0})
             c = re.match(r",(\d+)(?![\d.])", text[i:])
-            if c and key(word + c.group()) in vocab.aliases and key(word) not in vocab.names:
+            if c and key(word + c.group()) in vocab.aliases:
                 word += c.group()
                 i += c.end()
             if keyword.iskeyword(word):
@@ -419,6 +419,18 @@ def _derivatives(tokens: list[Token], vocab: Vocabulary) -> list[Token]:
             raise Unreadable(f"d{a}/d{b}: '{b}' is not a parameter, joint, pose coordinate or "
                              f"intermediate of {vocab.mechanism}"
                              + (f"; did you mean {', '.join(near)}?" if near else ""))
+        if got is None and t.kind == "PARTIAL":
+            # ∂a/∂b with a name that means nothing here: say which, and what to write
+            a = tokens[i + 1] if i + 1 < len(tokens) else None
+            if a is not None and a.kind == "IDENT" and vocab.resolve(a.text) is None:
+                raise vocab.unknown(a.text)
+            j = i + 3
+            if j < len(tokens) and tokens[j].kind == "PARTIAL":
+                j += 1
+            b = tokens[j] if j < len(tokens) else None
+            if i + 2 < len(tokens) and tokens[i + 2].text == "/" and b is not None and \
+                    b.kind == "IDENT" and vocab.resolve(b.text) is None:
+                raise vocab.unknown(b.text)
         if got is None:
             if t.kind == "PARTIAL":
                 raise Unreadable("a '∂' that is not part of ∂f/∂v: write a derivative as "

@@ -1,0 +1,214 @@
+"""``pmcalib audit`` for a course: the students' notation, mistakes named, coverage and
+consistency, --json, and the limits on hostile input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jsonschema
+import pytest
+
+from pmcalib import audit
+from pmcalib.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED = ROOT / "examples" / "seed_notes.txt"
+ORIGINAL = ROOT / "examples" / "seed_notes_original_notation.txt"
+
+
+@pytest.fixture(scope="module")
+def prrr() -> audit.Derivation:
+    return audit.Derivation("prrr")
+
+
+def _json(capsys, *args: str) -> tuple[int, dict]:
+    code = main(["audit", *args, "--json"])
+    return code, json.loads(capsys.readouterr().out)
+
+
+def test_the_seeds_own_notation_gets_the_same_verdicts(capsys):
+    code_seed, seed = _json(capsys, str(SEED))
+    code_orig, orig = _json(capsys, str(ORIGINAL))
+    assert code_seed == code_orig == 1
+    assert [c["verdict"] for c in orig["claims"]] == [c["verdict"] for c in seed["claims"]]
+    assert orig["summary"]["correct"] == 13 and orig["summary"]["wrong"] == 5
+    # the mechanism came from the names, and the renames and readings are reported
+    assert orig["mechanism"] == "prrr" and orig["mechanism_inferred"]
+    assert orig["readings"]["theta1"] == "gamma1" and orig["readings"]["x_x"] == "x"
+    assert orig["readings"]["L22"] == "l22"
+    # the seed's ∂f2/∂θ1 = 0 and the later nonzero one disagree; L11 is used by no formula
+    kinds = {c["kind"] for c in orig["consistency"]}
+    assert {"disagree", "unused-parameter"} <= kinds
+    assert any("L_{11}" in c["message"] for c in orig["consistency"])
+    assert "df1/dl21" in seed["coverage"]["missing"]
+
+
+def test_rename_on_the_command_line(tmp_path, capsys):
+    f = tmp_path / "c.txt"
+    f.write_text("# mechanism: prrr\n∂f1/∂θ1 = 2 d_1 ((x − O_{1x}) sin θ1 − (y − O_{1y}) cos θ1)\n",
+                 encoding="utf-8")
+    assert main(["audit", str(f)]) == 2
+    assert "# rename: theta1=gamma1" in capsys.readouterr().out  # says what to write
+    assert main(["audit", str(f), "--rename", "theta1=gamma1"]) == 0
+
+
+@pytest.mark.parametrize("claim, kind, words", [
+    ("df1/dl21 = 2*l21", "sign", "sign"),
+    ("df1/dl21 = -l21", "factor", "factor 2 is lost"),
+    ("df2/dP2x = -2*(x - O2x)^2", "square-kept", "square is kept"),
+    ("df1/dgamma1 = -2*(x - O1x)*d1*(-sin(gamma1))", "missing-term",
+     "df1/dO1y·dO1y/dgamma1"),
+    ("df1/dP2x = -2*(x - O2x)", "other-leg", "df2/dP2x"),
+    ("df1/dP1x = -2*(y - O1y)", "wrong-variable", "df1/dP1y"),
+    ("O2x = P2x + l12*cos(gamma1 + theta2)", "wrong-variable", "gamma1 is written where gamma2"),
+    ("df1/dl22 = -2*l22", "other-leg", "df2/dl22"),
+    ("df1/dl22 = 5", "no-dependence", "does not depend"),
+    ("df1/dgamma1 = 0", "missing-dependence", "through O1x, O1y"),
+    ("df1/dl21 = -2*l21 + (x - O1x)^2 + (y - O1y)^2 - l21^2", "multiple-of-constraint",
+     "multiple of the constraints"),
+])
+def test_the_usual_mistakes_are_named(prrr, claim, kind, words):
+    (o,) = audit.audit_lines(prrr, [claim])
+    assert o.status == "wrong" and kind in o.kinds, (o.kinds, o.messages)
+    assert any(words in m for m in o.messages), o.messages
+    # the counterexample shows the intermediate points, and is not a near miss
+    assert any(m.strip().startswith("there: O1 = (") for m in o.messages)
+    assert o.counterexample is not None
+
+
+def test_the_counterexample_is_where_the_difference_is_large(prrr):
+    (o,) = audit.audit_lines(prrr, ["df1/dgamma1 = -2*(x - O1x)*d1*(-sin(gamma1))"])
+    got, true = o.counterexample["claimed"], o.counterexample["true"]
+    assert abs(got - true) > 0.5 * max(abs(got), abs(true))
+
+
+def test_chain_rule_in_derivative_notation(prrr):
+    full, short, written = audit.audit_lines(prrr, [
+        "df1/dgamma1 = df1/dO1x*dO1x/dgamma1 + df1/dO1y*dO1y/dgamma1",
+        "df1/dgamma1 = df1/dO1x*dO1x/dgamma1",
+        "∂f1/∂γ1 = ∂f1/∂O1x · ∂O1x/∂γ1 + ∂f1/∂O1y ∂O1y/∂γ1",
+    ])
+    assert full.status == "correct" and written.status == "correct"
+    assert short.status == "wrong" and short.kinds == ["missing-term"]
+    assert "the chain misses the term df1/dO1y·dO1y/dgamma1" in " ".join(short.messages)
+
+
+@pytest.mark.parametrize("claim", [
+    "∂f2/∂P2x = −2(x − O_{2x})",
+    r"\frac{\partial f_2}{\partial P_{2x}} = -2\left(x - O_{2x}\right)",
+    "df2/dP2x = 2(O2x - x)",
+    "d f1 / d γ1 = 2d1((x - O1x) sin γ1 - (y - O1y) cos γ1)",
+    r"\frac{\partial f_1}{\partial \gamma_1} = 2 d_1 \left((x - O_{1x}) \sin\gamma_1 - "
+    r"(y - O_{1y}) \cos \gamma_1\right)",
+    "df1/dd1 = -2((x - O1x) cos γ1 + (y - O1y) sin(γ1))",
+    "df2/dl22 = -2l22",
+    "df2/dtheta_2 = 2 l_{12} ((x - O_{2x}) sin(γ_2 + θ_2) - (y - O_{2y}) cos(γ_2 + θ_2))",
+    "f1 = (x_x − O1x)² + (x_y − O1y)² − L21²",
+])
+def test_what_students_write_is_read(prrr, claim):
+    (o,) = audit.audit_lines(prrr, [claim])
+    assert o.status == "correct", o.messages
+
+
+def test_a_comma_subscript_of_a_declared_symbol():
+    d = audit.Derivation("fivebar")
+    (o,) = audit.audit_lines(d, ["∂f1/∂θ1,0 = 2 a_1 ((x - C_{1x}) sin(θ_1 + θ_{1,0}) - "
+                                 "(y - C_{1y}) cos(θ1 + θ1,0))"])
+    assert o.status == "correct", o.messages
+
+
+def test_the_mechanism_is_inferred_or_the_error_says_which(tmp_path, capsys):
+    f = tmp_path / "c.txt"
+    f.write_text("df1/da1 = -2*((x - C1x)*cos(theta1 + theta1_offset) + (y - C1y)*"
+                 "sin(theta1 + theta1_offset))\n")
+    assert main(["audit", str(f)]) == 0
+    assert "mechanism inferred from the names: fivebar" in capsys.readouterr().out
+    g = tmp_path / "g.txt"
+    g.write_text("f1 = 0\n")  # names every mechanism has
+    assert main(["audit", str(g)]) == 2
+    assert "equally well" in capsys.readouterr().err
+
+
+def test_json_validates_against_its_schema(capsys, tmp_path):
+    jsonschema.Draft202012Validator.check_schema(audit.JSON_SCHEMA)
+    f = tmp_path / "mixed.txt"
+    f.write_text("# mechanism: prrr\ndf1/dl21 = -2*l21\ndf1/dl21 = 2*l21\nf1 = x.y\n"
+                 "df2/dl22 =\nf1 = sin(exp(exp(15)))\n")
+    code, doc = _json(capsys, str(f))
+    jsonschema.validate(doc, audit.JSON_SCHEMA)
+    assert code == 2 == doc["exit_code"]
+    assert [c["verdict"] for c in doc["claims"]] == ["correct", "wrong", "unreadable",
+                                                      "unanswered", "too large"]
+    assert [c["score"] for c in doc["claims"]] == [1, 0, 0, 0, 0]
+    assert doc["claims"][1]["kinds"] == ["sign"]
+    assert doc["summary"]["score"] == 1 and doc["summary"]["max_score"] == 5
+    _, seed = _json(capsys, str(SEED))
+    jsonschema.validate(seed, audit.JSON_SCHEMA)
+
+
+def _run(*args: str, stdin: str | None = None, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pmcalib", "audit", *args], cwd=ROOT,
+                          capture_output=True, text=True, input=stdin, timeout=60, **kw)
+
+
+def test_hostile_claims_are_too_large_quickly(prrr):
+    start = time.monotonic()
+    outcomes = audit.audit_lines(prrr, [
+        "f1 = sin(exp(exp(15)))", "f1 = exp(exp(exp(exp(1000))))", "f1 = sin(exp(exp(x)))",
+        "f1 = 2^x^2", "f1 = (x + y + l21 + l22 + l12 + P1x + P1y + P2x + P2y)^64",
+    ])
+    assert time.monotonic() - start < 10
+    assert [o.status for o in outcomes][:4] == ["too large"] * 4
+    assert all("too large to check" in o.messages[0] for o in outcomes[:4])
+
+
+def test_a_claim_that_takes_too_long_is_stopped(prrr, monkeypatch):
+    def slow(*args, **kwargs):
+        time.sleep(5)
+
+    monkeypatch.setattr(audit, "_guard", slow)
+    start = time.monotonic()
+    (o,) = audit.audit_text(prrr, ["f1 = x"], claim_seconds=0.2).outcomes
+    assert time.monotonic() - start < 2
+    assert o.status == "too large" and "more than 0.2 s" in o.messages[0]
+
+
+def test_big_files_are_refused_with_one_line(tmp_path):
+    big = tmp_path / "big.txt"
+    big.write_bytes(b"f1 = x\n" * 200_000)  # 1.4 MB
+    run = _run(str(big))
+    assert run.returncode == 2 and run.stdout == ""
+    assert run.stderr.count("\n") == 1 and "larger than 1024 KiB" in run.stderr
+    many = tmp_path / "many.txt"
+    many.write_text("# mechanism: prrr\n" + "f1 = 0\n" * 100_000)  # 700 kB, 10⁵ claims
+    start = time.monotonic()
+    run = _run(str(many))
+    assert time.monotonic() - start < 20
+    assert run.returncode == 2 and "100000 claims" in run.stderr
+    assert "Traceback" not in run.stderr
+
+
+def test_odd_files_get_one_line_and_no_traceback(tmp_path):
+    for path, words in ((tmp_path, "directory"), (tmp_path / "none.txt", "cannot read")):
+        run = _run(str(path))
+        assert run.returncode == 2 and words in run.stderr and "Traceback" not in run.stderr
+    bad = tmp_path / "latin1.txt"
+    bad.write_bytes(b"# mechanism: prrr\nf1 = 0\n\xe9\n")
+    run = _run(str(bad))
+    assert run.returncode == 2 and "line 3 is not UTF-8" in run.stderr
+
+
+def test_a_closed_pipe_ends_quietly():
+    run = subprocess.run(f"{sys.executable} -m pmcalib audit {SEED} | head -1", shell=True,
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert run.stdout.startswith("auditing") and run.stdout.count("\n") == 1
+    assert run.stderr == ""
+
+
+def test_unanswered_claims_are_not_unreadable(prrr):
+    (o,) = audit.audit_lines(prrr, ["df1/dl21 ="])
+    assert o.status == "unanswered" and audit.exit_code([o]) == 1
