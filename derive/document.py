@@ -24,6 +24,7 @@ so that a test can evaluate the document against the generated code.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Sequence
 
@@ -154,16 +155,20 @@ def lessons(mech: Mechanism, tex) -> list[dict]:
         if form is not None:
             a, b, length = form
 
+            loop_points = {tuple(pt["symbols"]): pt["latex"] for pt in points(mech, tex)}
+
             def label(coords):
                 name = _point_name(mech, coords)
                 inner = ", ".join(tex(v) for v in coords)
-                return (rf"{point_latex(name)} = ({inner})" if name else f"({inner})",
-                        point_latex(name) if name else f"({inner})")
+                short = loop_points.get(tuple(coords)) or (point_latex(name) if name else None)
+                return (rf"{short} = ({inner})" if short else f"({inner})",
+                        short if short else f"({inner})")
 
             (a_full, a_short), (b_full, b_short) = label(a), label(b)
             item["distance"] = {
                 "a": a_full, "b": b_full, "a_short": a_short, "b_short": b_short,
-                "length": tex(length), "dimension": len(a),
+                "length": tex(length), "length_factor": tex.factor(length),
+                "dimension": len(a),
                 "components": [f"{tex(ai)} - {tex(bi)}" for ai, bi in zip(a, b, strict=True)],
             }
         out.append(item)
@@ -261,7 +266,8 @@ def identifiability(mech: Mechanism, tex) -> list[dict]:
     for pattern in generic_ranks(mech):
         if pattern.held:
             (j,) = pattern.held
-            label = f"${j.latex}$ never moves ({j.description})"
+            verb = "never changes" if j in mech.pose else "never moves"
+            label = f"${j.latex}$ {verb} ({j.description})"
         else:
             label = "every joint moves"
         item = {"label": label, "rank": pattern.rank, "n": pattern.n, "sets": PARAMETER_SETS,
@@ -304,6 +310,88 @@ def closed_form_sections(mech: Mechanism, tex, verifications) -> tuple[ClosedFor
     return tuple(out)
 
 
+def link_angle(mech: Mechanism) -> str:
+    """A Greek letter for the eliminated angle of a link that no symbol of ``mech`` uses."""
+    used = " ".join([q.latex for q in mech.inputs] + [s.latex for s in mech.intermediates])
+    for letter in (r"\psi", r"\alpha", r"\beta", r"\chi", r"\eta"):
+        if letter not in used:
+            return letter
+    return r"\omega"  # pragma: no cover
+
+
+def pose_points(mech: Mechanism, tex) -> tuple[str, ...]:
+    """The loop's points that depend on the pose (a platform's pivots), by their LaTeX."""
+    pose = set(mech.pose)
+    out = []
+    for pt in points(mech, tex):
+        full = [calculus.expand_steps(s, mech.intermediates) for s in pt["symbols"]]
+        if any(e.free_symbols & pose for e in full):
+            out.append(pt["latex"])
+    return tuple(out)
+
+
+def solver() -> dict:
+    """What pmcalib's engine does (pmcalib.engine, .linalg, .options), with its constants,
+    so the document says what the code does; tests/test_document.py holds each name to
+    the code it calls."""
+    from pmcalib import engine, linalg, options
+
+    def num(v: float) -> str:
+        exponent = math.floor(math.log10(v))
+        mantissa = v / 10**exponent
+        if abs(mantissa - 1) < 1e-12:
+            return f"10^{{{exponent}}}"
+        return f"{mantissa:g} \\cdot 10^{{{exponent}}}"
+
+    return {
+        "condition_limit": num(linalg.NORMAL_CONDITION_LIMIT),
+        "rank_tolerance": num(linalg.RANK_TOLERANCE),
+        "lm_start": num(engine.LM_START), "lm_max": num(engine.LM_MAX),
+        "step_tolerance": num(options.STEP_TOLERANCE),
+        "max_iterations": options.MAX_ITERATIONS,
+        "default": options.DEFAULT_FORMULATION,
+        "values": tuple(f"<!-- value: pmcalib.{where}.{name} = {getattr(mod, name)!r} -->"
+                        for where, mod, name in (
+                            ("linalg", linalg, "NORMAL_CONDITION_LIMIT"),
+                            ("linalg", linalg, "RANK_TOLERANCE"),
+                            ("engine", engine, "LM_START"), ("engine", engine, "LM_MAX"),
+                            ("options", options, "STEP_TOLERANCE"),
+                            ("options", options, "MAX_ITERATIONS"),
+                            ("options", options, "DEFAULT_FORMULATION"))),
+    }
+
+
+def correlations(mech: Mechanism, threshold: float = 0.5) -> tuple[dict, ...]:
+    """The strongest correlations of the weighted estimate at the reference parameters,
+    over random valid poses (unit pose noise): full rank, yet nearly dependent."""
+    import numpy as np
+
+    from derive.identifiability import POSES, SEED
+    from derive.sampling import Sampler
+
+    sampler = Sampler(mech)
+    rng = np.random.default_rng(SEED)
+    p = np.array([q.reference for q in mech.params])
+    q, x = sampler.poses(p, 4 * POSES, rng)
+    jp, jx = sampler.jacobian_params(p, q, x), sampler.jacobian_pose(p, q, x)
+    cov = jx @ jx.transpose(0, 2, 1)
+    chol = np.linalg.cholesky(cov)
+    jw = np.linalg.solve(chol, jp).reshape(-1, len(p))
+    info = jw.T @ jw
+    try:
+        c = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return ()
+    sd = np.sqrt(np.clip(np.diag(c), 0, None))
+    r = c / np.outer(sd, sd)
+    pairs = sorted(((abs(r[i, j]), i, j) for i in range(len(p)) for j in range(i + 1, len(p))
+                    if abs(r[i, j]) >= threshold), reverse=True)[:3]
+    return tuple({"a": mech.params[i].latex, "b": mech.params[j].latex,
+                  "names": (mech.params[i].name, mech.params[j].name),
+                  "r": f"{r[i, j]:+.3f}", "inflation": f"{1 / math.sqrt(1 - r[i, j] ** 2):.1f}"}
+                 for _, i, j in pairs)
+
+
 def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = ""
          ) -> DocumentSpec:
     """The derivation document of ``mech``: every section's items, already LaTeX."""
@@ -322,4 +410,8 @@ def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = ""
                                  for d in differences(c.expr)), None),
         closed_forms=closed_form_sections(mech, tex, verifications),
         identifiability=identifiability(mech, tex),
+        link_angle=link_angle(mech),
+        pose_points=pose_points(mech, tex),
+        solver=solver(),
+        correlations=correlations(mech),
     )

@@ -104,8 +104,8 @@ class Pattern:
 
 
 def _rank(sampler: Sampler, rng: np.random.Generator, fixed: dict[int, float] | None,
-          p: np.ndarray):
-    q, x = sampler.poses(p, POSES, rng, fixed=fixed)
+          p: np.ndarray, fixed_pose: dict[int, float] | None = None):
+    q, x = sampler.poses(p, POSES, rng, fixed=fixed, fixed_pose=fixed_pose)
     jac = sampler.jacobian_params(p, q, x).reshape(-1, len(p))
     norms = np.linalg.norm(jac, axis=0)
     scaled = jac / np.where(norms > 0, norms, 1.0)
@@ -114,13 +114,19 @@ def _rank(sampler: Sampler, rng: np.random.Generator, fixed: dict[int, float] | 
 
 
 def generic_ranks(mech: Mechanism) -> list[Pattern]:
-    """Every joint moving, then each joint held still: the largest rank of the scaled
-    identification Jacobian at PARAMETER_SETS random parameter sets of POSES poses."""
+    """Every joint moving, then each joint held still, then (where poses are drawn first)
+    each angle of the pose held (a platform that never turns): the largest rank of the
+    scaled identification Jacobian at PARAMETER_SETS random parameter sets of POSES poses."""
     sampler = Sampler(mech)
     rng = np.random.default_rng(SEED)
     n = len(mech.params)
     out = []
-    for held in [(), *((j,) for j in mech.joints)]:
+    angles = [v for v in mech.pose if v.unit == "rad" and v.sample_range is not None] \
+        if sampler.poses_first else []
+    for held in [(), *((j,) for j in mech.joints), *((v,) for v in angles)]:
+        if held and held[0] in mech.pose:
+            out.append(_pose_pattern(sampler, rng, held[0], n))
+            continue
         ranks, residual = [], 0.0
         lost = unseparable(mech, held)
         for _ in range(PARAMETER_SETS):
@@ -151,3 +157,17 @@ def generic_ranks(mech: Mechanism) -> list[Pattern]:
         out.append(Pattern(held, rank, n, lost if explained else None,
                            0 if rank == n or explained else n - rank))
     return out
+
+
+def _pose_pattern(sampler: Sampler, rng: np.random.Generator, v: Symbol, n: int) -> Pattern:
+    """The rank when the pose coordinate ``v`` (an angle) has one value at every pose."""
+    mech = sampler.mech
+    i = mech.pose.index(v)
+    ranks = []
+    for _ in range(PARAMETER_SETS):
+        p = sampler.random_params(rng)
+        value = float(rng.uniform(*v.sample_range))
+        rank, _ = _rank(sampler, rng, None, p, {i: value})
+        ranks.append(rank)
+    rank = max(ranks)
+    return Pattern((v,), rank, n, None, n - rank)

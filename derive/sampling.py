@@ -140,9 +140,18 @@ class Sampler:
                       else rng.uniform(-scale, scale, n) for v in self.mech.pose], axis=1)
         return self.refine(p, q, x, steps=60)
 
-    def _from_poses(self, p: Array, n: int, rng: np.random.Generator) -> tuple[Array, Array]:
+    @property
+    def poses_first(self) -> bool:
+        """Whether poses are drawn first and joints follow (closed inverse kinematics, no
+        closed forward kinematics): then a pose coordinate can be held (``fixed_pose``)."""
+        return self._fk is None and self._ik is not None
+
+    def _from_poses(self, p: Array, n: int, rng: np.random.Generator,
+                    fixed_pose: dict[int, float] | None = None) -> tuple[Array, Array]:
         """Poses in their sample ranges and joints from the closed inverse kinematics."""
-        x = np.stack([rng.uniform(*v.sample_range, n) for v in self.mech.pose], axis=1)
+        x = np.stack([np.full(n, fixed_pose[i]) if fixed_pose and i in fixed_pose else
+                      rng.uniform(*v.sample_range, n) for i, v in enumerate(self.mech.pose)],
+                     axis=1)
         modes = self._ik_modes[int(rng.integers(0, len(self._ik_modes)))]
         args = self._args(p, np.zeros((n, 0)), x)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -162,18 +171,20 @@ class Sampler:
 
     def poses(self, p: Array, n: int, rng: np.random.Generator, *,
               fixed: dict[int, float] | None = None, margin: float = 0.05,
-              tolerance: float = 1e-9) -> tuple[Array, Array]:
+              tolerance: float = 1e-9,
+              fixed_pose: dict[int, float] | None = None) -> tuple[Array, Array]:
         """``n`` (joints, poses) closing the loop for parameters ``p``, away from singularities.
 
         ``fixed`` holds joints (by index) at one value, to model data in which
-        that joint never moves.  ``margin`` is the smallest allowed inverse
+        that joint never moves; ``fixed_pose`` holds pose coordinates (by index), where
+        poses are drawn first (``poses_first``).  ``margin`` is the smallest allowed inverse
         condition number of the row-normalised ∂f/∂pose.
         """
         qs, xs = [], []
         have = 0
         for _ in range(50):
             if self._fk is None and self._ik is not None:
-                q, x = self._from_poses(p, 8 * n, rng)
+                q, x = self._from_poses(p, 8 * n, rng, fixed_pose)
                 if fixed:
                     # start from poses whose joints are near the held values, then hold them
                     near = np.ones(len(q), dtype=bool)
@@ -185,6 +196,9 @@ class Sampler:
                         q[:, i] = v
                     x = self.refine(p, q, x, steps=12)
             else:
+                if fixed_pose:
+                    raise GenerationError(f"{self.mech.name}: a pose coordinate can be held "
+                                          "only where poses are drawn first")
                 q = self.random_joints(rng, 8 * n, fixed)
                 x = self._solve_pose(p, q, rng)
             with np.errstate(invalid="ignore", divide="ignore"):

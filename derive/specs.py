@@ -95,6 +95,10 @@ class DocumentSpec:
     example_difference: str | None
     closed_forms: tuple[ClosedFormSection, ...]
     identifiability: list[dict]
+    link_angle: str = r"\psi"  # the eliminated angle of a link: a letter no symbol uses
+    pose_points: tuple[str, ...] = ()  # latex of the loop's points that move with the pose
+    solver: dict | None = None  # what pmcalib's engine does, with its constants (document.solver)
+    correlations: tuple[dict, ...] = ()  # strongest correlations at the reference parameters
 
 
 @dataclass(frozen=True)

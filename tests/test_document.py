@@ -127,10 +127,11 @@ def test_closed_forms_in_the_document_match_the_generated_code(name):
 def test_document_teaches_each_step_and_has_its_figure(name):
     text = (ROOT / "generated" / f"{name}.md").read_text(encoding="utf-8")
     for heading in ("The vector loop", "Loop-closure constraints", "Partial derivatives",
-                    "Calibration by Gauss–Newton", "Why the Jacobian is sparse",
-                    "Structural identifiability"):
+                    "Calibration: residuals, their Jacobians", "Why the Jacobian is sparse",
+                    "How pmcalib solves the step", "Structural identifiability",
+                    "Full rank, yet nearly dependent"):
         assert heading in text
-    assert r"\frac{\partial f}{\partial o}" in text  # the chain rule, in general
+    assert r"\frac{\partial f_i}{\partial o}" in text  # the chain rule, in general
     mech = MECHANISMS[name]
     if mech.drawing is not None:
         png = ROOT / "generated" / f"{name}.png"
@@ -203,3 +204,140 @@ def test_the_sampler_closes_loops_with_the_runtimes_newton():
     np.testing.assert_allclose(sampler.refine(p, q, start), x, atol=1e-9)
     bad = kinematics.newton(sampler, p, "q", q[:1], np.full((1, 3), np.nan))
     assert bad.status.tolist() == [kinematics.INVALID_INPUT]
+
+
+def test_the_documented_procedure_reproduces_calibrate():
+    """Section "Calibration" implemented literally from prrr.md's own formulas (f, ∂f/∂d,
+    ∂f/∂x of section 3; C = A Aᵀ, r = L⁻¹f, J = L⁻¹K; the scaled normal equations by one
+    eigendecomposition; the stopping rule) gives pmcalib.calibrate's default result on
+    the README's example data."""
+    import pmcalib
+    from pmcalib.selection import grid, reachable
+
+    robot = pmcalib.default_robot()
+    mech = MECHANISMS["prrr"]
+    q, ok = reachable(robot, grid(robot, 10.0))
+    meas = pmcalib.simulate(robot, q[ok], seed=0)
+    q, x = meas.joints, meas.poses
+    formulas = {(t, i): e for t, i, e in _formulas("prrr")}
+    m, n = len(mech.constraints), len(mech.params)
+
+    def block(target, cols, d):
+        out = np.empty((len(q), m, cols)) if cols else np.empty((len(q), m))
+        for i in range(m):
+            for j in range(max(cols, 1)):
+                idx = (i, j) if cols else (i,)
+                out[(slice(None), *idx)] = _evaluate(formulas[(target, idx)], mech, d, q, x, {})
+        return out
+
+    d = robot.nominal.copy()
+    for _ in range(20):
+        f = block("constraints", 0, d)
+        k_ = block("jacobian_params", n, d)
+        a = block("jacobian_pose", len(mech.pose), d)
+        chol = np.linalg.cholesky(a @ a.transpose(0, 2, 1))  # C = A Σx Aᵀ, Σx = I
+        r = np.linalg.solve(chol, f[:, :, None])[:, :, 0]
+        jac = np.linalg.solve(chol, k_)
+        big_n = np.einsum("nij,nik->jk", jac, jac)
+        g = np.einsum("nij,ni->j", jac, r)
+        scale = np.sqrt(np.diag(big_n))
+        w, v = np.linalg.eigh(big_n / np.outer(scale, scale))
+        assert w[-1] / w[0] <= 1e8
+        step = -(v @ ((v.T @ (g / scale)) / w)) / scale
+        d = d + step
+        if np.linalg.norm(step) <= 1e-6 * (1e-6 + np.linalg.norm(d - step)):
+            break
+    result = pmcalib.calibrate(robot.mechanism, robot.nominal, q, x)
+    np.testing.assert_allclose(d, result.values, rtol=1e-9, atol=1e-9)
+    assert round(float(d[0]), 5) == 80.26854
+
+
+CLAIM = re.compile(r"<!-- code: ([\w.]+) when=(\w[\w-]*) -->")
+VALUE = re.compile(r"<!-- value: ([\w.]+) = (.*?) -->")
+
+
+def _resolve(name: str):
+    parts = name.split(".")
+    for cut in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:cut]))
+        except ModuleNotFoundError:
+            continue
+        owners = [obj]
+        for attr in parts[cut:]:
+            owners.append(getattr(owners[-1], attr))
+        return owners[-2], parts[-1], owners[-1]
+    raise AssertionError(name)
+
+
+def _scenario(kind: str) -> None:
+    import pmcalib
+    from pmcalib.errors import RankDeficientError
+    from pmcalib.selection import grid, reachable
+
+    robot = pmcalib.default_robot()
+    q, ok = reachable(robot, grid(robot, 10.0))
+    meas = pmcalib.simulate(robot, q[ok], seed=0)
+    if kind == "weighted":
+        pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    elif kind == "explicit":
+        pmcalib.calibrate(robot, robot.nominal, meas.joints, meas.poses,
+                          estimator=pmcalib.Estimator("explicit"))
+    elif kind == "ill-conditioned":  # the slider parked: the data cannot separate gamma1, P1
+        qs = meas.joints.copy()
+        qs[:, 0] = 100.0
+        xs = pmcalib.kinematics.forward_kinematics(robot, robot.true, qs)
+        good = np.isfinite(xs).all(axis=1)
+        with pytest.raises(RankDeficientError):
+            pmcalib.calibrate(robot.mechanism, robot.nominal, qs[good], xs[good])
+    elif kind == "damped":  # far off: Gauss-Newton steps would raise the cost
+        d0 = robot.nominal.copy()
+        d0[3] += 0.8
+        d0[0] += 8.0
+        pmcalib.calibrate(robot.mechanism, d0, meas.joints, meas.poses,
+                          search=pmcalib.Search(0), stopping=pmcalib.Stopping(12))
+    else:
+        raise AssertionError(f"no scenario {kind!r}")
+
+
+def test_the_documents_prose_names_what_the_code_calls(monkeypatch):
+    """Each function or class the documents say the calibration uses (``code:``) is called
+    in the case they name, and each constant they quote (``value:``) is the code's."""
+    import ast
+    import sys
+
+    claims: dict[str, set[str]] = {}
+    for name in MECHANISMS:
+        text = (ROOT / "generated" / f"{name}.md").read_text(encoding="utf-8")
+        for target, literal in VALUE.findall(text):
+            owner, attr, value = _resolve(target)
+            assert value == ast.literal_eval(literal), f"{name}.md: {target}"
+        for target, when in CLAIM.findall(text):
+            claims.setdefault(when, set()).add(target)
+    assert set(claims) == {"weighted", "explicit", "ill-conditioned", "damped"}
+    for when, targets in claims.items():
+        called: set[str] = set()
+        with monkeypatch.context() as patch:
+            for target in targets:
+                owner, attr, original = _resolve(target)
+                if isinstance(original, type):
+                    init = original.__init__
+
+                    def spy_init(self, *a, _t=target, _i=init, **k):
+                        called.add(_t)
+                        _i(self, *a, **k)
+
+                    patch.setattr(original, "__init__", spy_init)
+                    continue
+
+                def spy(*a, _t=target, _o=original, **k):
+                    called.add(_t)
+                    return _o(*a, **k)
+
+                patch.setattr(owner, attr, spy)
+                for module in list(sys.modules.values()):  # `from x import f` copies
+                    if (getattr(module, "__name__", "") or "").startswith("pmcalib") and \
+                            getattr(module, attr, None) is original:
+                        patch.setattr(module, attr, spy)
+            _scenario(when)
+        assert called == targets, f"{when}: documented but not called: {targets - called}"
