@@ -30,15 +30,16 @@ from derive.sampling import Sampler
 
 SEED = 7
 ANGLE_SHOW = 2.0  # illustrative angles: reference + ANGLE_SHOW * spread, so each is visible
+MIN_ANGLE = 0.35  # rad: no angle drawn smaller than this (an offset of 0 would not show)
 
 
 def _configuration(mech: Mechanism) -> dict[sp.Symbol, float]:
     """Reference parameters (angles moved so they show), the best-conditioned of a few poses."""
     sampler = Sampler(mech)
-    p = np.array([q.reference + (ANGLE_SHOW * q.spread if q.unit == "rad" else 0.0)
-                  for q in mech.params])
+    p = np.array([q.reference + (max(ANGLE_SHOW * q.spread, MIN_ANGLE) if q.unit == "rad"
+                                 else 0.0) for q in mech.params])
     rng = np.random.default_rng(SEED)
-    q, x = sampler.poses(p, 16, rng, margin=0.15)
+    q, x = sampler.poses(p, 32, rng, margin=0.15)
     # prefer poses where the joints sit well inside their sample ranges
     lo = np.array([j.sample_range[0] for j in mech.joints])
     hi = np.array([j.sample_range[1] for j in mech.joints])
@@ -46,7 +47,13 @@ def _configuration(mech: Mechanism) -> dict[sp.Symbol, float]:
     jx = sampler.jacobian_pose(p, q, x)
     jx = jx / np.linalg.norm(jx, axis=2, keepdims=True)
     s = np.linalg.svd(jx, compute_uv=False)
-    best = int(np.argmax(s[:, -1] / s[:, 0] - centred))
+    # and, above all, every angle counter-clockwise and visible: joint angles (and the
+    # pose's) in (MIN_ANGLE, π − MIN_ANGLE), so each arc runs the way it is measured
+    angles = [i for i, j in enumerate(mech.joints) if j.unit == "rad"]
+    pose_angles = [i for i, v in enumerate(mech.pose) if v.unit == "rad"]
+    shown = np.concatenate([q[:, angles], x[:, pose_angles]], axis=1)
+    positive = ((shown > MIN_ANGLE) & (shown < np.pi - MIN_ANGLE)).all(axis=1)
+    best = int(np.argmax(s[:, -1] / s[:, 0] - centred + 10.0 * positive))
     values = dict(zip(mech.params, p, strict=True))
     values.update(zip(mech.joints, q[best], strict=True))
     values.update(zip(mech.pose, x[best], strict=True))
@@ -69,8 +76,6 @@ def draw(mech: Mechanism, tex) -> bytes:
     import matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.patches import Arc
-
     drawing = mech.drawing
     values = _configuration(mech)
     steps = mech.intermediates
@@ -124,17 +129,19 @@ def draw(mech: Mechanism, tex) -> bytes:
                 terms = sorted(sp.Add.make_args(phi), key=lambda t: (
                     not (t.free_symbols <= params), sp.default_sort_key(t)))
                 r = 0.12 * span
-                ax.plot([pa[0], pa[0] + 1.6 * r], [pa[1], pa[1]], color="0.5", lw=0.8, ls="--")
                 start = 0.0
                 for n_arc, t in enumerate(terms):
+                    # each angle from the ray it is measured from: the horizontal, then
+                    # the ray of the sum so far (drawn dashed), counter-clockwise
+                    _ray(ax, pa, start, 1.7 * r)
+                    occupied[a].append(start)
                     width = float(t.xreplace(values))
+                    rr = r * (1 + 0.3 * n_arc)
+                    _arc(ax, pa, rr, start, width)
                     lo_, hi_ = sorted((start, start + width))
-                    occupied[a] += list(np.linspace(lo_, hi_, 12)) + [0.0]
-                    rr = r * (1 + 0.35 * n_arc)
-                    ax.add_patch(Arc(tuple(pa), 2 * rr, 2 * rr, theta1=math.degrees(lo_),
-                                     theta2=math.degrees(hi_), color="tab:red", lw=1.2))
+                    occupied[a] += list(np.linspace(lo_, hi_, 12))
                     mid = start + width / 2
-                    ax.annotate(f"${tex(t)}$", pa + (rr + 0.05 * span) * np.array(
+                    ax.annotate(f"${tex(t)}$", pa + (rr + 0.06 * span) * np.array(
                         [math.cos(mid), math.sin(mid)]), color="tab:red", ha="center",
                         va="center")
                     start += width
@@ -146,6 +153,31 @@ def draw(mech: Mechanism, tex) -> bytes:
                 normal = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-9)
                 ax.annotate(f"${label}$", mid + 0.05 * span * normal, color="tab:blue",
                             ha="center", va="center", fontsize=12)
+        # a platform's frame: at the pose point, turned by the pose's angle (the B points
+        # are given in it), with the angle drawn from the horizontal
+        angle = [v for v in pose if v.unit == "rad"]
+        origin = next((n for n, xy in drawing.points.items()
+                       if tuple(xy) == pose[:len(xy)]), None)
+        if angle and origin is not None and len(pose) == 3:
+            phi = float(values[angle[0]])
+            po = pts[origin]
+            size = 0.11 * span
+            for k, name in ((0.0, "x'"), (math.pi / 2, "y'")):
+                u = np.array([math.cos(phi + k), math.sin(phi + k)])
+                ax.annotate("", po + size * u, po, arrowprops=dict(arrowstyle="->",
+                                                                   color="tab:green", lw=1.2))
+                ax.annotate(f"${name}$", po + 1.3 * size * u, color="tab:green",
+                            ha="center", va="center")
+                occupied[origin].append(phi + k)
+            _ray(ax, po, 0.0, 0.9 * size)
+            _arc(ax, po, 0.55 * size, 0.0, phi)
+            ax.annotate(f"${tex(angle[0])}$", po + 0.75 * size * np.array(
+                [math.cos(phi / 2), math.sin(phi / 2)]), color="tab:red", ha="center",
+                va="center")
+            occupied[origin] += [0.0, phi / 2]
+            ax.annotate("platform frame $x'y'$ (the $B$ points are given in it)",
+                        (0.5, 0.02), xycoords="axes fraction", ha="center", fontsize=9,
+                        color="tab:green")
         for name, p in pts.items():
             xy = tuple(drawing.points[name])
             text = point_latex(name)
@@ -180,6 +212,27 @@ def draw(mech: Mechanism, tex) -> bytes:
         buffer = io.BytesIO()
         fig.savefig(buffer, format="png", metadata={"Software": None})
     return buffer.getvalue()
+
+
+def _ray(ax, at: np.ndarray, angle: float, length: float) -> None:
+    """The dashed ray an angle is measured from."""
+    end = at + length * np.array([math.cos(angle), math.sin(angle)])
+    ax.plot([at[0], end[0]], [at[1], end[1]], color="0.5", lw=0.8, ls="--")
+
+
+def _arc(ax, at: np.ndarray, radius: float, start: float, width: float) -> None:
+    """An arc from ``start`` through ``width`` (rad) with an arrowhead where it ends."""
+    from matplotlib.patches import Arc
+
+    lo, hi = sorted((start, start + width))
+    ax.add_patch(Arc(tuple(at), 2 * radius, 2 * radius, theta1=math.degrees(lo),
+                     theta2=math.degrees(hi), color="tab:red", lw=1.2))
+    end = start + width
+    tip = at + radius * np.array([math.cos(end), math.sin(end)])
+    back = end - math.copysign(min(0.25, abs(width) / 2), width)
+    tail = at + radius * np.array([math.cos(back), math.sin(back)])
+    ax.annotate("", tip, tail, arrowprops=dict(arrowstyle="-|>", color="tab:red", lw=1.0,
+                                               mutation_scale=9, shrinkA=0, shrinkB=0))
 
 
 def write(mech: Mechanism, path: Path) -> Path:

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import jsonschema
+import numpy as np
 import pytest
 
 from pmcalib import audit
@@ -212,3 +213,38 @@ def test_a_closed_pipe_ends_quietly():
 def test_unanswered_claims_are_not_unreadable(prrr):
     (o,) = audit.audit_lines(prrr, ["df1/dl21 ="])
     assert o.status == "unanswered" and audit.exit_code([o]) == 1
+
+
+def test_worksheet_is_graded_by_audit_and_solves_the_parked_joints(tmp_path, capsys):
+    out = tmp_path / "ws"
+    assert main(["worksheet", "--mechanism", "prrr", "--out", str(out)]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"worksheet.md", "answers.txt", "solution.md", "parked_d1.csv",
+            "parked_theta2.csv"} <= names
+    capsys.readouterr()
+    assert main(["audit", str(out / "answers.txt")]) == 1  # all unanswered
+    assert "18 unanswered" in capsys.readouterr().out
+    solution = (out / "solution.md").read_text(encoding="utf-8")
+    assert "rank 8 of 9" in solution and "rank 7 of 9" in solution
+
+
+def test_calibrate_trace_records_every_iteration(tmp_path, capsys):
+    import pmcalib
+    from pmcalib.teaching import trace_rows
+
+    robot = pmcalib.default_robot()
+    from pmcalib.selection import grid, reachable
+
+    q, ok = reachable(robot, grid(robot, 10.0))
+    meas = pmcalib.simulate(robot, q[ok], seed=0)
+    result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
+    first = result.history[0]
+    assert first.values == tuple(robot.nominal) and len(first.delta) == 9
+    assert first.cost > result.history[-1].cost and first.condition > 1
+    np.testing.assert_allclose(np.add(result.history[-1].values, result.history[-1].delta),
+                               result.values)
+    header, rows = trace_rows(result)
+    assert header[:4] == ["k", "cost S(d_k)", "cond(J)", "‖Δd_k‖"]
+    assert len(rows) == len(result.history) + 1
+    doc = result.as_dict()["iterations"][0]
+    assert {"parameters", "step", "cost", "condition"} <= set(doc)

@@ -25,7 +25,8 @@ from pmcalib.simulation import simulate
 
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
-COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study", "pmcalib.audit")
+COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study", "pmcalib.audit",
+                                    "pmcalib.worksheet")
 
 
 def _robot(arg: str | None) -> Robot:
@@ -78,6 +79,15 @@ def _print_calibration(robot: Robot, result, std_errors) -> None:
         print(f"pmcalib: {result.message}", file=sys.stderr)
 
 
+def _print_trace(args: argparse.Namespace, result) -> None:
+    """--trace: d_k, Δd_k, the cost and cond(J) of every iteration (pmcalib.teaching)."""
+    if getattr(args, "trace", False):
+        from pmcalib.teaching import trace_rows
+
+        print()
+        print(report.text_table(*trace_rows(result)))
+
+
 # --- commands ----------------------------------------------------------------------
 
 
@@ -97,6 +107,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                   strategy=args.strategy, tolerance=tolerance_option(robot, args.tolerance))
     print()
     _print_calibration(robot, outcome.result, outcome.std_errors)
+    _print_trace(args, outcome.result)
     _print_uncertainty(outcome.result)
     v = outcome.validation
     print()
@@ -283,6 +294,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             floor=floor, outlier_lines=outlier_lines)
     io.atomic_write(args.out, io.format_json(doc))
     _print_calibration(robot, result, std)
+    _print_trace(args, result)
     _print_uncertainty(result, table)
     if validation is not None:
         print()
@@ -484,6 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--noise", type=_nonneg_float, metavar="SIGMA",
                      help="measurement noise in mm (default: the robot's noise_std)")
     run.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
+    run.add_argument("--trace", action="store_true",
+                     help="print d_k, Δd_k, the cost and cond(J) of every iteration")
     strategy_args(run)
     estimator_args(run)
     run.set_defaults(func=cmd_run)
@@ -527,6 +541,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="CSV with the joint and pose columns")
     cal.add_argument("--out", required=True, metavar="FILE", help="result JSON to write")
     cal.add_argument("--max-iterations", type=_positive_int, default=20, metavar="K")
+    cal.add_argument("--trace", action="store_true",
+                     help="print d_k, Δd_k, the cost and cond(J) of every iteration (always "
+                          "in result.json's iterations and the report)")
     estimator_args(cal, full=True)
     cal.add_argument("--held-out", metavar="FILE",
                      help="measurements not used to calibrate: the position error before "

@@ -145,7 +145,7 @@ def _solve(provider: Provider, d: Array, free: npt.NDArray[np.bool_], names: tup
         if gn_norm <= tol * (tol + math.sqrt(float(d @ d))):
             history.append(Iteration(iteration=it, residual_norm=math.sqrt(lin.rr),
                                      step_norm=gn_norm, scale=lin.scale,
-                                     formulation=formulation))
+                                     formulation=formulation, **_trace(d, free, gn, lin, step)))
             if every:
                 d = d + gn
             else:
@@ -191,8 +191,21 @@ def _solve(provider: Provider, d: Array, free: npt.NDArray[np.bool_], names: tup
             iteration=it, residual_norm=math.sqrt(lin.rr),
             step_norm=math.sqrt(float(delta @ delta)),
             method="gauss-newton" if used == 0.0 else "levenberg-marquardt",
-            damping=used, scale=lin.scale, formulation=formulation))
+            damping=used, scale=lin.scale, formulation=formulation,
+            **_trace(d, free, delta, lin, step)))
         d, lin = trial_d, trial
     return LocalFit(provider, d, lin, None, history, False,
                     f"reached the maximum of {stopping.max_iterations} iterations",
                     math.sqrt(lin.rr), None, free)
+
+
+# --- The trace of each iteration (Iteration.values, delta, cost, condition) -------------
+
+
+def _trace(d: Array, free: npt.NDArray[np.bool_], delta: Array, lin: Linearization,
+           step: NormalStep | Step) -> dict:
+    """d_k and Δd_k over the free parameters, the cost and cond(scaled J) at d_k."""
+    s = step.singular_values
+    return {"values": tuple(d[free].tolist()), "delta": tuple(delta.tolist()),
+            "cost": float(lin.cost), "condition": float(s[0] / s[-1]) if s[-1] > 0
+            else math.inf}

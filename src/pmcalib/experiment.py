@@ -191,7 +191,8 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
 
     region, _, _ = usable(robot, grid(robot, sel.step / 3), margin)
     pngs = figures.report_figures(robot, result, sel.joints, sel.poses, meas.poses,
-                                  sel.step if strategy == "uniform" else None, region, val)
+                                  sel.step if strategy == "uniform" else None, region, val,
+                                  measured_joints=meas.joints)
     for key, data in pngs.items():
         folder.add(figures.REPORT_FIGURES[key], data)
     pngs = {key: figures.REPORT_FIGURES[key] for key in pngs}

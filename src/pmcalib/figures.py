@@ -20,7 +20,8 @@ if TYPE_CHECKING:
 
 #: The figures of a report, by what they show: their file names.
 REPORT_FIGURES = {"points": "fig1_points.png", "convergence": "fig2_convergence.png",
-                  "error_map": "fig3_error_map.png", "position_std": "fig4_position_std.png"}
+                  "error_map": "fig3_error_map.png", "position_std": "fig4_position_std.png",
+                  "cost": "fig5_cost.png"}
 
 LINK_STYLES = {
     "rail": {"color": "0.35", "linewidth": 5, "alpha": 0.5, "solid_capstyle": "butt"},
@@ -230,7 +231,7 @@ def study_figure(results: Sequence[StudyResult]) -> bytes:
 
 def report_figures(robot: Robot, result: CalibrationResult, joints, poses, measured,
                    step: float | None, region, validation: Validation | None,
-                   ) -> dict[str, bytes]:
+                   measured_joints=None) -> dict[str, bytes]:
     """A report's figures (PNG bytes by REPORT_FIGURES key): the calibration points,
     the convergence, the error map if there is a validation, and the predicted
     position standard error over a planar workspace."""
@@ -243,4 +244,12 @@ def report_figures(robot: Robot, result: CalibrationResult, joints, poses, measu
                                             validation.after)
     if len(robot.mechanism.pose) == 2 and result.covariance is not None:
         out["position_std"] = position_map_figure(robot, result.covariance, poses=measured)
+    # for a course: the cost over the most correlated pair, with the iterates on it
+    from pmcalib.teaching import cost_figure
+
+    q_meas = joints if measured_joints is None else measured_joints
+    if len(q_meas) == len(measured):
+        cost = cost_figure(robot, result, np.asarray(q_meas), np.asarray(measured))
+        if cost is not None:
+            out["cost"] = cost
     return out

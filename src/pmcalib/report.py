@@ -163,6 +163,15 @@ def uncertainty_markdown(robot: Robot, result: CalibrationResult) -> str:
     if strong:
         lines.append("Strongly correlated estimates (|r| ≥ 0.9): " + ", ".join(
             f"{a}–{b} {r:+.3f}" for _, a, b, r in strong[:8]) + ".")
+        r0 = strong[0][0]
+        lines.append(
+            f"The Jacobian is full rank, yet nearly dependent: a correlation of {r0:.3f} "
+            f"makes those standard errors {1 / max(1 - r0 * r0, 1e-300) ** 0.5:.1f}× what "
+            "they would be with the other parameter of the pair known, and ties their "
+            "errors; the data fix one combination of the pair well and the other poorly. "
+            "The standard errors above include that. To separate them, add poses where "
+            "the two act differently, or hold one at a known value (--fix); see *Full rank, "
+            f"yet nearly dependent* in the derivation document (generated/{mech.name}.md).")
     else:
         lines.append("No two estimates are correlated beyond |r| = 0.9 (full matrix in "
                      "result.json).")
@@ -301,6 +310,15 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
     lines.append(residual_text(result))
     if "convergence" in figures:
         lines += ["", f"![convergence]({figures['convergence']})"]
+    if result.history and result.history[0].values:
+        from pmcalib.teaching import trace_markdown
+
+        lines += ["", trace_markdown(result)]
+    if "cost" in figures:
+        lines += ["", "The cost over the two most correlated parameters, the others at their "
+                  "calibrated values, with the iterates d_k on it (a long narrow valley is "
+                  "what a strong correlation looks like):", "",
+                  f"![cost over the most correlated pair]({figures['cost']})"]
     if validation is not None:
         lines += ["", "## Validation", ""]
         lines.append(f"Method: {validation.method}, at {validation.before_stats.n} "

@@ -40,12 +40,19 @@ class Iteration(NamedTuple):
     damping: float = 0.0
     scale: float | None = None
     formulation: str = ""
+    # the trace (calibrate --trace; a course): d_k and Δd_k over the calibrated parameters,
+    # the cost the step was judged by and the condition number of the column-scaled J at d_k
+    values: tuple[float, ...] = ()
+    delta: tuple[float, ...] = ()
+    cost: float = math.nan
+    condition: float = math.nan
 
-    def as_dict(self) -> dict[str, float | int | str | None]:
+    def as_dict(self) -> dict[str, float | int | str | None | list[float]]:
         return {"iteration": self.iteration, "residual_norm": self.residual_norm,
                 "step_norm": self.step_norm, "method": self.method,
                 "damping": self.damping, "scale": self.scale,
-                "formulation": self.formulation}
+                "formulation": self.formulation, "parameters": list(self.values),
+                "step": list(self.delta), "cost": self.cost, "condition": self.condition}
 
 
 @dataclass(frozen=True, kw_only=True)
