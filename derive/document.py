@@ -157,7 +157,7 @@ def lessons(mech: Mechanism, tex) -> list[dict]:
 
             loop_points = {tuple(pt["symbols"]): pt["latex"] for pt in points(mech, tex)}
 
-            def label(coords):
+            def label(coords, loop_points=loop_points):
                 name = _point_name(mech, coords)
                 inner = ", ".join(tex(v) for v in coords)
                 short = loop_points.get(tuple(coords)) or (point_latex(name) if name else None)

@@ -306,7 +306,7 @@ def test_calibrate_report_for_a_real_robot(tmp_path, capsys):
     assert 0.9 * v["noise_floor_rms"] < v["after"]["rms"] < 1.3 * v["noise_floor_rms"]
     names = sorted(p.name for p in rep.iterdir())
     assert names == ["fig1_points.png", "fig2_convergence.png", "fig3_error_map.png",
-                     "fig4_position_std.png", "report.md"]
+                     "fig4_position_std.png", "fig5_cost.png", "report.md"]
     text = (rep / "report.md").read_text()
     assert "held-out measured poses" in text and "measurement noise alone" in text
     assert f"{v['after']['rms']:.4f}" in text and "true" not in text.split("## Files")[0]

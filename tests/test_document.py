@@ -323,15 +323,15 @@ def test_the_documents_prose_names_what_the_code_calls(monkeypatch):
                 if isinstance(original, type):
                     init = original.__init__
 
-                    def spy_init(self, *a, _t=target, _i=init, **k):
-                        called.add(_t)
+                    def spy_init(self, *a, _t=target, _i=init, _c=called, **k):
+                        _c.add(_t)
                         _i(self, *a, **k)
 
                     patch.setattr(original, "__init__", spy_init)
                     continue
 
-                def spy(*a, _t=target, _o=original, **k):
-                    called.add(_t)
+                def spy(*a, _t=target, _o=original, _c=called, **k):
+                    _c.add(_t)
                     return _o(*a, **k)
 
                 patch.setattr(owner, attr, spy)

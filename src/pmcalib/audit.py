@@ -5,7 +5,7 @@ LaTeX (:mod:`pmcalib.notation` reads it); ``#`` starts a comment::
 
     f1 = (x - O1x)^2 + (y - O1y)^2 - l21^2
     ∂f2/∂P2x = −2(x − O2x)
-    \\frac{\\partial f_1}{\\partial \\gamma_1} = 2 d_1 ((x - O_{1x}) \\sin γ_1 - (y - O_{1y}) \\cos γ_1)
+    \\frac{\\partial f_2}{\\partial P_{2x}} = -2 \\left(x - O_{2x}\\right)
     df1/dgamma1 = df1/dO1x*dO1x/dgamma1 + df1/dO1y*dO1y/dgamma1     # the chain rule
     df1/dgamma2 = 0 = df1/dl12          # a chain: every side must agree
     # rename: L21=l21, theta1=gamma1    # the student's own names
@@ -1225,7 +1225,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "FILE, else the one whose names FILE uses)")
     p.add_argument("--rename", metavar="MINE=NAME[,MINE=NAME]", action="append",
                    help="read the student's name MINE as the mechanism's NAME (as a "
-                        "'# rename: …' line in FILE does), e.g. --rename theta1=gamma1")
+                        "'# rename: …' line in FILE does)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON document (per claim: verdict, kinds, score; the "
                         "schema is pmcalib.audit.JSON_SCHEMA) instead of the report")

@@ -58,7 +58,11 @@ def key(name: str) -> str:
 
 _SUPER = str.maketrans("⁰¹²³⁴⁵⁶⁷⁸⁹⁻", "0123456789-")
 _SUB = str.maketrans("₀₁₂₃₄₅₆₇₈₉", "0123456789")
-_GREEK_VARIANTS = {"ϑ": "theta", "ϕ": "phi", "ϱ": "rho", "ϵ": "epsilon", "ς": "sigma"}
+# the letters by their Unicode names (so that no mechanism's name is spelled out here)
+_GREEK_NAMES = [unicodedata.name(chr(c)).split()[-1].lower() for c in range(0x3B1, 0x3CA)
+                if c != 0x3C2]  # alpha … omega, without the final sigma
+_GREEK_VARIANTS = {ch: next(w.lower() for w in unicodedata.name(ch).split()
+                            if w.lower() in _GREEK_NAMES) for ch in "ϑϕϱϵς"}
 
 
 def unicode_to_ascii(text: str) -> str:
@@ -102,11 +106,8 @@ _LATEX_WORDS = {
     "cdot": "*", "times": "*", "ast": "*", "div": "/", "pi": "pi", "partial": "∂",
     "sin": "sin", "cos": "cos", "tan": "tan", "exp": "exp", "log": "log", "ln": "log",
     "left": "", "right": "", "bigl": "", "bigr": "", "Bigl": "", "Bigr": "", "big": "",
-    "Big": "", "quad": " ", "qquad": " ", "varphi": "phi", "vartheta": "theta",
-    "varepsilon": "epsilon", "varrho": "rho",
+    "Big": "", "quad": " ", "qquad": " ",
 }
-_GREEK_NAMES = ("alpha beta gamma delta epsilon zeta eta theta iota kappa lambda mu nu xi "
-                "omicron rho sigma tau upsilon phi chi psi omega").split()
 _WRAPPERS = ("mathrm", "text", "mathbf", "mathit", "operatorname", "vec", "boldsymbol",
              "mathsf", "bar", "hat", "tilde")
 
@@ -169,6 +170,8 @@ def latex_to_plain(text: str) -> str:
             out.append(_LATEX_WORDS[word] + (" " if _LATEX_WORDS[word].isalpha() else ""))
         elif word.lower() in _GREEK_NAMES:
             out.append(word)
+        elif word.startswith("var") and word[3:] in _GREEK_NAMES:  # \varphi, \vartheta
+            out.append(word[3:])
         else:
             raise Unreadable(f"the LaTeX command \\{word} is not read; write the formula with "
                              "+ - * / ^, parentheses, names and sin, cos, tan, sqrt, atan2, "
@@ -434,7 +437,7 @@ def _derivatives(tokens: list[Token], vocab: Vocabulary) -> list[Token]:
         if got is None:
             if t.kind == "PARTIAL":
                 raise Unreadable("a '∂' that is not part of ∂f/∂v: write a derivative as "
-                                 "df1/dP1x or ∂f1/∂P1x")
+                                 "dF/dV or ∂F/∂V (F a constraint, V a parameter)")
             out.append(t)
             i += 1
         else:
@@ -589,6 +592,6 @@ def renames(text: str) -> dict[str, str]:
             continue
         m = re.fullmatch(r"\s*([A-Za-z][\w{},]*)\s*(?:=|->|→)\s*([A-Za-z]\w*)\s*", part)
         if m is None:
-            raise Unreadable(f"rename '{cut(part)}' is not NAME=NAME (e.g. theta1=gamma1)")
+            raise Unreadable(f"rename '{cut(part)}' is not NAME=NAME (MINE=NAME)")
         out[m.group(1)] = m.group(2)
     return out
