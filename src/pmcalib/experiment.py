@@ -250,7 +250,8 @@ def _run(robot, budget, step, margin, seed, noise_std, estimator, stopping, stra
     region, _, _ = usable(robot, grid(robot, max(sel.step / 3, grid_step(robot, 0, 40_000))),
                           margin)
     pngs = figures.report_figures(robot, result, sel.joints, sel.poses, meas.poses,
-                                  sel.step if strategy == "uniform" else None, region, val)
+                                  sel.step if strategy == "uniform" else None, region, val,
+                                  measured_joints=meas.joints)
     for key, data in pngs.items():
         folder[figures.REPORT_FIGURES[key]] = data
     pngs = {key: figures.REPORT_FIGURES[key] for key in pngs}
