@@ -181,6 +181,7 @@ OUTPUTS = [
     ("validate", ("validate", "--robot", "{robot}", "--result", "{result}", "--measurements",
                   "{held}", "--out"), "--out", False),
     ("study", ("study", "--trials", "2", "--step", "20", "--out"), "--out", True),
+    ("worksheet", ("worksheet", "--mechanism", "prrr", "--out"), "--out", True),
 ]
 
 #: (label, path in {d}, make, what the message says for a file output, for a folder one)
@@ -267,6 +268,12 @@ OUTPUT_CASES = {
                                        ("--report", "did not write"), plain("o/notes.txt")),
     "study-into-a-users-folder": Case(("study", "--trials", "2", "--out", "{d}/o"), 2,
                                       "did not write", plain("o/notes.txt")),
+    "worksheet-over-filled-in-answers": Case(
+        ("worksheet", "--mechanism", "prrr", "--out", "{d}/ws"), 2,
+        ("did not write, or that changed", "answers.txt"),
+        lambda d: (outputs.write_folder(d / "ws", {"answers.txt": "df1/dl21 =\n"},
+                                        command="worksheet"),
+                   (d / "ws/answers.txt").write_text("df1/dl21 = -2*l21\n"))),
     "run-into-the-current-folder": Case(("run", "--budget", "20", "--out", "."), 2,
                                         "holds the current folder"),
     "run-into-a-parent-of-the-current-folder": Case(

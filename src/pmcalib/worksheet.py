@@ -21,7 +21,6 @@ import sys
 
 import numpy as np
 
-from pmcalib import io
 from pmcalib.errors import InputError, RankDeficientError
 
 
@@ -140,16 +139,17 @@ def build(name: str) -> dict[str, str]:
 
 def cmd_worksheet(args: argparse.Namespace) -> int:
     from pmcalib.audit import NeedsDerive
+    from pmcalib.outputs import Outputs
 
-    try:
-        files = build(args.mechanism)
-    except NeedsDerive as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    folder = io.OutputFolder(args.out)
-    for name, text in files.items():
-        folder.add(name, text)
-    folder.commit()
+    with Outputs("worksheet") as outputs:  # the folder checked before anything is built
+        folder = outputs.folder(args.out, "--out", force=args.force)
+        try:
+            files = build(args.mechanism)
+        except NeedsDerive as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        folder.set_files(files)
+        outputs.commit()
     print(f"worksheet for {args.mechanism} -> {args.out}/ ({', '.join(files)})")
     return 0
 
@@ -163,5 +163,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "grades), parked_<joint>.csv and solution.md (park a joint and watch "
                     "the rank drop). Needs the derive extra.")
     p.add_argument("--mechanism", required=True, metavar="NAME")
-    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="the folder to write, whole (one holding files pmcalib did not write, "
+                        "such as filled-in answers, is refused)")
+    p.add_argument("--force", action="store_true",
+                   help="replace the --out folder even if it holds files pmcalib did not "
+                        "write (they are removed with it)")
     p.set_defaults(func=cmd_worksheet)
