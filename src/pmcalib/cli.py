@@ -70,7 +70,6 @@ def number_type(*, positive: bool = False, nonnegative: bool = False, hi: float 
     return parse
 
 
-_positive_int = count_type(1, 2**31)
 _positive_float = number_type(positive=True)
 _nonneg_float = number_type(nonnegative=True)
 _margin = number_type(nonnegative=True, hi=1.0)
@@ -79,10 +78,6 @@ _budget = count_type(1, MAX_POSES, f"selecting {MAX_POSES:,} poses takes seconds
                                    "of MB; the cost grows with the budget")
 _iterations = count_type(1, MAX_ITERATIONS, "a fit settles in a handful; more only spends "
                                             "time on one that does not")
-
-
-def _float(text: str, *, zero_ok: bool) -> float:
-    return (_nonneg_float if zero_ok else _positive_float)(text)
 
 
 def _print_calibration(robot: Robot, result, std_errors) -> None:
