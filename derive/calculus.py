@@ -46,10 +46,14 @@ def total_derivatives(steps: Sequence[Step], var: sp.Symbol) -> dict[sp.Symbol, 
     return total
 
 
-def partial(mech: Mechanism, constraint_index: int, var: Symbol) -> Partial:
-    """∂f_i/∂var: the direct part plus, per intermediate o, ∂f_i/∂o · do/dvar."""
+def partial(mech: Mechanism, constraint_index: int, var: Symbol,
+            total: dict[sp.Symbol, sp.Expr] | None = None) -> Partial:
+    """∂f_i/∂var: the direct part plus, per intermediate o, ∂f_i/∂o · do/dvar.
+
+    ``total``: total_derivatives(mech.intermediates, var), if already known."""
     c = mech.constraints[constraint_index]
-    total = total_derivatives(mech.intermediates, var)
+    if total is None:
+        total = total_derivatives(mech.intermediates, var)
     direct = sp.diff(c.expr, var)
     chain = []
     for s in mech.intermediates:
@@ -63,7 +67,9 @@ def partial(mech: Mechanism, constraint_index: int, var: Symbol) -> Partial:
 
 def jacobian(mech: Mechanism, group: Sequence[Symbol]) -> list[list[Partial]]:
     """Rows per constraint, columns per variable of ``group``."""
-    return [[partial(mech, i, v) for v in group] for i in range(len(mech.constraints))]
+    totals = [total_derivatives(mech.intermediates, v) for v in group]
+    return [[partial(mech, i, v, t) for v, t in zip(group, totals, strict=True)]
+            for i in range(len(mech.constraints))]
 
 
 def expand_steps(expr: sp.Expr, steps: Iterable[Step]) -> sp.Expr:

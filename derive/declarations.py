@@ -35,9 +35,9 @@ def check_mechanism(mech: Mechanism) -> None:
     for c in mech.constraints:
         check_declared(c.expr, allowed, f"{mech.name}: constraint {c.name}")
     if mech.drawing is not None:
-        for name, (px, py) in mech.drawing.points.items():
-            check_declared(px, allowed, f"{mech.name}: drawing point {name}")
-            check_declared(py, allowed, f"{mech.name}: drawing point {name}")
+        for name, coords in mech.drawing.points.items():
+            for c in coords:
+                check_declared(c, allowed, f"{mech.name}: drawing point {name}")
     params, joints, pose = set(mech.params), set(mech.joints), set(mech.pose)
     for label, form, given, solved in (
         ("inverse kinematics", mech.inverse_kinematics, pose, joints),

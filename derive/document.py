@@ -63,11 +63,14 @@ def define(symbol: sp.Symbol, expr: sp.Expr) -> str:
 
 
 def point_latex(name: str) -> str:
-    """``O1`` -> ``O_{1}``, ``X`` -> ``X``."""
+    """``O1`` -> ``O_{1}``, ``Ca`` -> ``C_{a}``, ``X`` -> ``X``."""
     m = re.fullmatch(r"([A-Za-z]+)(\d*)", name)
-    if m is None or not m.group(2):
-        return name
-    return f"{m.group(1)}_{{{m.group(2)}}}"
+    if m is not None and m.group(2):
+        return f"{m.group(1)}_{{{m.group(2)}}}"
+    m = re.fullmatch(r"([A-Z])([a-z]+)", name)
+    if m is not None:
+        return f"{m.group(1)}_{{{m.group(2)}}}"
+    return name
 
 
 def _vector_latex(x_latex: str) -> str:
@@ -322,4 +325,16 @@ def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = ""
                                  for d in differences(c.expr)), None),
         closed_forms=closed_form_sections(mech, tex, verifications),
         identifiability=identifiability(mech, tex),
+        spatial=mech.drawing is not None and len(mech.drawing.axes) == 3,
+        points_use_pose=any(s.symbol in _depending_on(mech, set(mech.pose))
+                            for s in mech.intermediates),
     )
+
+
+def _depending_on(mech: Mechanism, inputs: set) -> set:
+    """The intermediates of the vector loop that depend on any of ``inputs``."""
+    found: set = set()
+    for s in mech.intermediates:
+        if s.expr.free_symbols & (inputs | found):
+            found.add(s.symbol)
+    return found

@@ -12,6 +12,11 @@ dropped).  Labels are found generically:
   and the angle ``φ`` is drawn at its start, one arc per term (``γ2``, then
   ``θ2``), from a dashed horizontal;
 * a link two points of a distance constraint ``|a − b|² − L²`` is labelled L.
+
+A spatial mechanism (drawing axes x, y, z) is drawn in an oblique 3-D view
+instead, its points labelled by name (the pose point with the pose
+coordinates) and its distance-constraint links with their lengths, beside a
+view from above, in which the base points are labelled with their coordinates.
 """
 
 from __future__ import annotations
@@ -34,11 +39,11 @@ ANGLE_SHOW = 2.0  # illustrative angles: reference + ANGLE_SHOW * spread, so eac
 
 def _configuration(mech: Mechanism) -> dict[sp.Symbol, float]:
     """Reference parameters (angles moved so they show), the best-conditioned of a few poses."""
-    sampler = Sampler(mech)
+    sampler = Sampler.of(mech)
     p = np.array([q.reference + (ANGLE_SHOW * q.spread if q.unit == "rad" else 0.0)
                   for q in mech.params])
     rng = np.random.default_rng(SEED)
-    q, x = sampler.poses(p, 16, rng, margin=0.15)
+    q, x = sampler.poses(p, 16, rng, margin=0.15, modes=mech.drawing.modes or None)
     # prefer poses where the joints sit well inside their sample ranges
     lo = np.array([j.sample_range[0] for j in mech.joints])
     hi = np.array([j.sample_range[1] for j in mech.joints])
@@ -64,8 +69,29 @@ def _polar(dx: sp.Expr, dy: sp.Expr):
     return None
 
 
+def _lengths(mech: Mechanism) -> dict[frozenset, sp.Expr]:
+    """The length of every link whose two points a distance constraint ties."""
+    lengths = {}
+    for c in mech.constraints:
+        form = distance_form(mech, c.expr)
+        if form is not None:
+            a, b, length = form
+            names = [n for n, xy in mech.drawing.points.items() if tuple(xy) in (a, b)]
+            if len(names) == 2:
+                lengths[frozenset(names)] = length
+    return lengths
+
+
+def _png(fig) -> bytes:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", metadata={"Software": None})
+    return buffer.getvalue()
+
+
 def draw(mech: Mechanism, tex) -> bytes:
     """The PNG bytes of the labelled mechanism."""
+    if len(mech.drawing.axes) == 3:
+        return _draw_spatial(mech, tex)
     import matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -80,14 +106,7 @@ def draw(mech: Mechanism, tex) -> bytes:
 
     pts = {n: np.array([num(px), num(py)]) for n, (px, py) in drawing.points.items()}
     span = np.ptp(np.array(list(pts.values())), axis=0).max()
-    lengths = {}
-    for c in mech.constraints:
-        form = distance_form(mech, c.expr)
-        if form is not None:
-            a, b, length = form
-            names = [n for n, xy in drawing.points.items() if tuple(xy) in (a, b)]
-            if len(names) == 2:
-                lengths[frozenset(names)] = length
+    lengths = _lengths(mech)
     params = set(mech.params)
     pose = tuple(mech.pose)
 
@@ -177,9 +196,122 @@ def draw(mech: Mechanism, tex) -> bytes:
         ax.set_title(f"{mech.title}: the symbols of the derivation", fontsize=11)
         ax.margins(0.12)
         fig.tight_layout()
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", metadata={"Software": None})
-    return buffer.getvalue()
+        return _png(fig)
+
+
+def _draw_spatial(mech: Mechanism, tex) -> bytes:
+    """A spatial mechanism: an oblique 3-D view and the view from above."""
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    drawing = mech.drawing
+    values = _configuration(mech)
+    steps = mech.intermediates
+
+    def num(e: sp.Expr) -> float:
+        return float(expand_steps(sp.sympify(e), steps).xreplace(values))
+
+    pts = {n: np.array([num(c) for c in xyz]) for n, xyz in drawing.points.items()}
+    every = np.array(list(pts.values()))
+    span = float(np.ptp(every, axis=0).max())
+    lengths = _lengths(mech)
+    params = set(mech.params)
+    pose = tuple(mech.pose)
+    style = {"rail": dict(color="0.45", lw=5, solid_capstyle="butt", alpha=0.5),
+             "link": dict(color="tab:blue", lw=2.5),
+             "ground": dict(color="0.3", lw=1.5, ls=":")}
+
+    def name_of(name: str) -> str:
+        xyz = tuple(drawing.points[name])
+        text = point_latex(name)
+        if xyz == pose[:len(xyz)]:
+            text += " = (" + ", ".join(tex(s) for s in xyz) + ")"
+            if len(pose) > len(xyz):  # the orientation
+                text += r",\ (" + r",\ ".join(tex(s) for s in pose[len(xyz):]) + ")"
+        return f"${text}$"
+
+    with matplotlib.rc_context({"font.family": "DejaVu Sans", "mathtext.fontset": "dejavusans",
+                                "font.size": 10, "svg.hashsalt": "pmcalib"}):
+        fig = Figure(figsize=(11.0, 5.6), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot(1, 2, 1, projection="3d")
+        ax.view_init(elev=18, azim=-62)
+        for a, b, kind in drawing.links:
+            pa, pb = pts[a], pts[b]
+            ax.plot(*zip(pa, pb, strict=True), **style.get(kind, style["link"]))
+            if frozenset((a, b)) in lengths:
+                mid = (pa + pb) / 2
+                ax.text(*mid, f" ${tex(lengths[frozenset((a, b))])}$", color="tab:blue",
+                        fontsize=10)
+        for name, p in pts.items():
+            ax.scatter(*p, color="k", s=14, depthshade=False)
+            ax.text(*(p + 0.02 * span), name_of(name), fontsize=10)
+        lo, hi = every.min(axis=0), every.max(axis=0)
+        ax.set_box_aspect(np.maximum(hi - lo, 0.05 * span))
+        for axis, label in zip(("x", "y", "z"), drawing.axes, strict=True):
+            getattr(ax, f"set_{axis}label")(f"${label}$")
+        ax.tick_params(labelsize=7)
+        ax.set_title("oblique view", fontsize=10)
+        # from above: the base points with their coordinates (parameters), the rest by name
+        top = fig.add_subplot(1, 2, 2)
+        top.set_aspect("equal")
+        for a, b, kind in drawing.links:
+            pa, pb = pts[a], pts[b]
+            top.plot([pa[0], pb[0]], [pa[1], pb[1]], **style.get(kind, style["link"]))
+        centre = every[:, :2].mean(axis=0)
+        from matplotlib.patches import Arc
+
+        arcs = 0
+        labels: list[tuple[np.ndarray, list[str]]] = []  # points on one vertical share one
+        for name, p in pts.items():
+            xyz = tuple(drawing.points[name])
+            top.plot(p[0], p[1], "o", color="k", ms=4, zorder=5)
+            same = [lab for lab in labels if np.linalg.norm(lab[0] - p[:2]) < 1e-6 * span]
+            if same:
+                same[0][1].append(point_latex(name))
+                continue
+            polar = _polar(expand_steps(xyz[0], steps), expand_steps(xyz[1], steps))
+            if polar is not None and (polar[0].free_symbols | polar[1].free_symbols) <= params:
+                # a base point at a distance k and an angle φ from the origin: both drawn
+                k, phi = polar
+                top.plot([0, p[0]], [0, p[1]], color="0.5", lw=0.8, ls="--")
+                out = p[:2] / max(np.linalg.norm(p[:2]), 1e-9)
+                top.annotate(f"${tex(k)}$", 0.6 * p[:2], xytext=(-9 * out[1], 9 * out[0]),
+                             textcoords="offset points", color="tab:blue", fontsize=10,
+                             ha="center", va="center")
+                width = float(phi.xreplace(values)) % (2 * math.pi)
+                rr = (0.08 + 0.06 * arcs) * span
+                arcs += 1
+                top.add_patch(Arc((0, 0), 2 * rr, 2 * rr, theta1=0.0,
+                                  theta2=math.degrees(width), color="tab:red", lw=1.0))
+                top.annotate(f"${tex(phi)}$", (rr * math.cos(width - 0.25) * 1.18,
+                                                rr * math.sin(width - 0.25) * 1.18),
+                             color="tab:red", fontsize=10, ha="center", va="center")
+                text = point_latex(name)
+            elif all(s in params or s == 0 for s in xyz) and any(s in params for s in xyz):
+                text = point_latex(name) + " = (" + ", ".join(tex(s) for s in xyz) + ")"
+            else:
+                text = point_latex(name)
+            labels.append((p[:2], [text]))
+        for p, texts in labels:
+            out = p - centre
+            out = out / max(np.linalg.norm(out), 1e-9)
+            top.annotate("$" + r",\ ".join(texts) + "$", p, xytext=(12 * out[0], 12 * out[1]),
+                         textcoords="offset points", fontsize=9, ha="left" if out[0] > 0.3
+                         else "right" if out[0] < -0.3 else "center",
+                         va="bottom" if out[1] > 0.3 else "top" if out[1] < -0.3
+                         else "center")
+        if arcs:
+            top.plot([0, 0.3 * span], [0, 0], color="0.5", lw=0.8, ls="--")
+        top.set_xlabel(f"${drawing.axes[0]}$")
+        top.set_ylabel(f"${drawing.axes[1]}$")
+        top.margins(0.25)
+        top.grid(alpha=0.3)
+        top.set_title("from above", fontsize=10)
+        fig.suptitle(f"{mech.title}: the symbols of the derivation", fontsize=11)
+        fig.subplots_adjust(left=0.02, right=0.98, bottom=0.08, top=0.9, wspace=0.15)
+        return _png(fig)
 
 
 def write(mech: Mechanism, path: Path) -> Path:

@@ -116,7 +116,7 @@ def _rank(sampler: Sampler, rng: np.random.Generator, fixed: dict[int, float] | 
 def generic_ranks(mech: Mechanism) -> list[Pattern]:
     """Every joint moving, then each joint held still: the largest rank of the scaled
     identification Jacobian at PARAMETER_SETS random parameter sets of POSES poses."""
-    sampler = Sampler(mech)
+    sampler = Sampler.of(mech)
     rng = np.random.default_rng(SEED)
     n = len(mech.params)
     out = []

@@ -125,10 +125,25 @@ class ClosedForm:
 
 @dataclass(frozen=True)
 class Drawing:
-    """What the runtime draws for a pose: named points (as expressions) and links between them."""
+    """What the runtime draws for a pose: named points (as expressions) and links between them.
 
-    points: dict[str, tuple[sp.Expr, sp.Expr]]
+    Each point has one coordinate per entry of ``axes``: (x, y) in the plane,
+    (x, y, z) in space, in the base frame.  ``modes`` picks the branch the
+    derivation's figure shows (sign symbol → +1 or -1; default: any).
+    """
+
+    points: dict[str, tuple[sp.Expr, ...]]
     links: tuple[tuple[str, str, str], ...]  # (from, to, style: "rail" | "link" | "ground")
+    axes: tuple[str, ...] = ("x", "y")
+    modes: dict[Symbol, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, coords in self.points.items():
+            if len(coords) != len(self.axes):
+                raise GenerationError(f"drawing point {name} has {len(coords)} coordinates, "
+                                      f"not one per axis {', '.join(self.axes)}")
+        object.__setattr__(self, "points", {n: tuple(sp.sympify(c) for c in xy)
+                                            for n, xy in self.points.items()})
 
 
 @dataclass

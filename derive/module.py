@@ -129,6 +129,7 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
                for k, g in (("p", "params"), ("x", "pose"), ("q", "joints"))}}
     if mech.drawing is not None:
         dims["D"] = len(mech.drawing.points)
+        dims["S"] = len(mech.drawing.axes)
     defining = [f"{c.name}: ${tex(c.expr)} = 0$ ({c.comment})" for c in C]
     b = _Builder(mech, partials, defining, dims, cse)
 
@@ -195,10 +196,9 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
         names = list(mech.drawing.points)
         outs = []
         for i, n in enumerate(names):
-            px, py = mech.drawing.points[n]
-            outs += [(f"_out[:, {i}, 0]", px), (f"_out[:, {i}, 1]", py)]
+            outs += [(f"_out[:, {i}, {k}]", c) for k, c in enumerate(mech.drawing.points[n])]
         b.add("drawing_points", b.body(outs, "drawing_points"),
-              f"_out = np.empty((_n, {len(names)}, 2))", "_out")
+              f"_out = np.empty((_n, {len(names)}, {len(mech.drawing.axes)}))", "_out")
 
     values = {
         "NAME": mech.name, "TITLE": mech.title, "INPUT_HASH": input_hash,
@@ -218,6 +218,7 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
     if mech.drawing is not None:
         values["DRAWING_POINTS"] = tuple(mech.drawing.points)
         values["DRAWING_LINKS"] = tuple(mech.drawing.links)
+        values["DRAWING_AXES"] = tuple(mech.drawing.axes)
     constants = tuple(Constant(e.name, _comment(e), literal(values[e.name]))
                       for e in contract.ENTRIES if e.name in values)
     return ModuleSpec(

@@ -41,6 +41,29 @@ def _columns(fn, args: Sequence[Array], n: int, shape: tuple[int, ...]) -> Array
     return out
 
 
+def _stepwise(form, args: list, outputs: list):
+    """A closed form as a NumPy function of ``args`` and its modes, evaluated step by step
+    (each named step from the inputs and the steps before it, as the generated code
+    does), so a long chain of steps is never expanded into one expression."""
+    known = list(args) + list(form.modes)
+    steps = []
+    for s in form.steps:
+        steps.append(sp.lambdify(list(known), s.expr, modules="numpy"))
+        known.append(s.symbol)
+    out = sp.lambdify(known, [form.outputs[o] for o in outputs], modules="numpy")
+
+    def evaluate(*values):
+        values = list(values)
+        for fn in steps:
+            values.append(fn(*values))
+        return out(*values)
+
+    return evaluate
+
+
+_SAMPLERS: dict[int, Sampler] = {}
+
+
 class Sampler:
     """Numerical versions of one mechanism's constraints, Jacobians and kinematics.
 
@@ -65,17 +88,22 @@ class Sampler:
         self._fk = None
         form = mech.forward_kinematics
         if form is not None:
-            outs = [expand_steps(form.outputs[s], form.steps) for s in X]
-            modes = list(form.modes)
-            self._fk = sp.lambdify(P + J + modes, outs, modules="numpy")
-            self._fk_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
+            self._fk = _stepwise(form, P + J, X)
+            self._fk_modes = list(itertools.product((1.0, -1.0), repeat=len(form.modes)))
         self._ik = None
         form = mech.inverse_kinematics
         if form is not None and all(v.sample_range is not None for v in mech.pose):
-            outs = [expand_steps(form.outputs[s], form.steps) for s in J]
-            modes = list(form.modes)
-            self._ik = sp.lambdify(P + X + modes, outs, modules="numpy")
-            self._ik_modes = list(itertools.product((1.0, -1.0), repeat=len(modes)))
+            self._ik = _stepwise(form, P + X, J)
+            self._ik_modes = list(itertools.product((1.0, -1.0), repeat=len(form.modes)))
+
+    @classmethod
+    def of(cls, mech: Mechanism) -> Sampler:
+        """The Sampler of ``mech``, built once per process (building one lambdifies every
+        Jacobian)."""
+        hit = _SAMPLERS.get(id(mech))
+        if hit is None or hit.mech is not mech:
+            hit = _SAMPLERS[id(mech)] = cls(mech)
+        return hit
 
     # --- evaluation (rows are configurations) ---------------------------------------
 
@@ -119,14 +147,21 @@ class Sampler:
             cols.append(rng.uniform(*j.sample_range, size=n))
         return np.stack(cols, axis=1)
 
-    def _solve_pose(self, p: Array, q: Array, rng: np.random.Generator) -> Array:
-        """Poses closing the loop for joints ``q``: closed FK, else Newton from random starts
+    def _solve_pose(self, p: Array, q: Array, rng: np.random.Generator,
+                    modes: dict | None = None) -> Array:
+        """Poses closing the loop for joints ``q``: closed FK (in one of its assembly modes
+        at random, or in ``modes``, sign symbol → ±1), else Newton from random starts
         (NaN rows where it does not converge)."""
         n = len(q)
         if self._fk is not None:
             candidates = []
             nargs = len(self.mech.params) + len(self.mech.joints)
-            for modes in self._fk_modes:
+            chosen = self._fk_modes
+            if modes:
+                signs = self.mech.forward_kinematics.modes
+                chosen = [m for m in chosen if all(modes.get(s, v) == v
+                                                   for s, v in zip(signs, m, strict=True))]
+            for modes in chosen:
                 args = self._args(p, q, np.zeros((n, 0)))[:nargs]
                 with np.errstate(invalid="ignore", divide="ignore"):
                     candidates.append(_columns(self._fk, [*args, *modes], n,
@@ -162,12 +197,13 @@ class Sampler:
 
     def poses(self, p: Array, n: int, rng: np.random.Generator, *,
               fixed: dict[int, float] | None = None, margin: float = 0.05,
-              tolerance: float = 1e-9) -> tuple[Array, Array]:
+              tolerance: float = 1e-9, modes: dict | None = None) -> tuple[Array, Array]:
         """``n`` (joints, poses) closing the loop for parameters ``p``, away from singularities.
 
         ``fixed`` holds joints (by index) at one value, to model data in which
         that joint never moves.  ``margin`` is the smallest allowed inverse
-        condition number of the row-normalised ∂f/∂pose.
+        condition number of the row-normalised ∂f/∂pose.  ``modes`` (sign symbol →
+        ±1) restricts the closed forward kinematics to those assembly modes.
         """
         qs, xs = [], []
         have = 0
@@ -186,7 +222,7 @@ class Sampler:
                     x = self.refine(p, q, x, steps=12)
             else:
                 q = self.random_joints(rng, 8 * n, fixed)
-                x = self._solve_pose(p, q, rng)
+                x = self._solve_pose(p, q, rng, modes)
             with np.errstate(invalid="ignore", divide="ignore"):
                 ok = np.isfinite(x).all(axis=1)
                 f = self.constraints(p, q, x)

@@ -95,6 +95,8 @@ class DocumentSpec:
     example_difference: str | None
     closed_forms: tuple[ClosedFormSection, ...]
     identifiability: list[dict]
+    spatial: bool = False  # drawn and described in three dimensions
+    points_use_pose: bool = False  # some point of the vector loop depends on the pose
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,13 @@
-"""Small vector helpers so a mechanism file reads like planar geometry.
+"""Small vector helpers so a mechanism file reads like geometry, in the plane and in space.
 
-Besides points and distances, the two constructions planar mechanisms keep
-meeting: where two circles cross (the forward kinematics of two legs that end in
-one point) and the angle a two-link arm needs to reach a point (the inverse
-kinematics of one leg).  Each names its intermediate steps in a :class:`Loop`,
-so the derivation document shows them.
+Besides points and distances, the constructions mechanisms keep meeting: where
+two circles cross (the forward kinematics of two planar legs that end in one
+point), the angle a two-link arm needs to reach a point (the inverse kinematics
+of one leg), where three spheres meet (trilateration: the forward kinematics of
+three legs of fixed length that end in one point, as a linear delta's), and a
+platform point carried into the base frame by a pose with an orientation
+(roll, pitch, yaw).  Each names its intermediate steps in a :class:`Loop`, so
+the derivation document shows them.
 """
 
 from __future__ import annotations
@@ -30,12 +33,43 @@ def norm2(v: sp.Matrix) -> sp.Expr:
     return v.dot(v)
 
 
+def cross(u: sp.Matrix, v: sp.Matrix) -> sp.Matrix:
+    """The cross product u × v of two 3-vectors."""
+    return sp.Matrix([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2],
+                      u[0] * v[1] - u[1] * v[0]])
+
+
+def rotation_x(angle: sp.Expr) -> sp.Matrix:
+    """Rotation by ``angle`` about the x axis (right-handed)."""
+    c, s = sp.cos(angle), sp.sin(angle)
+    return sp.Matrix([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def rotation_y(angle: sp.Expr) -> sp.Matrix:
+    """Rotation by ``angle`` about the y axis (right-handed)."""
+    c, s = sp.cos(angle), sp.sin(angle)
+    return sp.Matrix([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def rotation_z(angle: sp.Expr) -> sp.Matrix:
+    """Rotation by ``angle`` about the z axis (right-handed)."""
+    c, s = sp.cos(angle), sp.sin(angle)
+    return sp.Matrix([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def roll_pitch_yaw(roll: sp.Expr, pitch: sp.Expr, yaw: sp.Expr) -> sp.Matrix:
+    """R = Rz(yaw)·Ry(pitch)·Rx(roll): a frame turned by roll about x, then by pitch
+    about the (fixed) y axis, then by yaw about the (fixed) z axis; angles in rad."""
+    return rotation_z(yaw) * rotation_y(pitch) * rotation_x(roll)
+
+
 class Loop:
     """Collects named intermediate quantities in the order they are defined.
 
-    ``point("O1", expr)`` declares the symbols ``O1x``, ``O1y`` defined by the
-    2-vector ``expr`` and returns them as a vector, so later equations are
-    written in terms of the named point, as in hand-written notes.
+    ``point("O1", expr)`` declares the symbols ``O1x``, ``O1y`` (and ``O1z`` for
+    a 3-vector) defined by ``expr`` and returns them as a vector, so later
+    equations are written in terms of the named point, as in hand-written notes;
+    ``matrix("R", expr)`` declares ``R11`` … ``R33`` likewise.
     """
 
     def __init__(self, reuse: Loop | None = None) -> None:
@@ -49,12 +83,28 @@ class Loop:
               latex: str | None = None) -> sp.Matrix:
         base = latex if latex is not None else _subscript(name)
         symbols = []
-        for axis, value in zip("xy", expr, strict=True):
+        for axis, value in zip("xyz"[:len(expr)], expr, strict=True):
             latex_axis = f"{base[:-1]}{axis}}}" if base.endswith("}") else f"{base}_{axis}"
             s = step(f"{name}{axis}", value, f"{comment} ({axis})", latex_axis)
             self._steps.append(s)
             symbols.append(s.symbol)
         return sp.Matrix(symbols)
+
+    def matrix(self, name: str, expr: sp.Matrix, comment: str,
+               latex: str | None = None) -> sp.Matrix:
+        """Declare the entries ``<name><row><column>`` (from 1) of ``expr``; returns them."""
+        base = latex if latex is not None else name
+        rows = []
+        for r in range(expr.rows):
+            row = []
+            for c in range(expr.cols):
+                s = step(f"{name}{r + 1}{c + 1}", expr[r, c],
+                         f"{comment} (row {r + 1}, column {c + 1})",
+                         f"{base}_{{{r + 1}{c + 1}}}")
+                self._steps.append(s)
+                row.append(s.symbol)
+            rows.append(row)
+        return sp.Matrix(rows)
 
     def scalar(self, name: str, expr: sp.Expr, comment: str,
                latex: str | None = None) -> sp.Symbol:
@@ -102,6 +152,50 @@ def two_link_angle(loop: Loop, base: sp.Matrix, target: sp.Matrix, proximal: sp.
                     f"distance from {_label(base)} to {_label(target)}", latex)
     return (sp.atan2(v[1], v[0])
             + elbow * sp.acos((proximal**2 + r**2 - distal**2) / (2 * proximal * r)))
+
+
+def sphere_intersection(loop: Loop, c1: sp.Matrix, r1: sp.Expr, c2: sp.Matrix, r2: sp.Expr,
+                        c3: sp.Matrix, r3: sp.Expr, side: sp.Expr) -> sp.Matrix:
+    """The point ``r1`` from ``c1``, ``r2`` from ``c2`` and ``r3`` from ``c3`` (3-vectors),
+    on the side ``side`` (±1) of the plane through the three centres: trilateration.
+
+    An orthonormal frame: e1 along c1→c2 (D = |c2 − c1|), e2 in the centres'
+    plane (c3 − c1 less its part k along e1, of length J), e3 = e1 × e2 normal to
+    it.  In that frame the point is (u, v, side·h) from c1: subtracting the
+    spheres' equations pairwise gives u = (r1² − r2² + D²)/(2D) and
+    v = (r1² − r3² + k² + J² − 2ku)/(2J), and then h = sqrt(r1² − u² − v²).
+    ``side`` is the sign of (point − c1)·((c2 − c1) × (c3 − c1)), which equals
+    side·h·D·J.  The steps are named in ``loop``; where the spheres do not meet,
+    h is imaginary.
+    """
+    a, b, c = _label(c1), _label(c2), _label(c3)
+    D = loop.scalar("D", sp.sqrt(norm2(c2 - c1)), f"distance between {a} and {b}")
+    e1 = loop.point("e1", (c2 - c1) / D, f"unit vector from {a} towards {b}")
+    k = loop.scalar("k", e1.dot(c3 - c1), f"component of {a}→{c} along e1")
+    J = loop.scalar("J", sp.sqrt(norm2(c3 - c1 - k * e1)),
+                    f"component of {a}→{c} across e1, in the plane of {a}, {b}, {c}")
+    e2 = loop.point("e2", (c3 - c1 - k * e1) / J,
+                    f"unit vector in the plane of {a}, {b}, {c}, across e1")
+    e3 = loop.point("e3", cross(e1, e2), f"unit normal of the plane of {a}, {b}, {c}: "
+                    "e1 × e2")
+    u = loop.scalar("u", (r1**2 - r2**2 + D**2) / (2 * D),
+                    "coordinate of the point along e1, from " + a)
+    v = loop.scalar("v", (r1**2 - r3**2 + k**2 + J**2 - 2 * k * u) / (2 * J),
+                    "coordinate of the point along e2, from " + a)
+    h = loop.scalar("h", sp.sqrt(r1**2 - u**2 - v**2),
+                    f"distance of the point from the plane of {a}, {b}, {c}")
+    return c1 + u * e1 + v * e2 + side * h * e3
+
+
+def platform_point(loop: Loop, name: str, position: sp.Matrix, rotation: sp.Matrix,
+                   local: sp.Matrix, comment: str, latex: str | None = None) -> sp.Matrix:
+    """A point given in a moving frame, carried into the base frame: position + R·local.
+
+    ``position`` and ``rotation`` are the frame's pose (its origin and the
+    rotation matrix of its axes); the point is named ``name`` in ``loop``.  The
+    leg from a base point A to it is then ``point − A``.
+    """
+    return loop.point(name, position + rotation * local, comment, latex)
 
 
 def _label(v: sp.Matrix) -> str:

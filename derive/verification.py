@@ -13,6 +13,7 @@ import contextlib
 import itertools
 import random
 import signal
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -62,12 +63,15 @@ def _substituted(mech: Mechanism, form: ClosedForm, modes: dict[sp.Symbol, int])
     own = [s for s in form.steps if s.symbol not in atomic_symbols]
     outs = {k: expand_steps(v, own).subs(modes) for k, v in form.outputs.items()}
     expand = [s for s in mech.intermediates if s.symbol not in atomic_symbols]
+    # a named point that only repeats another (a carriage's x = its tower's x) is one
+    # symbol on both sides
+    alias = {s.symbol: s.expr for s in atomic if isinstance(s.expr, sp.Symbol)}
     result = []
     for c in mech.constraints:
         f = expand_steps(c.expr, expand)
         if not (f.free_symbols & solved):
             continue
-        result.append((c.name, f.subs(outs), modes))
+        result.append((c.name, f.subs(outs).xreplace(alias), modes))
     return result
 
 
@@ -146,40 +150,84 @@ def _is_zero_symbolically(expr: sp.Expr) -> bool:
 
 
 def verify_symbolically(
-    mech: Mechanism, form: ClosedForm, seconds: float = 2.0
+    mech: Mechanism, form: ClosedForm, seconds: float = 2.0, budget: float = 4.0
 ) -> tuple[list[str], list[str]]:
-    """Try to prove each constraint zero under each mode; returns (shown, left)."""
+    """Try to prove each constraint zero under each mode; returns (shown, left).
+
+    Each attempt may take ``seconds``; once the work on this closed form
+    (substituting it into the constraints and the attempts) has taken ``budget``
+    seconds in all, the rest is left to the numeric check.
+    """
     shown, left, seen = [], [], set()
+    spent = 0.0
+    dependence = _mode_dependence(mech, form)
     for modes in _mode_values(form.modes):
-        for name, expr, _ in _substituted(mech, form, modes):
-            relevant = {k: v for k, v in modes.items() if k in _mode_dependence(mech, form, name)}
+        todo = []
+        for name, used in dependence.items():
+            relevant = {k: v for k, v in modes.items() if k in used}
             label = f"{name} with {_mode_label(relevant)}" if relevant else name
-            if label in seen:
-                continue
-            seen.add(label)
+            if label not in seen:
+                seen.add(label)
+                todo.append((name, label))
+        if not todo:
+            continue
+        exprs = None
+        if spent < budget:
+            start = time.monotonic()
             try:
-                with _time_limit(seconds):
-                    ok = _is_zero_symbolically(expr)
+                with _time_limit(budget - spent):
+                    exprs = {n: e for n, e, _ in _substituted(mech, form, modes)}
             except TimeoutError:
-                ok = False
+                exprs = None
+            spent += time.monotonic() - start
+        for name, label in todo:
+            ok = False
+            if exprs is not None and spent < budget:
+                start = time.monotonic()
+                try:
+                    with _time_limit(min(seconds, budget - spent)):
+                        ok = _is_zero_symbolically(exprs[name])
+                except TimeoutError:
+                    ok = False
+                spent += time.monotonic() - start
             (shown if ok else left).append(label)
     return shown, left
 
 
-def _mode_dependence(mech: Mechanism, form: ClosedForm, constraint: str) -> set[sp.Symbol]:
-    """The mode symbols that reach ``constraint`` through the outputs it uses."""
-    c = next(c for c in mech.constraints if c.name == constraint)
-    f = expand_steps(c.expr, mech.intermediates)
+def _dependencies(expr: sp.Expr, steps, known: dict[sp.Symbol, set]) -> set:
+    """The free symbols of ``expr`` with the named steps followed to what they use."""
+    out: set = set()
+    for s in expr.free_symbols:
+        out |= known.get(s, {s})
+    return out
+
+
+def _mode_dependence(mech: Mechanism, form: ClosedForm) -> dict[str, set[sp.Symbol]]:
+    """For each constraint that uses the closed form's outputs, the mode symbols that
+    reach it through them (followed through the named steps, nothing expanded)."""
+    loop: dict[sp.Symbol, set] = {}
+    for s in mech.intermediates:
+        loop[s.symbol] = _dependencies(s.expr, mech.intermediates, loop)
+    own: dict[sp.Symbol, set] = {}
+    for s in form.steps:
+        own[s.symbol] = _dependencies(s.expr, form.steps, own)
     modes = set(form.modes)
-    found: set[sp.Symbol] = set()
-    for out, expr in form.outputs.items():
-        if out in f.free_symbols:
-            found |= expand_steps(expr, form.steps).free_symbols & modes
+    found = {}
+    for c in mech.constraints:
+        used = _dependencies(c.expr, mech.intermediates, loop) & set(form.outputs)
+        if used:
+            found[c.name] = set().union(*(_dependencies(form.outputs[o], form.steps, own)
+                                          for o in used)) & modes
     return found
 
 
 class _Numeric:
-    """The mechanism's equations as mpmath functions of plain numbers."""
+    """The mechanism's equations as mpmath functions of plain numbers.
+
+    A closed form is evaluated step by step (each named step from the inputs and
+    the steps before it), as the generated code does, not as one expanded
+    expression, which for a long chain of steps (trilateration) is very large.
+    """
 
     def __init__(self, mech: Mechanism) -> None:
         self.mech = mech
@@ -195,8 +243,20 @@ class _Numeric:
     def _closed(form: ClosedForm | None, args: list, outputs: list):
         if form is None:
             return None
-        exprs = [expand_steps(form.outputs[o], form.steps) for o in outputs]
-        return sp.lambdify(args + list(form.modes), exprs, modules="mpmath")
+        known = args + list(form.modes)
+        steps = []
+        for s in form.steps:
+            steps.append(sp.lambdify(list(known), s.expr, modules="mpmath"))
+            known.append(s.symbol)
+        out = sp.lambdify(known, [form.outputs[o] for o in outputs], modules="mpmath")
+
+        def evaluate(*values):
+            values = list(values)
+            for fn in steps:
+                values.append(fn(*values))
+            return out(*values)
+
+        return evaluate
 
 
 def _real(values: Sequence) -> list[mpmath.mpf] | None:

@@ -167,8 +167,8 @@ def test_bad_rows_are_named():
 
 
 def test_unknown_mechanism_is_named():
-    with pytest.raises(pmcalib.InputError, match="unknown mechanism 'hexapod'"):
-        pmcalib.mechanism("hexapod")
+    with pytest.raises(pmcalib.InputError, match="unknown mechanism 'scara'"):
+        pmcalib.mechanism("scara")
 
 
 def test_default_robot_matches_design():

@@ -203,8 +203,8 @@ def test_robot_with_a_parameter_the_mechanism_lacks(tmp_path, capsys):
 
 def test_robot_with_unknown_mechanism(tmp_path, capsys):
     _robot_fails(tmp_path, capsys, ROBOT_TEXT.replace('mechanism = "prrr"',
-                                                      'mechanism = "hexapod"'),
-                 "unknown mechanism 'hexapod'")
+                                                      'mechanism = "scara"'),
+                 "unknown mechanism 'scara'")
 
 
 def test_robot_with_inverted_joint_limits(tmp_path, capsys):

@@ -40,6 +40,7 @@ DIMENSIONS = {
     "nnz_x": "nonzero ∂f/∂x per pose: the entries of POSE_SPARSITY",
     "nnz_q": "nonzero ∂f/∂q per pose: the entries of JOINTS_SPARSITY",
     "D": "drawing points: len(DRAWING_POINTS)",
+    "S": "coordinates of a drawing point: len(DRAWING_AXES), 2 in the plane, 3 in space",
 }
 
 #: The arguments of the generated functions: shape and meaning.
@@ -134,6 +135,10 @@ ENTRIES: tuple[Entry, ...] = (
     _constant("DRAWING_LINKS", "drawing_links", "tuple[tuple[str, str, str], ...]",
               "(links,)", "segments to draw between DRAWING_POINTS: (from, to, style), style "
               + " | ".join(repr(s) for s in LINK_STYLES), optional=True, group="drawing"),
+    _constant("DRAWING_AXES", "drawing_axes", "tuple[str, ...]", "(S,)",
+              "the base-frame axes of the drawing points' coordinates: ('x', 'y') for a "
+              "planar mechanism, ('x', 'y', 'z') for a spatial one", optional=True,
+              group="drawing"),
     _function("constraints", _PQX, "(N, m)", "loop-closure residuals f at N poses"),
     _function("jacobian_params", _PQX, "(N, m, P)",
               "jacobian of f wrt the parameters, ∂f_i/∂p_j (zero outside PARAMS_SPARSITY)"),
@@ -164,7 +169,7 @@ ENTRIES: tuple[Entry, ...] = (
     _function("forward_kinematics", ("p", "q", "assembly"), "(N, X)",
               "poses from joints in closed form; NaN rows where the loop does not close",
               optional=True, group="forward"),
-    _function("drawing_points", _PQX, "(N, D, 2)",
+    _function("drawing_points", _PQX, "(N, D, S)",
               "the points DRAWING_POINTS of the mechanism in each pose",
               optional=True, group="drawing"),
 )
@@ -182,6 +187,8 @@ def dimensions(module: Any) -> dict[str, int]:
             "nnz_q": sum(map(len, module.JOINTS_SPARSITY))}
     if hasattr(module, "DRAWING_POINTS"):
         dims["D"] = len(module.DRAWING_POINTS)
+    if hasattr(module, "DRAWING_AXES"):
+        dims["S"] = len(module.DRAWING_AXES)
     return dims
 
 
@@ -232,6 +239,8 @@ def _check_value(e: Entry, v: Any, m: Any) -> str | None:
         within = {"POSITIVE": _names_of(m, "PARAMS"), "ANGLES": inputs}.get(e.name)
         if within is not None and not set(v) <= set(within):
             return f"names {', '.join(sorted(set(v) - set(within)))} not declared"
+        if e.name == "DRAWING_AXES" and len(v) not in (2, 3):
+            return "not 2 or 3 axis names"
         if e.name == "ANGLES" and isinstance(getattr(m, "UNITS", None), dict):
             angles = tuple(n for n in inputs if m.UNITS.get(n) == ANGLE_UNIT)
             if tuple(v) != angles:

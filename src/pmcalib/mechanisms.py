@@ -61,6 +61,7 @@ class Mechanism:
     sparse_row_scale: tuple[float, ...]
     drawing_point_names: tuple[str, ...] | None
     drawing_links: tuple[tuple[str, str, str], ...] | None
+    drawing_axes: tuple[str, ...] | None
     constraints: Kernel
     jacobian_params: Kernel
     jacobian_pose: Kernel
