@@ -49,7 +49,8 @@ def test_built_in_robot_is_a_few_tenths_off_nominal(name):
     off = np.abs(robot.true - robot.nominal)
     assert np.all(off[~rad] <= 1.0) and np.any(off[~rad] >= 0.1)
     assert np.all(off[rad] <= 0.05)
-    assert robot.noise_std == 0.05
+    assert robot.noise_std > 0 and (robot.angle_noise_std > 0) == bool(
+        set(mech.angles) & set(mech.pose))
 
 
 @pytest.mark.parametrize("name", MECHANISMS)
@@ -66,7 +67,8 @@ def test_noisy_calibration_comes_within_a_few_tenths(name):
     robot = pmcalib.load_robot(ROBOTS[name])
     mech = robot.mechanism
     meas = pmcalib.simulate(robot, _poses(robot), seed=2026)
-    result = pmcalib.calibrate(mech, robot.nominal, meas.joints, meas.poses)
+    # the robot: its stated noise weighs lengths against angles in a pose with both
+    result = pmcalib.calibrate(robot, robot.nominal, meas.joints, meas.poses)
     assert result.converged and result.iterations <= 8
     err = result.values - robot.true
     rad = mech.angle_mask(mech.params)
@@ -83,7 +85,8 @@ def test_drawing_metadata_names_points_and_links(name):
     q = _poses(robot, n=5)
     x = kinematics.forward_kinematics(robot, robot.nominal, q)
     pts = mech.drawing_points(robot.nominal, q, x)
-    assert pts.shape == (5, len(mech.drawing_point_names), 2) and np.isfinite(pts).all()
+    assert pts.shape == (5, len(mech.drawing_point_names), len(mech.drawing_axes))
+    assert np.isfinite(pts).all() and mech.drawing_axes in (("x", "y"), ("x", "y", "z"))
     for a, b, style in mech.drawing_links:
         assert a in mech.drawing_point_names and b in mech.drawing_point_names
         assert style in ("rail", "link", "ground")
@@ -159,7 +162,7 @@ def _builtin_names() -> dict[str, str]:
     (x, y, z) are every program's names and are left out."""
     names: dict[str, str] = {}
     for mech in MECHANISMS:
-        names.setdefault(mech, "a mechanism")
+        names.setdefault(mech, "a mechanism")  # (in strings: an identifier is not a name)
         module = importlib.import_module(f"pmcalib.generated.{mech}")
         for kind, group in (("parameter", module.PARAMS), ("joint", module.JOINTS),
                             ("pose coordinate", module.POSE)):
@@ -195,7 +198,10 @@ def test_src_names_no_joint_pose_coordinate_or_mechanism_of_a_builtin_even_in_he
         if "generated" in path.relative_to(SRC).parts:
             continue
         tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
-        for name in sorted((_code_names(tree) | _string_words(tree)) & set(names)):
+        # a mechanism's name would be a string (mechanism("...")); as an identifier
+        # (the step `delta` of the engine) it is a word of its own
+        code = {n for n in _code_names(tree) if names.get(n) != "a mechanism"}
+        for name in sorted((code | _string_words(tree)) & set(names)):
             offenders.append(f"{path.relative_to(SRC)}: {name} ({names[name]})")
     assert not offenders, "built-in names in src/pmcalib:\n" + "\n".join(offenders)
 

@@ -123,6 +123,7 @@ class Problem:
         self.dof = max(self.n_poses * self.k - len(self.names), 1)
         self._providers: dict = {}
         self._spread: float | None = None
+        self.initial: Array | None = None  # fit()'s start: angles are wrapped about it
 
     def data(self, subset: bool = False) -> tuple[Array, Array]:
         """The poses, or at most SWEEP_POSES of them evenly spread (the search's)."""
@@ -175,7 +176,8 @@ class Problem:
         """Calibrate from ``d0`` (pmcalib.search, then the verdict and the statistics)."""
         search = _DEFAULTS[3] if search is None else search
         search.check()
-        attempt, notes = find(self, np.asarray(d0, dtype=np.float64), search)
+        self.initial = np.asarray(d0, dtype=np.float64)
+        attempt, notes = find(self, self.initial, search)
         return _result(self, d0, attempt, notes, statistics)
 
     def singular(self, d: Array, rows: npt.NDArray[np.intp]) -> None:

@@ -394,8 +394,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
         if robot.true is None:
             raise InputError(f"{args.robot}: a real robot (no [true] section) is validated "
                              "against held-out measurements: pass --measurements FILE")
-        step = args.step if args.step else select_uniform(robot, budget=args.budget).step
-        v = validate_virtual(robot, values, validation_poses(robot, step))
+        where = args.step if args.step else select_uniform(robot, budget=args.budget)
+        v = validate_virtual(robot, values, validation_poses(robot, where))
     print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(v)))
     print(f"\n{v.method} at {v.before_stats.n} poses: RMS {v.before_stats.rms:.4f} mm "
           f"(nominal) -> {v.after_stats.rms:.4f} mm (calibrated)")

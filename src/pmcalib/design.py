@@ -27,15 +27,19 @@ from pmcalib.residuals import whitened_jacobian
 from pmcalib.robot import Robot
 from pmcalib.selection import (
     DEFAULT_MARGIN,
+    SEQUENCE_START,
     STRATEGIES,
     Selection,
     grid,
+    gridded,
     lattice_rule,
     lattice_unit,
+    quasi_random,
     reachable,
     select_uniform,
     singularity_margin,
     usable,
+    usable_sequence,
 )
 from pmcalib.stats import explicit_jacobians, symmetric_inverse
 
@@ -182,6 +186,12 @@ def candidates(robot: Robot, step: float | None = None, margin: float = DEFAULT_
     (default PARAMETER_TOLERANCE: 1 length unit, 0.02 rad; 0: no guard).
     """
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
+    if not gridded(robot):  # quasi-random points, as many as the grid would have (capped)
+        count = SEQUENCE_CANDIDATES if step is None else min(
+            SEQUENCE_CANDIDATES, _grid_points(robot, step))
+        x, q, m = usable(robot, quasi_random(robot, SEQUENCE_START, count), margin, p)
+        keep, _ = Guard(robot, p, tolerance).passes(q)
+        return Candidates(x[keep], q[keep], m[keep], None)
     if step is None:
         step = grid_step(robot, CANDIDATE_STEP)
     x, q, m = usable(robot, grid(robot, step), margin, p)
@@ -189,11 +199,30 @@ def candidates(robot: Robot, step: float | None = None, margin: float = DEFAULT_
     return Candidates(x[keep], q[keep], m[keep], float(step))
 
 
+#: Candidate poses of a robot whose workspace is not gridded: this many points of the
+#: quasi-random sequence (pmcalib.selection.quasi_random).
+SEQUENCE_CANDIDATES = 2048
+
+
+def _grid_points(robot: Robot, step: float) -> int:
+    """How many points pmcalib.selection.grid would have at ``step`` (before any round)."""
+    mech = robot.mechanism
+    ranges = robot.workspace[:, 1] - robot.workspace[:, 0]
+    mm = mech.length_mask(mech.pose)
+    reference = float(np.mean(ranges[mm])) if mm.any() else 1.0
+    h = np.where(mm, step, step * ranges / reference)
+    return int(np.prod(np.floor(ranges / np.where(h > 0, h, np.inf) + 1e-9) + 1))
+
+
 def workspace(robot: Robot, step: float | None = None,
               margin: float = DEFAULT_MARGIN) -> Candidates:
     """The usable workspace at the nominal parameters (no guard): where the robot is
     used, and where g-optimal designs judge the worst case.  Default step: 0.5% of
     the mean mm workspace range (1 mm on a 200 mm workspace)."""
+    if not gridded(robot):  # quasi-random points after the candidates' in the sequence
+        x, q, m = usable(robot, quasi_random(robot, SEQUENCE_START + SEQUENCE_CANDIDATES,
+                                             SEQUENCE_CANDIDATES // 2), margin)
+        return Candidates(x, q, m, None)
     if step is None:
         step = grid_step(robot, 2 * CANDIDATE_STEP, MAX_CANDIDATES // 4)
     return candidates(robot, step, margin, tolerance=0.0)
@@ -212,8 +241,12 @@ def uniform_guarded(robot: Robot, budget: int, margin: float = DEFAULT_MARGIN,
     extent.  ``pool``: candidates() at the default step with the same margin and
     tolerance, if the caller has them (the bracket's fine end is that grid).
     """
-    unit = lattice_unit(robot)
     guard = Guard(robot, tolerance=tolerance)
+    if not gridded(robot):  # the first `budget` guarded points of the quasi-random sequence
+        x, q, m, _ = usable_sequence(robot, SEQUENCE_START, budget, margin)
+        keep, _ = guard.passes(q)
+        return Candidates(x[keep], q[keep], m[keep], None)
+    unit = lattice_unit(robot)
     found: dict[int, Candidates] = {}
     if pool is not None and pool.step is not None:
         k = int(round(pool.step / unit))
@@ -426,6 +459,24 @@ def predict(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike,
                    pose_std=pose_std, joint_std=joint_std, fix=fix)[""][""]
 
 
+def position_std_at(robot: Robot, covariance: npt.ArrayLike, poses: npt.ArrayLike,
+                    params: npt.ArrayLike | None = None,
+                    margin: float = DEFAULT_MARGIN) -> Array:
+    """Predicted end-effector position standard error at ``poses`` (M, len(POSE)) from a
+    parameter covariance; NaN where a pose is not usable (unreachable, or within
+    ``margin`` of a singularity)."""
+    p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
+    x = np.asarray(poses, dtype=np.float64)
+    q, ok = reachable(robot, x, p)
+    if ok.any():
+        ok[ok] = singularity_margin(robot, q[ok], x[ok], p) > margin
+    out = np.full(len(x), np.nan)
+    if ok.any():
+        g = position_jacobians(robot, q[ok], x[ok], p)
+        out[ok] = np.sqrt(np.einsum("nij,jk,nik->n", g, np.asarray(covariance), g))
+    return out
+
+
 def position_map(robot: Robot, covariance: npt.ArrayLike, step: float | None = None,
                  params: npt.ArrayLike | None = None,
                  margin: float = DEFAULT_MARGIN) -> tuple[Array, Array]:
@@ -438,13 +489,5 @@ def position_map(robot: Robot, covariance: npt.ArrayLike, step: float | None = N
     """
     if step is None:
         step = grid_step(robot, 0.01, MAX_CANDIDATES // 4)
-    p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     x = grid(robot, step)
-    q, ok = reachable(robot, x, p)
-    if ok.any():
-        ok[ok] = singularity_margin(robot, q[ok], x[ok], p) > margin
-    out = np.full(len(x), np.nan)
-    if ok.any():
-        g = position_jacobians(robot, q[ok], x[ok], p)
-        out[ok] = np.sqrt(np.einsum("nij,jk,nik->n", g, np.asarray(covariance), g))
-    return x, out
+    return x, position_std_at(robot, covariance, x, params, margin)

@@ -16,8 +16,11 @@ from pmcalib.robot import Robot
 from pmcalib.selection import (
     DEFAULT_BUDGET,
     DEFAULT_MARGIN,
+    SEQUENCE_START,
     Selection,
     grid,
+    gridded,
+    quasi_random,
     select_uniform,
     singularity_margin,
     usable,
@@ -34,7 +37,7 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
     """report.md and its figures for ``pmcalib calibrate --report``: a calibration from
     measurements (a real robot's, or any), validated on held-out ones if given."""
     # the usable workspace drawn faintly behind the points: a grid of at most 2e4 poses
-    region, _, _ = usable(robot, grid(robot, grid_step(robot, 0.01, 20_000)), DEFAULT_MARGIN)
+    region = usable_region(robot, None, DEFAULT_MARGIN)
     pngs = figures.report_figures(robot, result, joints, poses, poses, None, region,
                                   validation)
     selection = {"text": f"The calibration used the {len(joints)} measured poses of "
@@ -66,6 +69,21 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
     return out
 
 
+#: Points of the quasi-random sequence drawn faintly as the usable workspace of a
+#: robot whose workspace is not gridded.
+REGION_POINTS = 3000
+
+
+def usable_region(robot: Robot, step: float | None, margin: float):
+    """Usable poses drawn faintly behind the calibration points: the grid at a third of
+    ``step`` (None: a grid of at most 2·10⁴ poses), or, for a workspace that is not
+    gridded, REGION_POINTS points of the quasi-random sequence."""
+    if not gridded(robot):
+        return usable(robot, quasi_random(robot, SEQUENCE_START, REGION_POINTS), margin)[0]
+    h = step / 3 if step else grid_step(robot, 0.01, 20_000)
+    return usable(robot, grid(robot, h), margin)[0]
+
+
 def points_csv(robot: Robot, joints, poses, description: str,
                strategy: str = "uniform") -> str:
     """points.csv: the joints and poses, with comments on how they were chosen
@@ -78,7 +96,11 @@ def points_csv(robot: Robot, joints, poses, description: str,
 
 
 def uniform_description(sel: Selection) -> str:
-    """How the seed's grid chose its poses, for points.csv."""
+    """How the seed's grid (or the quasi-random sequence) chose its poses, for points.csv."""
+    if sel.step is None:
+        return (f"the first {len(sel)} usable of {sel.grid_size} points of a quasi-random "
+                f"(Halton) sequence over the workspace, singularity margin > "
+                f"{sel.min_margin:g}")
     return (f"workspace grid step {sel.step:g} mm, {len(sel)} usable of {sel.grid_size} "
             f"grid poses, singularity margin > {sel.min_margin:g}")
 
@@ -113,6 +135,15 @@ def selection_text(sel: Selection, strategy: str = "uniform", guard: str = "") -
         return (f"**{strategy.capitalize()}**: the {len(sel)} poses, of {sel.grid_size} "
                 f"usable candidates on a fine workspace grid ({guard}, singularity margin "
                 f"over {sel.min_margin:g}), that {what}.")
+    if sel.step is None:
+        return (f"A grid over the {sel.poses.shape[1]} pose coordinates would be too coarse "
+                "or too fine, so the poses come from a quasi-random (Halton) sequence, which "
+                f"spreads any number of points evenly over the workspace: the first "
+                f"{len(sel)} usable ones of its first {sel.grid_size} points (the budget is "
+                f"{sel.budget}). Usable: the analytic inverse kinematics in the robot's "
+                "working modes exists, the joints are within their limits, the forward "
+                "kinematics in its assembly mode gives the pose back, and the singularity "
+                f"margin exceeds {sel.min_margin:g}.")
     chosen = ("chosen so that the number of usable poses is the largest not over the "
               f"budget of {sel.budget}") if sel.budget is not None else "given"
     return (f"A uniform grid over the workspace with step **{sel.step:g} mm** ({chosen}) "
@@ -133,7 +164,7 @@ def _optimal_selection(robot: Robot, uniform: Selection, strategy: str, budget: 
     chosen = select(robot, budget, strategy, margin=margin, tolerance=tolerance, **options)
     q, x = chosen.joints, chosen.poses
     return Selection(uniform.step, x, q, singularity_margin(robot, q, x),
-                     len(chosen.candidates), budget, margin), chosen
+                     len(chosen.candidates), budget, margin, uniform.sequence_end), chosen
 
 
 @dataclass
@@ -177,7 +208,9 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     else:
         description = uniform_description(sel)
         log(f"selected {len(sel)} calibration poses (grid step {sel.step:g} mm, "
-            f"{sel.grid_size} grid poses)")
+            f"{sel.grid_size} grid poses)" if sel.step is not None else
+            f"selected {len(sel)} calibration poses (the first usable points of a "
+            f"quasi-random sequence, {sel.grid_size} points)")
     meas = simulate(robot, sel.joints, noise_std=noise_std, seed=seed)
     sigma = robot.noise_std if noise_std is None else noise_std
     note = f"simulated on the [true] parameters, noise σ = {sigma:g} mm, seed {seed}"
@@ -187,9 +220,9 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
     result = calibrate(robot, robot.nominal, meas.joints, meas.poses, estimator=estimator,
                        noise=Noise(expected_std=robot.pose_noise_std(sigma)), stopping=stopping)
     std = final_std_errors(result)
-    val = validate_virtual(robot, result.values, validation_poses(robot, sel.step))
+    val = validate_virtual(robot, result.values, validation_poses(robot, sel))
 
-    region, _, _ = usable(robot, grid(robot, sel.step / 3), margin)
+    region = usable_region(robot, sel.step, margin)
     pngs = figures.report_figures(robot, result, sel.joints, sel.poses, meas.poses,
                                   sel.step if strategy == "uniform" else None, region, val)
     for key, data in pngs.items():
@@ -216,6 +249,9 @@ def run(robot: Robot, out: str, *, budget: int | None = DEFAULT_BUDGET,
         robot, result, std_errors=std,
         selection={"text": selection_text(sel, strategy, guard_text(robot, tolerance))},
         measurement={"text": measurement_text}, validation=val, figures=pngs,
-        uncertainty=report.uncertainty_markdown(robot, result)))
+        uncertainty=report.uncertainty_markdown(robot, result),
+        **({} if sel.step is not None else {
+            "validation_where": "usable points of the quasi-random sequence after those "
+                                "the calibration poses came from"})))
     files = folder.commit()
     return RunOutcome(robot, sel, meas, result, val, std, files)

@@ -108,8 +108,10 @@ class Noise:
     multiples); not given, every pose coordinate weighs alike and σ is estimated
     from the residuals.  ``joint_std`` (per joint) needs ``pose_std``.
     ``expected_std`` is the noise the measurements are expected to have when
-    ``pose_std`` is not given (a robot file's ``[measurement] noise_std``): it
-    changes no number, but the fit is judged against it (pmcalib.verdict).
+    ``pose_std`` is not given (a robot file's ``[measurement] noise_std``): the fit is
+    judged against it (pmcalib.verdict), and where it differs between the lengths and
+    the angles of the pose (mm and rad), it weighs them relative to each other (σ is
+    still estimated, in the lengths' unit); otherwise it changes no number.
     """
 
     pose_std: StdLike = None
@@ -219,6 +221,17 @@ def _resolve_noise(mech: Mechanism, noise: Noise) -> NoiseModel:
     if sx is None and expected is not None and expected[0] > 0 \
             and np.all(expected == expected[0]):
         reference = float(expected[0])
-    return NoiseModel(np.ones(len(mech.pose)) if sx is None else sx**2,
+    relative = None
+    lengths = mech.length_mask(mech.pose)
+    if sx is None and expected is not None and np.all(expected > 0) and lengths.any() \
+            and np.all(expected[lengths] == expected[lengths][0]) \
+            and not np.all(expected == expected[0]):
+        # mm and rad expected with different noise (a pose with an orientation): the
+        # coordinates are weighed by it relative to the lengths', and σ is estimated in
+        # the lengths' unit and judged against their expected noise
+        reference = float(expected[lengths][0])
+        relative = (expected / reference) ** 2
+    return NoiseModel((np.ones(len(mech.pose)) if relative is None else relative)
+                      if sx is None else sx**2,
                       None if sq is None or not np.any(sq > 0) else sq**2,
                       sx is not None, reference)

@@ -11,16 +11,26 @@ from pmcalib.validation import Validation
 
 
 def fmt(robot: Robot, name: str, value: float) -> str:
-    """A parameter value in its unit's natural precision."""
+    """A value of ``name`` in the unit a report shows it in (Robot.display_unit), to that
+    unit's natural precision."""
     if value is None or not math.isfinite(value):
         return "—"
-    return f"{value:.6f}" if name in robot.mechanism.angles else f"{value:.4f}"
+    return f"{robot.display_value(name, value):.{_digits(robot, name)}f}"
 
 
 def fmt_change(robot: Robot, name: str, value: float) -> str:
-    if name in robot.mechanism.angles:
-        return f"{value:+.6f}"
-    return f"{value:+.4f}"
+    """A difference of two values of ``name``, as fmt() shows them, with its sign."""
+    return f"{robot.display_value(name, value):+.{_digits(robot, name)}f}"
+
+
+def fmt_spread(robot: Robot, name: str, value: float, digits: int = 2) -> str:
+    """A standard error (or any spread) of ``name`` in its display unit."""
+    return f"{robot.display_value(name, value):.{digits}g}"
+
+
+def _digits(robot: Robot, name: str) -> int:
+    unit = robot.display_unit(name)
+    return 6 if unit == "rad" else 4
 
 
 def parameter_rows(robot: Robot, result: CalibrationResult,
@@ -28,14 +38,14 @@ def parameter_rows(robot: Robot, result: CalibrationResult,
     mech = robot.mechanism
     rows = []
     for i, name in enumerate(mech.params):
-        row = [name, mech.units[name], fmt(robot, name, result.initial[i]),
+        row = [name, robot.display_unit(name), fmt(robot, name, result.initial[i]),
                fmt(robot, name, result.values[i]),
                fmt_change(robot, name, result.values[i] - result.initial[i])]
         if std_errors is not None:
-            row.append(f"{std_errors.get(name, float('nan')):.2g}")
+            row.append(fmt_spread(robot, name, std_errors.get(name, float("nan"))))
         if robot.true is not None:
             row += [fmt(robot, name, robot.true[i]),
-                    f"{result.values[i] - robot.true[i]:+.2e}"]
+                    f"{robot.display_value(name, result.values[i] - robot.true[i]):+.2e}"]
         rows.append(row)
     return rows
 
@@ -96,7 +106,8 @@ def comparison_table(robot: Robot, reports: dict[str, dict]) -> tuple[list[str],
     regions = list(reports)
     first = reports[regions[0]]
     designs = list(first)
-    rows = [[n, mech.units[n]] + [f"{first[d].parameter_std[i]:.3g}" for d in designs]
+    rows = [[n, robot.display_unit(n)] + [fmt_spread(robot, n, first[d].parameter_std[i], 3)
+                                          for d in designs]
             for i, n in enumerate(mech.params)]
     unit = position_unit(robot)
     for label in regions:
@@ -145,11 +156,12 @@ def uncertainty_markdown(robot: Robot, result: CalibrationResult) -> str:
         header.append("contains true")
     rows = []
     for i, n in enumerate(mech.params):
-        row = [n, mech.units[n], fmt(robot, n, result.values[i])]
+        row = [n, robot.display_unit(n), fmt(robot, n, result.values[i])]
         if n in result.fixed:
             row += ["fixed", "—"]
         else:
-            row += [f"{se[i]:.2g}", f"[{fmt(robot, n, ci[i, 0])}, {fmt(robot, n, ci[i, 1])}]"]
+            row += [fmt_spread(robot, n, se[i]),
+                    f"[{fmt(robot, n, ci[i, 0])}, {fmt(robot, n, ci[i, 1])}]"]
         if robot.true is not None:
             row.append("—" if n in result.fixed else
                        ("yes" if ci[i, 0] <= robot.true[i] <= ci[i, 1] else "**no**"))
@@ -277,7 +289,13 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
     lines.append(markdown_table(parameter_header(robot, std_errors is not None),
                                 parameter_rows(robot, result, std_errors)))
     lines.append("")
-    lines.append("Lengths in mm, angles in radians. *change* = calibrated − nominal"
+    degrees = [n for n in mech.params if n in robot.degrees]
+    lines.append("Lengths in mm, angles in "
+                 + ("degrees, as the robot file writes them" if degrees and len(degrees) == len(
+                     [n for n in mech.params if n in mech.angles]) else
+                    f"radians ({', '.join(degrees)} in degrees, as the robot file writes "
+                    "them)" if degrees else "radians")
+                 + ". *change* = calibrated − nominal"
                  + ("; *error* = calibrated − true (known only for a virtual robot)."
                     if robot.true is not None else "."))
     if std_errors is not None:

@@ -2,7 +2,12 @@
 
 A virtual robot adds ``[true]`` (the hidden parameters that simulate the
 measurements) and ``[measurement]`` (``noise_std`` in mm).  Values may be
-numbers or short arithmetic strings using ``pi`` (``"pi/2 + 0.015"``).
+numbers or short arithmetic strings using ``pi`` (``"pi/2 + 0.015"``); an angle
+may be written in degrees (``"210 deg"``, ``"-8°"``), and then the reports show
+that quantity in degrees too (Robot.display_unit).  ``[workspace]`` may round
+two or three of its length coordinates off to a disc or ball about the centre
+of their bounds (``round = { coordinates = ["x", "y"], max_distance = 140.0 }``:
+the cylinder a delta printer prints in).
 """
 
 from __future__ import annotations
@@ -53,6 +58,12 @@ class Robot:
     reference_joints: npt.NDArray[np.float64] | None = None
     #: noise of the angular pose coordinates, rad (``[measurement] angle_noise_std``)
     angle_noise_std: float = 0.0
+    #: the quantities (parameters, joints, pose coordinates) whose values the robot
+    #: file writes in degrees: reports show them in degrees (display_unit)
+    degrees: frozenset[str] = frozenset()
+    #: ``[workspace] round``: (indices of the pose coordinates, max_distance); poses
+    #: are kept within that distance of the centre of those coordinates' bounds
+    workspace_round: tuple[tuple[int, ...], float] | None = None
 
     @property
     def is_virtual(self) -> bool:
@@ -80,8 +91,40 @@ class Robot:
         """The assembly mode as the generated forward_kinematics takes it."""
         return float(self.assembly[0]) if len(self.assembly) == 1 else self.assembly
 
+    def display_unit(self, name: str) -> str:
+        """The unit a report shows ``name`` in: the robot file's (degrees where it writes
+        that angle in degrees), else the mechanism's."""
+        return DEGREES if name in self.degrees else self.mechanism.units[name]
+
+    def display_value(self, name: str, value: float) -> float:
+        """``value`` (the mechanism's unit) in display_unit(name); also for differences
+        and standard errors, which scale alike."""
+        return math.degrees(value) if name in self.degrees else float(value)
+
+    def in_workspace(self, poses: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """Which poses lie in the [workspace]: within the bounds and the ``round``."""
+        x = np.asarray(poses, dtype=np.float64)
+        lo, hi = self.workspace[:, 0], self.workspace[:, 1]
+        tol = 1e-9 * (1.0 + np.abs(self.workspace).max())
+        ok = ((x >= lo - tol) & (x <= hi + tol)).all(axis=1)
+        return ok & self.within_round(x)
+
+    def within_round(self, poses: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """Which poses lie within the ``[workspace] round`` (all, without one)."""
+        x = np.asarray(poses, dtype=np.float64)
+        if self.workspace_round is None:
+            return np.ones(len(x), dtype=bool)
+        cols, reach = self.workspace_round
+        centre = self.workspace[list(cols)].mean(axis=1)
+        d = np.linalg.norm(x[:, list(cols)] - centre, axis=1)
+        return d <= reach * (1 + 1e-12)
+
 
 # --- Safe numbers ---------------------------------------------------------------
+
+#: The unit an angle may be written in besides the mechanism's radians.
+DEGREES = "deg"
+_DEGREE_SUFFIXES = ("deg", "°")
 
 _BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
            ast.Div: operator.truediv}
@@ -89,21 +132,40 @@ _UNARY = {ast.UAdd: operator.pos, ast.USub: operator.neg}
 
 
 def parse_number(value: Any, where: str) -> float:
-    """A float from a TOML number or an arithmetic string with ``pi`` (never eval'd)."""
+    """A float from a TOML number or an arithmetic string with ``pi`` (never eval'd);
+    a string ending in ``deg`` or ``°`` is in degrees and gives radians."""
+    return parse_quantity(value, where)[0]
+
+
+def in_degrees(value: Any) -> bool:
+    """Whether a robot-file value is written in degrees (``"210 deg"``, ``"-8°"``)."""
+    return isinstance(value, str) and value.strip().endswith(_DEGREE_SUFFIXES)
+
+
+def parse_quantity(value: Any, where: str) -> tuple[float, bool]:
+    """(the value, whether it was written in degrees): see parse_number."""
     if isinstance(value, bool):
         raise InputError(f"{where}: expected a number, got {value!r}")
+    degrees = in_degrees(value)
     if isinstance(value, int | float):
         number = float(value)
     elif isinstance(value, str):
+        text = value.strip()
+        for suffix in _DEGREE_SUFFIXES if degrees else ():
+            if text.endswith(suffix):
+                text = text[:-len(suffix)]
+                break
         try:
-            number = _arith(ast.parse(value, mode="eval").body)
+            number = _arith(ast.parse(text.strip(), mode="eval").body)
         except (SyntaxError, ValueError, ZeroDivisionError) as exc:
             raise InputError(f"{where}: cannot read {value!r} as a number ({exc})") from None
+        if degrees:
+            number = math.radians(number)
     else:
         raise InputError(f"{where}: expected a number, got {value!r}")
     if not math.isfinite(number):
         raise InputError(f"{where}: {value!r} is not finite")
-    return number
+    return number, degrees
 
 
 def _arith(node: ast.AST) -> float:
@@ -178,6 +240,17 @@ def parse_robot(text: str, source: str) -> Robot:
         raise InputError(f"{source}: unknown mechanism {name!r}; available: "
                          f"{', '.join(available())}")
     mech = mechanism(name)
+    degrees: set[str] = set()
+
+    def number(value: Any, n: str, where: str) -> float:
+        """A value of the quantity ``n`` (in degrees only if ``n`` is an angle)."""
+        v, deg = parse_quantity(value, where)
+        if deg:
+            if n not in mech.angles:
+                raise InputError(f"{where}: {value!r} is in degrees, but {n} is a "
+                                 f"{mech.units[n]} quantity, not an angle")
+            degrees.add(n)
+        return v
 
     def table(key: str, required: bool = True) -> dict[str, Any] | None:
         value = data.get(key)
@@ -189,11 +262,12 @@ def parse_robot(text: str, source: str) -> Robot:
             raise InputError(f"{source}: [{key}] must be a table")
         return value
 
-    def by_names(key: str, names: tuple[str, ...], kind: str) -> dict[str, Any]:
+    def by_names(key: str, names: tuple[str, ...], kind: str,
+                 other: tuple[str, ...] = ()) -> dict[str, Any]:
         values = table(key)
         assert values is not None
         for n in values:
-            if n not in names:
+            if n not in names and n not in other:
                 raise InputError(f"{source}: [{key}] names {kind} {n!r}, which mechanism "
                                  f"{mech.name} does not have ({kind}s: {', '.join(names)})")
         for n in names:
@@ -203,22 +277,24 @@ def parse_robot(text: str, source: str) -> Robot:
 
     def vector(key: str) -> npt.NDArray[np.float64]:
         values = by_names(key, mech.params, "parameter")
-        out = np.array([parse_number(values[n], f"{source}: [{key}] {n}") for n in mech.params])
+        out = np.array([number(values[n], n, f"{source}: [{key}] {n}")
+                        for n in mech.params])
         for n in mech.positive:
             if not out[mech.params.index(n)] > 0:
                 raise InputError(f"{source}: [{key}] {n} = {out[mech.params.index(n)]:g}: "
                                  f"{mech.descriptions[n]} must be positive")
         return out
 
-    def intervals(key: str, names: tuple[str, ...], kind: str) -> npt.NDArray[np.float64]:
-        values = by_names(key, names, kind)
+    def intervals(key: str, names: tuple[str, ...], kind: str,
+                  extra: tuple[str, ...] = ()) -> npt.NDArray[np.float64]:
+        values = by_names(key, names, kind, extra)
         out = np.empty((len(names), 2))
         for i, n in enumerate(names):
             pair = values[n]
             if not isinstance(pair, list) or len(pair) != 2:
                 raise InputError(f"{source}: [{key}] {n} must be [lo, hi]")
-            lo = parse_number(pair[0], f"{source}: [{key}] {n} lo")
-            hi = parse_number(pair[1], f"{source}: [{key}] {n} hi")
+            lo = number(pair[0], n, f"{source}: [{key}] {n} lo")
+            hi = number(pair[1], n, f"{source}: [{key}] {n} hi")
             if lo > hi:
                 raise InputError(f"{source}: [{key}] {n} has lo {lo:g} > hi {hi:g}")
             out[i] = lo, hi
@@ -227,7 +303,9 @@ def parse_robot(text: str, source: str) -> Robot:
     nominal = vector("nominal")
     true = vector("true") if "true" in data else None
     limits = intervals("joint_limits", mech.joints, "joint")
-    workspace = intervals("workspace", mech.pose, "pose coordinate")
+    workspace = intervals("workspace", mech.pose, "pose coordinate", extra=("round",))
+    workspace_round = _round(data["workspace"].get("round"), mech, workspace,
+                             f"{source}: [workspace] round")
 
     modes = table("modes")
     assert modes is not None
@@ -269,7 +347,7 @@ def parse_robot(text: str, source: str) -> Robot:
         missing = [n for n in names if n not in value]
         if missing:
             raise InputError(f"{source}: [modes] {key} is missing {', '.join(missing)}")
-        return np.array([parse_number(value[n], f"{source}: [modes] {key} {n}")
+        return np.array([number(value[n], n, f"{source}: [modes] {key} {n}")
                          for n in names])
 
     for key in modes:
@@ -312,7 +390,33 @@ def parse_robot(text: str, source: str) -> Robot:
                     v, f"{source}: [measurement] joint_noise_std {key}")
     label = data.get("name", Path(source).stem if not source.startswith("<") else name)
     return Robot(mech, source, str(label), nominal, limits, working, assembly, workspace,
-                 true, noise, joint_noise, data, reference_pose, reference_joints, angle_noise)
+                 true, noise, joint_noise, data, reference_pose, reference_joints, angle_noise,
+                 frozenset(degrees), workspace_round)
+
+
+def _round(value: Any, mech: Mechanism, workspace: npt.NDArray[np.float64], where: str,
+           ) -> tuple[tuple[int, ...], float] | None:
+    """``[workspace] round = { coordinates = [...], max_distance = R }``, checked."""
+    if value is None:
+        return None
+    example = 'round = { coordinates = ["x", "y"], max_distance = 140.0 }'
+    if not isinstance(value, dict) or set(value) != {"coordinates", "max_distance"}:
+        raise InputError(f"{where} must be a table such as {example} (with the mechanism's "
+                         "pose coordinates)")
+    names = value["coordinates"]
+    lengths = [n for n in mech.pose if n not in mech.angles]
+    if not (isinstance(names, list) and 2 <= len(names) <= 3
+            and all(isinstance(n, str) for n in names) and len(set(names)) == len(names)):
+        raise InputError(f"{where}: coordinates must name two or three pose coordinates "
+                         f"({', '.join(lengths)})")
+    for n in names:
+        if n not in lengths:
+            raise InputError(f"{where}: {n!r} is not a length pose coordinate of "
+                             f"{mech.name} ({', '.join(lengths)})")
+    reach = parse_number(value["max_distance"], f"{where} max_distance")
+    if not reach > 0:
+        raise InputError(f"{where}: max_distance must be positive, got {reach:g}")
+    return tuple(mech.pose.index(n) for n in names), reach
 
 
 # --- Writing a calibrated robot ---------------------------------------------------
@@ -351,8 +455,12 @@ def calibrated_robot_toml(robot: Robot, result: CalibrationResult) -> str:
     se = result.std_errors
     lines += ["", "[nominal]"]
     for name, v, s in zip(mech.params, result.values, se, strict=True):
-        note = "held fixed" if name in result.fixed else f"± {s:.3g} {mech.units[name]}"
-        lines.append(f"{name} = {float(v)!r}  # {note}")
+        unit = robot.display_unit(name)
+        note = "held fixed" if name in result.fixed else \
+            f"± {robot.display_value(name, s):.3g} {unit}"
+        value = robot.display_value(name, v)
+        text = _toml_value(f"{value!r} {DEGREES}") if name in robot.degrees else repr(value)
+        lines.append(f"{name} = {text}  # {note}")
     for key, value in data.items():
         if key == "nominal" or not isinstance(value, dict):
             continue

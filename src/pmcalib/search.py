@@ -81,7 +81,8 @@ def local(problem: Problem, formulation: str, d0: Array, stopping: Stopping,
     if fit.failure is not None:
         return Attempt(fit, fit.failure)
     q, x = problem.data(subset)
-    values, notes = canonical(problem.mech, fit.values, q, x, problem.free)
+    values, notes = canonical(problem.mech, fit.values, q, x, problem.free,
+                              problem.initial)
     if notes:
         flipped = any("positive" in n for n in notes)
         if flipped:  # the Jacobian changed sign in places: refine from the canonical form

@@ -1,4 +1,10 @@
-"""Choosing calibration poses: the seed's workspace grid and analytic inverse kinematics."""
+"""Choosing calibration poses: the seed's workspace grid and analytic inverse kinematics.
+
+Up to GRID_DIMENSIONS pose coordinates the workspace is sampled by the seed's
+grid; beyond (a hexapod's six), where any grid is either too coarse (two values
+per axis are already 64 poses) or too fine, by a quasi-random (Halton) sequence,
+which spreads any number of points evenly over the workspace.
+"""
 
 from __future__ import annotations
 
@@ -38,7 +44,46 @@ def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float
         axes.append(lo + o + h * np.arange(max(n, 0)))
     # the Cartesian product, the first coordinate varying slowest
     mesh = np.meshgrid(*axes, indexing="ij")
-    return np.stack([m.reshape(-1) for m in mesh], axis=1).astype(np.float64)
+    points = np.stack([m.reshape(-1) for m in mesh], axis=1).astype(np.float64)
+    return points if robot.workspace_round is None else points[robot.within_round(points)]
+
+
+#: Most pose coordinates the seed's grid is used for; a workspace of more is sampled by
+#: a quasi-random sequence (quasi_random).
+GRID_DIMENSIONS = 3
+_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53)
+
+
+def halton(start: int, count: int, dims: int) -> npt.NDArray[np.float64]:
+    """Points ``start`` … ``start + count − 1`` of the Halton sequence in [0, 1)^dims:
+    coordinate j of point k is the radical inverse of k in the j-th prime base (the
+    digits of k mirrored about the radix point), so every prefix of the sequence is
+    spread evenly (low discrepancy) and any later block fills the gaps of the earlier."""
+    if dims > len(_PRIMES):
+        raise InputError(f"quasi-random sampling supports at most {len(_PRIMES)} pose "
+                         f"coordinates, not {dims}")
+    k = np.arange(start, start + count, dtype=np.int64)
+    out = np.zeros((count, dims))
+    for j, base in enumerate(_PRIMES[:dims]):
+        rest, scale = k.copy(), 1.0 / base
+        while rest.any():
+            out[:, j] += (rest % base) * scale
+            rest //= base
+            scale /= base
+    return out
+
+
+def quasi_random(robot: Robot, start: int, count: int) -> npt.NDArray[np.float64]:
+    """The poses of Halton points ``start`` … ``start + count − 1`` scaled to the
+    [workspace] bounds and kept within its ``round`` (so fewer may come back)."""
+    lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
+    points = lo + halton(start, count, len(lo)) * (hi - lo)
+    return points if robot.workspace_round is None else points[robot.within_round(points)]
+
+
+def gridded(robot: Robot) -> bool:
+    """Whether the seed's grid samples this robot's workspace (else quasi_random)."""
+    return len(robot.mechanism.pose) <= GRID_DIMENSIONS
 
 
 def within_limits(robot: Robot, joints: npt.ArrayLike) -> npt.NDArray[np.bool_]:
@@ -149,15 +194,18 @@ MAX_PROBE = 200_000
 
 @dataclass(frozen=True)
 class Selection:
-    """Usable calibration poses from a workspace grid."""
+    """Usable calibration poses from a workspace grid (``step``), or from the first
+    ``grid_size`` points of the quasi-random sequence (step None; ``sequence_end``: the
+    index of the next point of the sequence, where validation poses start)."""
 
-    step: float
+    step: float | None
     poses: npt.NDArray[np.float64]
     joints: npt.NDArray[np.float64]
     margin: npt.NDArray[np.float64]
     grid_size: int
     budget: int | None
     min_margin: float
+    sequence_end: int | None = None
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -227,6 +275,9 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
     of lattice_rule() on the lattice_unit() lattice: the number of usable poses
     is the largest not over ``budget``; the search starts from a probe grid,
     bracketing the step the count predicts (it falls roughly as step^-dims).
+    A workspace of more than GRID_DIMENSIONS coordinates without a ``step``
+    takes the first ``budget`` usable points of the quasi-random sequence
+    instead (select_quasi_random).
     """
     if step is None and budget is None:
         raise InputError("give a point budget or a grid step")
@@ -243,6 +294,8 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
 
     if step is not None:
         return at(float(step))
+    if not gridded(robot):
+        return select_quasi_random(robot, budget, min_margin)
     extent = float(np.max(robot.workspace[:, 1] - robot.workspace[:, 0]))
     dims = len(robot.mechanism.pose)
     lattice = lattice_unit(robot)
@@ -277,3 +330,52 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
                          "workspace bounds, joint limits and modes")
     guess = max(1, round(k * (len(probe) / budget) ** (1.0 / dims)))
     return on(lattice_rule(count, budget, max(1, guess // 2), guess * 2))
+
+
+#: The quasi-random sequence starts here (point 0 is the workspace's corner).
+SEQUENCE_START = 1
+#: select_quasi_random gives up after this many sequence points per pose wanted.
+SEQUENCE_TRIES = 100
+
+
+def usable_sequence(robot: Robot, start: int, wanted: int,
+                    min_margin: float = DEFAULT_MARGIN, params: npt.ArrayLike | None = None,
+                    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64],
+                               npt.NDArray[np.float64], int]:
+    """(poses, joints, margin, end): the first ``wanted`` usable points of the quasi-random
+    sequence from ``start`` (fewer if SEQUENCE_TRIES·wanted points give no more), and
+    the index of the sequence point after the last one taken."""
+    lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
+    xs, qs, ms = [], [], []
+    have, end, limit = 0, start, start + SEQUENCE_TRIES * max(wanted, 1)
+    while have < wanted and end < limit:
+        count = max(16, int(1.25 * (wanted - have)) + 8)
+        index = np.arange(end, end + count)
+        x = lo + halton(end, count, len(lo)) * (hi - lo)
+        inside = robot.within_round(x)
+        x, index = x[inside], index[inside]
+        q, ok = reachable(robot, x, params)
+        good = np.flatnonzero(ok)
+        margin = singularity_margin(robot, q[good], x[good], params)
+        good, margin = good[margin > min_margin], margin[margin > min_margin]
+        good, margin = good[: wanted - have], margin[: wanted - have]
+        xs.append(x[good])
+        qs.append(q[good])
+        ms.append(margin)
+        have += len(good)
+        end = int(index[good[-1]]) + 1 if have >= wanted else end + count
+    return np.concatenate(xs), np.concatenate(qs), np.concatenate(ms), end
+
+
+def select_quasi_random(robot: Robot, budget: int | None,
+                        min_margin: float = DEFAULT_MARGIN) -> Selection:
+    """The first ``budget`` usable points of the quasi-random sequence over the
+    workspace (reachable within the joint limits, FK gives them back, singularity
+    margin over ``min_margin``): the uniform selection where a grid cannot be."""
+    if budget is None:
+        raise InputError("a quasi-random selection needs a point budget")
+    x, q, m, end = usable_sequence(robot, SEQUENCE_START, budget, min_margin)
+    if len(x) == 0:
+        raise InputError(f"{robot.source}: no usable pose in the [workspace]: check the "
+                         "workspace bounds, joint limits and modes")
+    return Selection(None, x, q, m, end - SEQUENCE_START, budget, min_margin, end)

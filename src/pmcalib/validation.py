@@ -20,7 +20,7 @@ import numpy.typing as npt
 from pmcalib.errors import InputError
 from pmcalib.kinematics import forward_kinematics, inverse_kinematics
 from pmcalib.robot import Robot
-from pmcalib.selection import grid, usable
+from pmcalib.selection import Selection, grid, usable, usable_sequence
 
 
 @dataclass(frozen=True)
@@ -74,8 +74,17 @@ def _length_columns(robot: Robot) -> npt.NDArray[np.bool_]:
     return mech.length_mask(mech.pose)
 
 
-def validation_poses(robot: Robot, step: float) -> npt.NDArray[np.float64]:
-    """Usable poses of the grid offset by half a step (none of them a calibration pose)."""
+def validation_poses(robot: Robot, selection: float | Selection) -> npt.NDArray[np.float64]:
+    """Usable poses none of which is a calibration pose: those of the grid offset by
+    half a step (``selection``: the grid step, or a Selection from a grid), or, for a
+    quasi-random Selection, the next 2·len(selection) usable points of the sequence."""
+    if isinstance(selection, Selection) and selection.step is None:
+        start = selection.sequence_end or 0
+        x, _, _, _ = usable_sequence(robot, start, 2 * len(selection), selection.min_margin)
+        if len(x) == 0:
+            raise InputError("no usable validation pose in the quasi-random sequence")
+        return x
+    step = selection.step if isinstance(selection, Selection) else float(selection)
     x, _, _ = usable(robot, grid(robot, step, offset=step / 2))
     if len(x) == 0:
         raise InputError("no usable validation pose on the half-step offset grid")

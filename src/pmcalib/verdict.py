@@ -4,10 +4,10 @@
 (a link length that appears squared, or a crank length whose sign a half turn
 of its angle undoes).  A positive parameter that came out negative is made
 positive, alone or with one angle parameter shifted by π, and angle parameters
-are wrapped to (−π, π] — each change only if the loop-closure residuals stay
-the same to rounding (checked numerically, on the data: nothing here knows a
-mechanism).  A positive parameter still ≤ 0 after that breaks a declared
-constraint: the fit is not a success.
+are wrapped to within π of their initial values ((−π, π] about 0) — each change
+only if the loop-closure residuals stay the same to rounding (checked
+numerically, on the data: nothing here knows a mechanism).  A positive parameter
+still ≤ 0 after that breaks a declared constraint: the fit is not a success.
 
 *Fit quality.*  With k residuals per pose, N poses and P free parameters, a fit
 whose noise is as stated has a variance factor F = σ̂²/σ² ≈ χ²_ν/ν (ν = Nk − P;
@@ -165,17 +165,22 @@ def _kinds(mech: Mechanism) -> tuple[tuple[int, ...], tuple[int, ...]]:
 
 
 def canonical(mech: Mechanism, d: Array, q: Array, x: Array,
-              free: npt.NDArray[np.bool_]) -> tuple[Array, list[str]]:
+              free: npt.NDArray[np.bool_], centre: Array | None = None,
+              ) -> tuple[Array, list[str]]:
     """(d', what changed): positive parameters made positive and angles wrapped where
-    the residuals cannot tell the difference (free parameters only)."""
+    the residuals cannot tell the difference (free parameters only).
+
+    An angle is wrapped to within π of its value in ``centre`` (the initial values:
+    a tower at 210° stays there), to (−π, π] without one."""
     pos, ang = _kinds(mech)
     v = d.tolist()  # a few numbers: plain Python is quicker than array reductions
-    if all(v[i] >= 0 for i in pos) and all(-np.pi < v[a] <= np.pi for a in ang):
+    c = [0.0] * len(v) if centre is None else np.asarray(centre, dtype=float).tolist()
+    if all(v[i] >= 0 for i in pos) and all(c[a] - np.pi < v[a] <= c[a] + np.pi for a in ang):
         return d, []  # already canonical: the usual case
     names = mech.params
     angles = [i for i in ang if free[i]]
     negative = [i for i in pos if free[i] and v[i] < 0]
-    outside = [a for a in angles if not -np.pi < d[a] <= np.pi]
+    outside = [a for a in angles if not c[a] - np.pi < d[a] <= c[a] + np.pi]
     if not negative and not outside:
         return d, []
     rows = np.unique(np.linspace(0, len(q) - 1, min(len(q), CHECK_POSES)).astype(int))
@@ -203,13 +208,14 @@ def canonical(mech: Mechanism, d: Array, q: Array, x: Array,
                     + " (the residuals cannot tell the two apart)")
                 break
     for a in angles:
-        w = np.pi - np.mod(np.pi - out[a], 2.0 * np.pi)
-        if not -np.pi < out[a] <= np.pi:
+        w = c[a] + np.pi - np.mod(c[a] + np.pi - out[a], 2.0 * np.pi)
+        if not c[a] - np.pi < out[a] <= c[a] + np.pi:
             new = out.copy()
             new[a] = w
             if invisible(new):
                 out = new
-                notes.append(f"{names[a]} wrapped to (−π, π]")
+                notes.append(f"{names[a]} wrapped to (−π, π]" if c[a] == 0 else
+                             f"{names[a]} wrapped to within π of its initial value")
     return out, notes
 
 
