@@ -307,10 +307,16 @@ def _with_fix_hint(exc: RankDeficientError) -> RankDeficientError:
     combo = exc.combination
     if not combo:
         return exc
-    first = next(iter(combo))
-    hint = (f"; to calibrate the rest, hold {first} at its initial value with --fix {first} "
-            f"(Estimator(fix=[{first!r}]) in Python)")
-    return RankDeficientError(f"{exc}{hint}", combo)
+    firsts = list(dict.fromkeys(next(iter(c)) for c in exc.combinations or [combo]))
+    names = ",".join(firsts)
+    what = (f"{firsts[0]} at its initial value" if len(firsts) == 1 else
+            f"{' and '.join(firsts) if len(firsts) < 4 else 'one of each'} at their initial "
+            "values")
+    hint = (f"; to calibrate the rest, hold {what} with --fix {names} (Estimator(fix=[...]) "
+            "in Python)" if len(firsts) > 1 else
+            f"; to calibrate the rest, hold {what} with --fix {names} "
+            f"(Estimator(fix={firsts!r}) in Python)")
+    return RankDeficientError(f"{exc}{hint}", combo, exc.combinations)
 
 
 def _result(problem: Problem, d0: Array, attempt: Attempt, notes: list[str],

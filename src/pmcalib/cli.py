@@ -119,6 +119,10 @@ def cmd_select(args: argparse.Namespace) -> int:
                          min_margin=args.margin)
     io.atomic_write(args.out, points_csv(robot, sel.joints, sel.poses,
                                          uniform_description(sel)))
+    if sel.step is None:
+        print(f"{len(sel)} calibration poses: the first usable points of a quasi-random "
+              f"sequence over the workspace ({sel.grid_size} points) -> {args.out}")
+        return 0
     how = "given" if args.step else f"largest count not over the budget {args.budget}"
     print(f"{len(sel)} calibration poses at grid step {sel.step:g} mm ({how}; "
           f"{sel.grid_size} grid poses) -> {args.out}")

@@ -32,11 +32,14 @@ class DivergedError(CalibrationError):
 class RankDeficientError(CalibrationError):
     """The identification Jacobian is rank deficient: the data cannot tell some
     parameters apart.  ``combination`` maps parameter names to the weights of a
-    direction in parameter space that leaves the residuals unchanged."""
+    direction in parameter space that leaves the residuals unchanged; ``combinations``
+    lists every such direction (a sparse basis of them) when there are several."""
 
-    def __init__(self, message: str, combination: dict[str, float] | None = None) -> None:
+    def __init__(self, message: str, combination: dict[str, float] | None = None,
+                 combinations: list[dict[str, float]] | None = None) -> None:
         super().__init__(message)
         self.combination = combination or {}
+        self.combinations = combinations or ([self.combination] if combination else [])
 
 
 class SingularPoseError(InputError):

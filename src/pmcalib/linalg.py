@@ -73,12 +73,63 @@ def rank_deficiency_message(names: Sequence[str], combo: dict[str, float]) -> st
         (name,) = combo
         return (f"the data do not determine parameter {name}: the residuals do not change "
                 f"with it; hold it fixed or add poses that move it")
-    sign = 1.0 if next(iter(combo.values())) > 0 else -1.0
-    terms = " ".join(f"{'+' if sign * w > 0 else '-'} {abs(w):.3g}·{n}"
-                     for n, w in combo.items())
     return (f"the data cannot tell apart {', '.join(combo)}: changing them together along "
-            f"({terms.lstrip('+ ')}) leaves every residual the same; fix one of them at its "
+            f"({_terms(combo)}) leaves every residual the same; fix one of them at its "
             f"nominal value or add poses that separate them")
+
+
+def null_directions(vt: npt.NDArray[np.float64], count: int) -> npt.NDArray[np.float64]:
+    """A sparse basis of the span of the last ``count`` rows of ``vt`` (null directions
+    in scaled coordinates): Gauss–Jordan with complete pivoting, so that each direction
+    has one parameter of its own (1, and 0 in the others) and as few others as the span
+    allows, e.g. one per leg instead of mixtures of all legs."""
+    a = np.array(vt[-count:], dtype=np.float64)
+    pivots: list[int] = []
+    for r in range(len(a)):
+        sub = np.abs(a[r:])
+        sub[:, pivots] = -1.0
+        i, j = np.unravel_index(int(np.argmax(sub)), sub.shape)
+        a[[r, r + i]] = a[[r + i, r]]
+        a[r] /= a[r, j]
+        for k in range(len(a)):
+            if k != r:
+                a[k] -= a[k, j] * a[r]
+        pivots.append(int(j))
+    a[np.abs(a) < 1e-12] = 0.0
+    return a
+
+
+#: Combinations a rank-deficiency message names one by one.
+NAMED_COMBINATIONS = 8
+
+
+def rank_deficient(names: Sequence[str], s: npt.NDArray[np.float64],
+                   vt: npt.NDArray[np.float64], scale: npt.NDArray[np.float64],
+                   rank_tolerance: float = RANK_TOLERANCE) -> RankDeficientError:
+    """The error for a J whose scaled singular values ``s`` (descending) fall below
+    ``rank_tolerance``·s[0]: every null direction, sparse (null_directions), named."""
+    count = max(1, int(np.sum(s <= rank_tolerance * s[0])))
+    cond = f"(scaled condition number {s[0] / max(s[-1], np.finfo(float).tiny):.2g})"
+    if count == 1:
+        combo = describe_combination(names, vt[-1], scale)
+        return RankDeficientError(f"{rank_deficiency_message(names, combo)} {cond}", combo)
+    order = {n: i for i, n in enumerate(names)}
+    combos = sorted(({n: w for n, w in sorted(c.items(), key=lambda item: order[item[0]])}
+                     for c in (describe_combination(names, v, scale)
+                               for v in null_directions(vt, count))),
+                    key=lambda c: order[next(iter(c))])
+    shown = "; ".join(_terms(c) for c in combos[:NAMED_COMBINATIONS])
+    more = f"; and {count - NAMED_COMBINATIONS} more" if count > NAMED_COMBINATIONS else ""
+    return RankDeficientError(
+        f"the data cannot tell apart {count} combinations of the parameters: changing "
+        f"them along any of ({shown}{more}) leaves every residual the same; add poses "
+        f"that separate them, or fix one parameter of each {cond}", combos[0], combos)
+
+
+def _terms(combo: dict[str, float]) -> str:
+    sign = 1.0 if next(iter(combo.values())) > 0 else -1.0
+    return " ".join(f"{'+' if sign * w > 0 else '-'} {abs(w):.3g}·{n}"
+                    for n, w in combo.items()).lstrip("+ ")
 
 
 def least_squares_step(
@@ -95,12 +146,7 @@ def least_squares_step(
         raise RankDeficientError(rank_deficiency_message(names, combo), combo)
     u, s, vt = np.linalg.svd(jac / scale, full_matrices=False)
     if s[-1] <= rank_tolerance * s[0]:
-        combo = describe_combination(names, vt[-1], scale)
-        raise RankDeficientError(
-            f"{rank_deficiency_message(names, combo)} (scaled condition number "
-            f"{s[0] / max(s[-1], np.finfo(float).tiny):.2g})",
-            combo,
-        )
+        raise rank_deficient(names, s, vt, scale, rank_tolerance)
     delta = -(vt.T @ ((u.T @ residual) / s)) / scale
     return Step(delta, scale, s, vt)
 

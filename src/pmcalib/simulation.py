@@ -69,16 +69,26 @@ def simulate(
         bad = int(np.flatnonzero(~np.isfinite(q).all(axis=1))[0])
         raise InputError(f"joints row {bad} is not finite")
     generator = rng if rng is not None else np.random.default_rng(seed)
-    sigma = robot.pose_noise_std(noise_std)
     x = forward_kinematics(robot, robot.true, q)
     reachable = np.isfinite(x).all(axis=1)
     rows = np.flatnonzero(reachable)
     dropped = np.flatnonzero(~reachable)
-    x = x[rows]
-    q_meas = q[rows].copy()
+    clean = Measurements(q[rows].copy(), x[rows], rows, dropped)
+    return add_noise(robot, clean, noise_std=noise_std, joint_noise_std=joint_noise_std,
+                     rng=generator)
+
+
+def add_noise(robot: Robot, clean: Measurements, *, noise_std: float | None = None,
+              joint_noise_std: npt.ArrayLike | None = None,
+              rng: np.random.Generator) -> Measurements:
+    """``clean`` measurements (noise-free: simulate(..., noise_std=0)) with noise added
+    as simulate() adds it, from ``rng`` in the same order: a Monte Carlo study measures
+    the same poses many times without solving the kinematics again."""
+    sigma = robot.pose_noise_std(noise_std)
+    x, q_meas = clean.poses, clean.joints.copy()
     if np.any(sigma > 0):
-        x = x + generator.normal(0.0, 1.0, size=x.shape) * sigma
+        x = x + rng.normal(0.0, 1.0, size=x.shape) * sigma
     jn = robot.joint_noise_std if joint_noise_std is None else np.asarray(joint_noise_std, float)
     if jn is not None and np.any(jn > 0):
-        q_meas = q_meas + generator.normal(0.0, 1.0, size=q_meas.shape) * jn
-    return Measurements(q_meas, x, rows, dropped)
+        q_meas = q_meas + rng.normal(0.0, 1.0, size=q_meas.shape) * jn
+    return Measurements(q_meas, x, clean.rows, clean.dropped)

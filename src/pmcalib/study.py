@@ -25,7 +25,7 @@ from pmcalib.losses import LOSSES
 from pmcalib.options import DEFAULT_FORMULATION, FORMULATIONS, Estimator, Noise
 from pmcalib.robot import Robot, default_robot, default_robot_name, load_robot
 from pmcalib.selection import DEFAULT_BUDGET, select_uniform
-from pmcalib.simulation import simulate
+from pmcalib.simulation import add_noise, simulate
 from pmcalib.stats import Z95, cramer_rao
 
 Array = npt.NDArray[np.float64]
@@ -91,9 +91,12 @@ class StudyResult:
         head = (f"{'parameter':<10} {'unit':<4} {'bias':>11} {'RMSE':>11} {'CRB std':>11} "
                 f"{'ratio':>6} {'cover95':>7}")
         lines = [head, "-" * len(head)]
+        r = self.robot  # in the units its robot file uses (degrees where it writes them)
         for i, n in enumerate(mech.params):
-            lines.append(f"{n:<10} {mech.units[n]:<4} {self.bias[i]:>+11.3e} "
-                         f"{self.rmse[i]:>11.3e} {self.crb_std[i]:>11.3e} "
+            lines.append(f"{n:<10} {r.display_unit(n):<4} "
+                         f"{r.display_value(n, self.bias[i]):>+11.3e} "
+                         f"{r.display_value(n, self.rmse[i]):>11.3e} "
+                         f"{r.display_value(n, self.crb_std[i]):>11.3e} "
                          f"{self.ratio[i]:>6.3f} {self.coverage[i]:>7.1%}")
         lines.append(f"mean ratio {np.mean(self.ratio):.3f}, max {np.max(self.ratio):.3f}; "
                      f"coverage {np.min(self.coverage):.1%}–{np.max(self.coverage):.1%}")
@@ -159,9 +162,9 @@ def run_study(
     estimates, errors_reported = [], []
     failed = 0
     for t in range(trials):
-        meas = simulate(robot, q_true, noise_std=sigma,
-                        joint_noise_std=np.zeros(len(mech.joints)) if sq is None else sq,
-                        rng=rng)
+        meas = add_noise(robot, clean, noise_std=sigma,
+                         joint_noise_std=np.zeros(len(mech.joints)) if sq is None else sq,
+                         rng=rng)
         try:
             result = calibrate(robot, robot.nominal, meas.joints, meas.poses,
                                estimator=Estimator(formulation, loss),
