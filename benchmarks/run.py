@@ -22,6 +22,10 @@ in the test suite.
    a child process, beside the uniform select; and its exchange (design.d_optimal)
    beside the plain exchange that evaluates every candidate's gain at every step
    (pmcalib's algorithm before issue 11, kept here as the reference): the same poses.
+6. Section 1 on the built-in hexapod (42 parameters, 250 poses, its own noise of
+   0.01 mm and 2·10⁻⁵ rad; the default call is given the robot, whose stated noise
+   weighs millimetres against radians), and `python -m derive` for all mechanisms
+   under 30 s (issue 13).
 
     python benchmarks/run.py            # everything (a few minutes)
     python benchmarks/run.py --quick    # fewer repeats, N up to 10⁵
@@ -129,36 +133,44 @@ def blas_core() -> str:
 # --- 1. the default robot -------------------------------------------------------------
 
 
-def default_problem():
-    """The default robot's calibration poses as `pmcalib select` picks them (budget
-    250, default singularity margin), measured with σ = 0.05 mm, seed 0."""
+def default_problem(name: str | None = None):
+    """A built-in robot's calibration poses as `pmcalib select` picks them (budget
+    250, default singularity margin), measured with its own noise (the default robot:
+    σ = 0.05 mm), seed 0."""
     import pmcalib
     from pmcalib.selection import select_uniform
 
-    robot = pmcalib.default_robot()
+    robot = pmcalib.default_robot() if name is None else pmcalib.load_robot(name)
     sel = select_uniform(robot)
-    meas = pmcalib.simulate(robot, sel.joints, noise_std=0.05, seed=0)
+    meas = pmcalib.simulate(robot, sel.joints, seed=0)
     return robot, meas
 
 
-def bench_default(repeats: int) -> None:
+def bench_default(repeats: int, name: str | None = None, section: str = "1") -> None:
+    """Section 1 (the default robot; ``name``: another built-in robot, as section
+    ``section``): the default call against scipy's Levenberg-Marquardt."""
     import scipy.optimize
 
     import pmcalib
     from pmcalib.options import STEP_TOLERANCE
 
-    robot, meas = default_problem()
+    robot, meas = default_problem(name)
     mech = robot.mechanism
     gen = mech
     p0, q, x = robot.nominal, meas.joints, meas.poses
     n = f"{len(q)} poses"
     implicit = pmcalib.Estimator("implicit")
+    # what a user types; a pose with angles is calibrated with its robot, whose stated
+    # noise weighs millimetres against radians (a mechanism alone weighs them alike)
+    target_ = mech if not mech.angles or not set(mech.angles) & set(mech.pose) else robot
+    call = "pmcalib.calibrate(mech, nominal, q, x)" if target_ is mech else \
+        "pmcalib.calibrate(robot, nominal, q, x)"
 
-    def default():  # what a user types: weighted formulation, statistics on
-        return pmcalib.calibrate(mech, p0, q, x)
+    def default():  # weighted formulation, statistics on
+        return pmcalib.calibrate(target_, p0, q, x)
 
     def bare():  # the same without the covariance, outliers and identifiability
-        return pmcalib.calibrate(mech, p0, q, x, statistics=False)
+        return pmcalib.calibrate(target_, p0, q, x, statistics=False)
 
     def same_residuals():  # the seed's (implicit) residuals, the ones scipy is given
         return pmcalib.calibrate(mech, p0, q, x, estimator=implicit, statistics=False)
@@ -196,8 +208,10 @@ def bench_default(repeats: int) -> None:
     t_def, t_bare, t_imp, t_an, t_fd = (t[k] for k in ("default", "bare", "implicit", "an",
                                                        "fd"))
     sa, sf = scipy_analytic(), scipy_fd()
-    bench = "1. calibrate default robot"
-    row(bench, "pmcalib.calibrate(mech, nominal, q, x)", n, t_def, "1",
+    bench = f"{section}. calibrate {'default robot' if name is None else name}"
+    if name is not None:
+        bench += f" ({len(p0)} parameters)"
+    row(bench, call, n, t_def, "1",
         f"weighted, statistics; {res.iterations} iterations")
     row(bench, "  the same, statistics=False", n, t_bare, f"{t_bare[1] / t_def[1]:.2f}",
         "parameters and history only")
@@ -207,20 +221,22 @@ def bench_default(repeats: int) -> None:
         f"implicit residuals; {sa.nfev} f, {sa.njev} J evaluations")
     row(bench, "scipy least_squares lm, finite diff.", n, t_fd, f"{t_fd[1] / t_def[1]:.1f}",
         f"implicit residuals; {sf.nfev} f evaluations")
-    print(f"(1) {len(q)} poses; largest difference between the implicit solutions (pmcalib, "
-          f"scipy analytic, scipy finite differences): {agree:.2e} (mm or rad), "
+    print(f"({section}) {len(q)} poses; largest difference between the implicit solutions "
+          f"(pmcalib, scipy analytic, scipy finite differences): {agree:.2e} (mm or rad), "
           f"{relative:.1e} relative to 1 + |p|.  Scaled gradient ‖Jᵀf‖ at each: "
           f"{', '.join(f'{k} {gradient(v):.1e}' for k, v in values.items())}.  The default "
           f"(weighted) estimate differs from the implicit one by up to "
           f"{float(np.max(np.abs(res.values - imp.values))):.2g} (a different estimator)")
-    target("(1) the implicit solutions agree to 1e-8 (relative to 1 + |p|)", relative <= 1e-8,
-           f"{relative:.1e} ({agree:.1e} absolute)")
-    target("(1) default call ≥ 2× faster than scipy lm, analytic J", t_an[1] / t_def[1] >= 2,
+    target(f"({section}) the implicit solutions agree to 1e-8 (relative to 1 + |p|)",
+           relative <= 1e-8, f"{relative:.1e} ({agree:.1e} absolute)")
+    target(f"({section}) default call ≥ 2× faster than scipy lm, analytic J",
+           t_an[1] / t_def[1] >= 2,
            f"{t_an[1] / t_def[1]:.2f}× ({fmt(t_def[1])} against {fmt(t_an[1])})")
-    target("(1) default call ≥ 5× faster than scipy lm, finite differences",
+    target(f"({section}) default call ≥ 5× faster than scipy lm, finite differences",
            t_fd[1] / t_def[1] >= 5, f"{t_fd[1] / t_def[1]:.2f}×")
-    target("(1) statistics add ≤ 30% to the default call", t_def[1] <= 1.3 * t_bare[1],
-           f"+{t_def[1] / t_bare[1] - 1:.0%} ({fmt(t_bare[1])} -> {fmt(t_def[1])})")
+    if name is None:
+        target("(1) statistics add ≤ 30% to the default call", t_def[1] <= 1.3 * t_bare[1],
+               f"+{t_def[1] / t_bare[1] - 1:.0%} ({fmt(t_bare[1])} -> {fmt(t_def[1])})")
 
 
 # --- 2. evaluation at N = 1e5 ----------------------------------------------------------
@@ -410,6 +426,8 @@ def bench_startup(repeats: int) -> None:
     row("4. start-up", 'python -c "import scipy.optimize"', "", t_sc,
         f"{t_sc[1] / t_imp[1]:.2f}", "the peer")
     target("(4) make generate under 10 s", t_gen[1] < 10, fmt(t_gen[1]))
+    target("(6) make generate, all five mechanisms, under 30 s", t_gen[1] < 30,
+           fmt(t_gen[1]))
     target("(4) import pmcalib under 0.3 s, no sympy/matplotlib", t_imp[1] < 0.3,
            fmt(t_imp[1]))
 
@@ -524,6 +542,7 @@ def main() -> int:
     print(f"pmcalib benchmarks: Python {sys.version.split()[0]}, NumPy {np.__version__}, "
           f"{os.cpu_count()} cores; {blas_core()}")
     bench_default(repeats)
+    bench_default(repeats, "hexapod", "6")
     bench_evaluation(max(3, repeats // 3))
     bench_scale([1_000, 10_000, 100_000] + ([] if args.quick else [1_000_000]),
                 max(3, repeats // 2))

@@ -11,6 +11,8 @@ from __future__ import annotations
 import textwrap
 from collections.abc import Sequence
 
+import sympy as sp
+
 from derive import codegen
 from derive.calculus import Partial
 from derive.model import ClosedForm, Mechanism, Symbol
@@ -146,10 +148,15 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
           f"_out = np.empty((_n, {m}))", "_out", extra=defining)
 
     for g, qs in (("params", P), ("pose", mech.pose), ("joints", mech.joints)):
-        entries = [(f"_out[:, {i}, {j}]", pt.result)
-                   for i, row in enumerate(partials[g]) for j, pt in enumerate(row)
-                   if not pt.is_zero]
-        b.add(f"jacobian_{g}", b.body(entries, f"jacobian_{g}"),
+        where = [(f"_out[:, {i}, {j}]", pt) for i, row in enumerate(partials[g])
+                 for j, pt in enumerate(row) if not pt.is_zero]
+        entries = [(t, pt.result) for t, pt in where]
+        body = b.body(entries, f"jacobian_{g}")
+        if g != "params":  # the chain rule's form where that is fewer operations
+            chained = b.body([(t, _chained(pt, pt.result, share=False)) for t, pt in where],
+                             f"jacobian_{g}")
+            body = chained if chained.ops < body.ops else body
+        b.add(f"jacobian_{g}", body,
               f"_out = np.zeros((_n, {m}, {len(qs)}))", "_out",
               extra=[f"Nonzero entries only ({len(entries)} of {m * len(qs)}); see "
                      f"{mech.name}.md for each formula.", "", *defining])
@@ -167,21 +174,29 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
     # array operation less.
     nonzero = [pt for row in partials["params"] for pt in row if not pt.is_zero]
     rows = m + len(nonzero)
-    factored = [codegen.gather(pt.result).as_content_primitive() for pt in nonzero]
-    stacked = [(f"_out[{i}]", c.expr) for i, c in enumerate(C)] + [
-        (f"_out[{m + k}]", rest) for k, (_, rest) in enumerate(factored)
-    ]
+    # each partial regrouped on its function calls, or in the chain rule's form (the
+    # differences f squares times the points' derivatives), whichever body is fewer
+    # operations; the row's constant factor is the same either way
+    forms = []
+    for chain in (False, True):
+        factored = [(_chained(pt, None) if chain else codegen.gather(pt.result))
+                    .as_content_primitive() for pt in nonzero]
+        stacked = [(f"_out[{i}]", c.expr) for i, c in enumerate(C)] + [
+            (f"_out[{m + k}]", rest) for k, (_, rest) in enumerate(factored)]
+        forms.append((b.body(stacked, "linearize_sparse", shared=True), factored, stacked))
+    chain = forms[1][0].ops < forms[0][0].ops
+    sparse_body, factored, stacked = forms[int(chain)]
     row_scale = tuple([1] * m + [factor for factor, _ in factored])
-    b.add("linearize_sparse", b.body(stacked, "linearize_sparse", shared=True),
-          f"_out = np.empty(({rows}, _n))", "_out")
+    b.add("linearize_sparse", sparse_body, f"_out = np.empty(({rows}, _n))", "_out")
 
     # linearize_sparse's rows, then the nonzero partials wrt the pose and the joints
     # (unscaled): everything a weighted (errors-in-variables) step needs per pose, the
     # covariance of f under pose and joint noise included, from one CSE.
     noise = [pt for g in ("pose", "joints") for row in partials[g] for pt in row
              if not pt.is_zero]
-    full = stacked + [(f"_out[{rows + k}]", codegen.gather(pt.result))
-                      for k, pt in enumerate(noise)]
+    # (in linearize_sparse's form, so that its rows are the same statements, bit for bit)
+    full = stacked + [(f"_out[{rows + k}]", _chained(pt, None) if chain
+                       else codegen.gather(pt.result)) for k, pt in enumerate(noise)]
     b.add("linearize_full", b.body(full, "linearize_full", shared=True),
           f"_out = np.empty(({rows + len(noise)}, _n))", "_out")
 
@@ -229,6 +244,21 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
          f"{mech.name}.md beside this file.  The constants and functions are pmcalib's",
          "generated-module contract (pmcalib.contract, listed in the README)."),
         tuple(b.printer.used()), constants, tuple(b.functions))
+
+
+def _chained(pt: Partial, plain, share: bool = True):
+    """A partial in the chain rule's form Σ ∂f/∂o · do/dvar (where the variable reaches
+    the constraint through points of the loop), which shares do/dvar between the
+    constraints (each leg's platform point turns with the same R) and keeps the
+    differences f squares (2(B − a)·R, not 2B·R − 2a·R); without a chain, ``plain``
+    (None: the partial regrouped on its function calls).  The code takes this form
+    where it is fewer operations than the expanded one.  ``share``: the difference kept
+    whole (2·(B − a)), which one CSE over the residuals and the partials shares."""
+    if not pt.chain:
+        return codegen.gather(pt.result) if plain is None else plain
+    parts = [pt.direct] + [(sp.factor_terms(outer) if share else outer) * sp.factor_terms(inner)
+                           for _, outer, inner in pt.chain]
+    return sp.Add(*[p for p in parts if p != 0])
 
 
 def _closed(b: _Builder, name: str, form: ClosedForm, given: str, solved: Sequence[Symbol],

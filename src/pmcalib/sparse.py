@@ -130,6 +130,27 @@ def _plan(mech: Mechanism) -> _Plan:
     return plan
 
 
+def _spd_inverse(c: Array) -> Array:
+    """(m, m, N) inverses of the positive definite matrices c[:, :, n], by Gauss–Jordan
+    elimination without pivoting, vectorised over the poses (a few dozen array
+    operations instead of N LAPACK calls); a singular one gives inf or NaN."""
+    m = c.shape[0]
+    a = c.copy()
+    inv = np.zeros_like(c)
+    for i in range(m):
+        inv[i, i] = 1.0
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for k in range(m):
+            pivot = 1.0 / a[k, k]
+            a[k] *= pivot
+            inv[k] *= pivot
+            f = a[:, k].copy()
+            f[k] = 0.0
+            a -= f[:, None, :] * a[k][None]
+            inv -= f[:, None, :] * inv[k][None]
+    return inv
+
+
 _COVARIANCE_ROWS: dict[tuple, tuple] = {}  # by (plan, variances)
 _BY_NOISE: dict[int, tuple] = {}  # id(noise): (noise, plan, rows) for the same object again
 _SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])[:, :, None]
@@ -206,7 +227,7 @@ class SparseProvider:
         """(m, m, n) Wₙ = Cₙ⁻¹, Cₙ = J_x Σ_x J_xᵀ + J_q Σ_q J_qᵀ from the partials in
         ``rows``, and whether every Cₙ is regular (not within rounding of singular:
         det C > PD_TOLERANCE·trace(C)² for two constraints, the eigenvalue ratio above
-        it for more)."""
+        it for more, where a bound on it does not already show that)."""
         m = self.plan.m
         g = self._partials(rows)
         c = np.einsum("ikn,jkn->ijn", g, g)
@@ -221,6 +242,13 @@ class SparseProvider:
             trace *= PD_TOLERANCE
             good = bool((det > trace).all())
             return c[::-1, ::-1] * (_SIGN / det), good
+        # C = G Gᵀ is positive semi-definite: Gauss–Jordan needs no pivoting, and where
+        # C is regular, λ_min/λ_max ≥ 1/(tr C · tr C⁻¹); where that bound clears
+        # PD_TOLERANCE for every pose (the usual case) no eigenvalue is needed
+        inv = _spd_inverse(c)
+        bound = np.einsum("iin->n", c) * np.einsum("iin->n", inv)
+        if np.all(bound > 0) and np.all(bound * PD_TOLERANCE < 1):
+            return inv, True
         full = c.transpose(2, 0, 1)
         ok = np.isfinite(full).all(axis=(1, 2))
         if ok.any():
