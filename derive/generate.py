@@ -99,9 +99,18 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True,
     return Spec(code, doc)
 
 
+_PARTIALS: dict[int, tuple[Mechanism, dict]] = {}
+
+
 def _partials(mech: Mechanism) -> dict[str, list[list[calculus.Partial]]]:
-    return {g: calculus.jacobian(mech, qs)
-            for g, qs in (("params", mech.params), ("pose", mech.pose), ("joints", mech.joints))}
+    """Every partial of ``mech``, derived once per process (the code with and without
+    CSE, the document and the figure all read the same)."""
+    hit = _PARTIALS.get(id(mech))
+    if hit is None or hit[0] is not mech:
+        hit = _PARTIALS[id(mech)] = (mech, {
+            g: calculus.jacobian(mech, qs)
+            for g, qs in (("params", mech.params), ("pose", mech.pose), ("joints", mech.joints))})
+    return hit[1]
 
 
 _PENDING: list[Mechanism] = []

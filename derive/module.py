@@ -152,7 +152,8 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
                  for j, pt in enumerate(row) if not pt.is_zero]
         entries = [(t, pt.result) for t, pt in where]
         body = b.body(entries, f"jacobian_{g}")
-        if g != "params":  # the chain rule's form where that is fewer operations
+        if g != "params" and any(pt.chain for _, pt in where):  # the chain rule's form
+            # where that is fewer operations
             chained = b.body([(t, _chained(pt, pt.result, share=False)) for t, pt in where],
                              f"jacobian_{g}")
             body = chained if chained.ops < body.ops else body
@@ -178,13 +179,13 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
     # differences f squares times the points' derivatives), whichever body is fewer
     # operations; the row's constant factor is the same either way
     forms = []
-    for chain in (False, True):
+    for chain in (False, True) if any(pt.chain for pt in nonzero) else (False,):
         factored = [(_chained(pt, None) if chain else codegen.gather(pt.result))
                     .as_content_primitive() for pt in nonzero]
         stacked = [(f"_out[{i}]", c.expr) for i, c in enumerate(C)] + [
             (f"_out[{m + k}]", rest) for k, (_, rest) in enumerate(factored)]
         forms.append((b.body(stacked, "linearize_sparse", shared=True), factored, stacked))
-    chain = forms[1][0].ops < forms[0][0].ops
+    chain = len(forms) > 1 and forms[1][0].ops < forms[0][0].ops
     sparse_body, factored, stacked = forms[int(chain)]
     row_scale = tuple([1] * m + [factor for factor, _ in factored])
     b.add("linearize_sparse", sparse_body, f"_out = np.empty(({rows}, _n))", "_out")

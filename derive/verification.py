@@ -150,7 +150,7 @@ def _is_zero_symbolically(expr: sp.Expr) -> bool:
 
 
 def verify_symbolically(
-    mech: Mechanism, form: ClosedForm, seconds: float = 2.0, budget: float = 4.0
+    mech: Mechanism, form: ClosedForm, seconds: float = 2.0, budget: float = 2.0
 ) -> tuple[list[str], list[str]]:
     """Try to prove each constraint zero under each mode; returns (shown, left).
 

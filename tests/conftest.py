@@ -96,14 +96,17 @@ def configurations(name: str, rng: np.random.Generator, n: int = 64, margin: flo
     robot = pmcalib.load_robot(name)
     p = perturbed(robot, rng)
     lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
-    x0 = rng.uniform(lo, hi, size=(20 * n, len(lo)))
-    q = kinematics.inverse_kinematics(robot, p, x0)
-    x = kinematics.forward_kinematics(robot, p, q)
-    # keep poses that are in the robot's assembly mode as well as its working modes
-    keep = np.isfinite(x).all(axis=1) & (np.abs(x - x0) < 1e-6).all(axis=1)
-    q, x = q[keep], x[keep]
-    good = singularity_margin(robot, q, x, p) > margin
-    q, x = q[good][:n], x[good][:n]
+    for draws in (4 * n, 20 * n):  # most workspaces need few draws; the planar ones more
+        x0 = rng.uniform(lo, hi, size=(draws, len(lo)))
+        q = kinematics.inverse_kinematics(robot, p, x0)
+        x = kinematics.forward_kinematics(robot, p, q)
+        # keep poses that are in the robot's assembly mode as well as its working modes
+        keep = np.isfinite(x).all(axis=1) & (np.abs(x - x0) < 1e-6).all(axis=1)
+        q, x = q[keep], x[keep]
+        good = singularity_margin(robot, q, x, p) > margin
+        q, x = q[good][:n], x[good][:n]
+        if len(q) == n:
+            break
     assert len(q) >= n // 2, f"{name}: too few valid random configurations"
     return p, q, x, robot.assembly_arg
 

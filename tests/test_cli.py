@@ -279,8 +279,18 @@ def test_run_every_builtin_robot(tmp_path, name):
     robot = pmcalib.load_robot(name)
     assert doc["converged"]
     assert doc["validation"]["after"]["rms"] < robot.noise_std
-    assert doc["validation"]["after"]["rms"] < doc["validation"]["before"]["rms"] / 5
-    assert (out / "fig1_points.png").read_bytes().startswith(PNG)
+    assert doc["validation"]["after"]["rms"] <= doc["validation"]["before"]["rms"] / 20
+    figures = ["fig1_points.png", "fig2_convergence.png", "fig3_error_map.png"]
+    mech = robot.mechanism
+    if len(mech.pose) == 2 or mech.length_mask(mech.pose).sum() == 3:  # planar, spatial
+        figures.append("fig4_position_std.png")
+    for figure in figures:
+        assert (out / figure).read_bytes().startswith(PNG)
+    report = (out / "report.md").read_text()
+    for n in sorted(robot.degrees & set(mech.params)):  # the robot file's unit is kept
+        i = mech.params.index(n)
+        assert f"| {n} | deg | {np.degrees(robot.nominal[i]):.4f} |" in report
+        assert abs(doc["parameters"][n] - robot.true[i]) < 1e-3  # near the truth, unwrapped
 
 
 def test_calibrate_report_for_a_real_robot(tmp_path, capsys):

@@ -9,6 +9,7 @@ configurations.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import itertools
 import re
@@ -32,41 +33,64 @@ def _parse(text: str) -> sp.Expr:
     return sp.parse_expr(text, local_dict={n: sp.Symbol(n) for n in names})
 
 
-def _formulas(name: str) -> list[tuple[str, tuple[int, ...], sp.Expr]]:
-    """(function, index, expression with every defined name substituted), in document order."""
+@functools.cache
+def _document(name: str) -> tuple[list[tuple[str, tuple[int, ...], sp.Expr]],
+                                   list[tuple[sp.Symbol, sp.Expr]]]:
+    """(checks, defines): each check (function, index, expression) in document order, and
+    the defined names (name, expression), each in terms of the inputs and earlier ones."""
     text = (ROOT / "generated" / f"{name}.md").read_text(encoding="utf-8")
-    defined: dict[sp.Symbol, sp.Expr] = {}
+    defined: list[tuple[sp.Symbol, sp.Expr]] = []
     checks = []
     for kind, target, index, body in COMMENT.findall(text):
-        expr = _parse(body).xreplace(defined)
+        expr = _parse(body)
         if kind == "define":
-            defined[sp.Symbol(target)] = expr
+            defined.append((sp.Symbol(target), expr))
         else:
             idx = tuple(int(i) for i in index.strip("[]").split(","))
             checks.append((target, idx, expr))
-    return checks
+    return checks, defined
+
+
+def _formulas(name: str) -> list[tuple[str, tuple[int, ...], sp.Expr]]:
+    return _document(name)[0]
 
 
 def _configurations(name: str, seed: int = 3):
     mech = MECHANISMS[name]
-    sampler = Sampler(mech)
+    sampler = Sampler.of(mech)
     rng = np.random.default_rng(seed)
     p = sampler.random_params(rng)
     q, x = sampler.poses(p, 24, rng)
     return mech, p, q, x
 
 
-def _evaluate(expr: sp.Expr, mech, p, q, x, modes: dict[str, float]) -> np.ndarray:
-    values = {q_.name: p[i] for i, q_ in enumerate(mech.params)}
-    values.update({j.name: q[:, i] for i, j in enumerate(mech.joints)})
-    values.update({v.name: x[:, i] for i, v in enumerate(mech.pose)})
-    values.update(modes)
+def _evaluate(expr: sp.Expr, mech, p, q, x, modes: dict[str, float],
+              known: dict | None = None) -> np.ndarray:
+    """``expr`` at the configurations, the defined names evaluated one by one as the
+    document defines them (each from the inputs and the names before it); ``known``:
+    a dict that keeps those values for the next call at the same configurations."""
+    values = known if known is not None else {}
+    if not values:
+        values.update({q_.name: p[i] for i, q_ in enumerate(mech.params)})
+        values.update({j.name: q[:, i] for i, j in enumerate(mech.joints)})
+        values.update({v.name: x[:, i] for i, v in enumerate(mech.pose)})
+        values.update(modes)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            for symbol, definition in _document(mech.name)[1]:
+                if symbol.name in values or not definition.free_symbols <= {
+                        sp.Symbol(n) for n in values}:
+                    continue
+                values[symbol.name] = _number(definition, values)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        symbols = sorted(expr.free_symbols, key=lambda s: s.name)
+        assert {s.name for s in symbols} <= set(values), symbols
+        return np.broadcast_to(np.asarray(_number(expr, values), dtype=float), (len(q),))
+
+
+def _number(expr: sp.Expr, values: dict):
     symbols = sorted(expr.free_symbols, key=lambda s: s.name)
-    assert {s.name for s in symbols} <= set(values), symbols
     fn = sp.lambdify(symbols, expr, modules="numpy")
-    with np.errstate(invalid="ignore"):
-        return np.broadcast_to(np.asarray(fn(*(values[s.name] for s in symbols)), dtype=float),
-                               (len(q),))
+    return fn(*(values[s.name] for s in symbols))
 
 
 @pytest.mark.parametrize("name", sorted(MECHANISMS))
@@ -77,7 +101,8 @@ def test_every_formula_matches_the_generated_code(name):
     x = x + np.random.default_rng(5).normal(0.0, 5.0, x.shape)
     checks = _formulas(name)
     seen: dict[str, set] = {}
-    cache = {}
+    cache: dict = {}
+    known: dict = {}
     for target, idx, expr in checks:
         seen.setdefault(target, set()).add(idx)
         if target in ("inverse_kinematics", "forward_kinematics"):
@@ -85,7 +110,7 @@ def test_every_formula_matches_the_generated_code(name):
         if target not in cache:
             cache[target] = getattr(module, target)(p, q, x)
         code = cache[target][(slice(None), *idx)]
-        doc = _evaluate(expr, mech, p, q, x, {})
+        doc = _evaluate(expr, mech, p, q, x, {}, known)
         np.testing.assert_allclose(doc, code, rtol=1e-9, atol=1e-12 * (1 + np.abs(code).max()),
                                    err_msg=f"{name}.md: {target}{list(idx)}")
     # every entry of every function is in the document
@@ -112,8 +137,10 @@ def test_closed_forms_in_the_document_match_the_generated_code(name):
         for signs in itertools.product((1.0, -1.0), repeat=len(modes_names)):
             arg = signs[0] if len(signs) == 1 else np.array(signs)
             code = getattr(module, target)(p, given, arg)
+            known: dict = {}
             for _, (i,), expr in entries:
-                doc = _evaluate(expr, mech, p, q, x, dict(zip(modes_names, signs, strict=True)))
+                doc = _evaluate(expr, mech, p, q, x, dict(zip(modes_names, signs, strict=True)),
+                                known)
                 ok = np.isfinite(code[:, i])
                 assert ok.sum() >= 1
                 diff = doc[ok] - code[ok, i]

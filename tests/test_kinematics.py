@@ -20,6 +20,13 @@ from pmcalib import kinematics
 from pmcalib.selection import singularity_margin
 
 
+#: Rows per example: Newton's method, where there is no closed-form FK, is continued
+#: from the robot's reference along each row's path (vectorised, but many steps), so
+#: those mechanisms are checked on fewer rows per example.
+def _rows(name: str, closed: int = 400) -> int:
+    return closed if pmcalib.mechanism(name).has_forward_kinematics else closed // 4
+
+
 def _all_signs(n):
     return [np.array(s, dtype=float) for s in itertools.product((1.0, -1.0), repeat=n)]
 
@@ -45,7 +52,7 @@ def test_constraints_vanish_at_forward_kinematics_in_every_assembly_mode(name, s
     robot = pmcalib.load_robot(name)
     mech = robot.mechanism
     p = perturbed(robot, rng)
-    _, q, _, _ = configurations(name, rng)
+    _, q, _, _ = configurations(name, rng, n=_rows(name, 64))
     for fk in _forward_solvers(robot, p):
         x = fk(q)
         ok = np.isfinite(x).all(axis=1)
@@ -67,13 +74,18 @@ def _joint_error(mech, a, b):
 @given(seed=st.integers(0, 2**32 - 1))
 def test_inverse_of_forward_returns_the_joints_in_one_working_mode(name, seed):
     """Random joints within the limits -> FK in each assembly mode -> some working mode of
-    the IK gives the joints back, and every working mode satisfies the constraints."""
+    the IK gives the joints back, and every working mode satisfies the constraints.
+    (Without closed-form FK: the joints of random workspace poses, for Newton's method.)"""
     rng = np.random.default_rng(seed)
     robot = pmcalib.load_robot(name)
     mech = robot.mechanism
     p = perturbed(robot, rng)
     lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
-    q = rng.uniform(lo, hi, size=(400, len(lo)))
+    if mech.has_forward_kinematics:
+        q = rng.uniform(lo, hi, size=(_rows(name), len(lo)))
+    else:  # most random joints put no pose together: the IK of random poses instead
+        x0 = rng.uniform(*robot.workspace.T, size=(_rows(name, 160), len(robot.workspace)))
+        q = mech.inverse_kinematics(p, x0, np.array(robot.working, dtype=float))
     for fk in _forward_solvers(robot, p):
         x = fk(q)
         ok = np.isfinite(x).all(axis=1)
@@ -99,7 +111,7 @@ def test_forward_of_inverse_returns_the_pose_in_one_assembly_mode(name, seed):
     mech = robot.mechanism
     p = perturbed(robot, rng)
     lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
-    x0 = rng.uniform(lo, hi, size=(400, len(lo)))
+    x0 = rng.uniform(lo, hi, size=(_rows(name), len(lo)))
     for w in _all_signs(len(mech.working_modes)):
         q = mech.inverse_kinematics(p, x0, w)
         ok = np.isfinite(q).all(axis=1)
