@@ -42,12 +42,19 @@ def grid(robot: Robot, step: float, offset: float = 0.0) -> npt.NDArray[np.float
             continue
         n = int(np.floor((hi - lo - o) / h + 1e-9)) + 1
         axes.append(lo + o + h * np.arange(max(n, 0)))
+    size = int(np.prod([len(a) for a in axes], dtype=float))
+    if size > MAX_GRID:
+        raise InputError(f"a grid step of {step:g} mm gives {size:.3g} grid poses over the "
+                         f"{len(axes)} pose coordinates, more than {MAX_GRID:.0e}: take a "
+                         "larger step, or a point budget")
     # the Cartesian product, the first coordinate varying slowest
     mesh = np.meshgrid(*axes, indexing="ij")
     points = np.stack([m.reshape(-1) for m in mesh], axis=1).astype(np.float64)
     return points if robot.workspace_round is None else points[robot.within_round(points)]
 
 
+#: Most poses a grid may have (a finer step is refused: it would not fit in memory).
+MAX_GRID = 2_000_000
 #: Most pose coordinates the seed's grid is used for; a workspace of more is sampled by
 #: a quasi-random sequence (quasi_random).
 GRID_DIMENSIONS = 3
