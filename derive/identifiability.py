@@ -117,7 +117,7 @@ def generic_ranks(mech: Mechanism) -> list[Pattern]:
     """Every joint moving, then each joint held still, then (where poses are drawn first)
     each angle of the pose held (a platform that never turns): the largest rank of the
     scaled identification Jacobian at PARAMETER_SETS random parameter sets of POSES poses."""
-    sampler = Sampler(mech)
+    sampler = Sampler.of(mech)
     rng = np.random.default_rng(SEED)
     n = len(mech.params)
     out = []

@@ -99,6 +99,8 @@ class DocumentSpec:
     pose_points: tuple[str, ...] = ()  # latex of the loop's points that move with the pose
     solver: dict | None = None  # what pmcalib's engine does, with its constants (document.solver)
     correlations: tuple[dict, ...] = ()  # strongest correlations at the reference parameters
+    spatial: bool = False  # drawn and described in three dimensions
+    points_use_pose: bool = False  # some point of the vector loop depends on the pose
 
 
 @dataclass(frozen=True)

@@ -124,6 +124,7 @@ class Problem:
         self.dof = max(self.n_poses * self.k - len(self.names), 1)
         self._providers: dict = {}
         self._spread: float | None = None
+        self.initial: Array | None = None  # fit()'s start: angles are wrapped about it
 
     def data(self, subset: bool = False) -> tuple[Array, Array]:
         """The poses, or at most SWEEP_POSES of them evenly spread (the search's)."""
@@ -176,7 +177,8 @@ class Problem:
         """Calibrate from ``d0`` (pmcalib.search, then the verdict and the statistics)."""
         search = _DEFAULTS[3] if search is None else search
         search.check()
-        attempt, notes = find(self, np.asarray(d0, dtype=np.float64), search)
+        self.initial = np.asarray(d0, dtype=np.float64)
+        attempt, notes = find(self, self.initial, search)
         return _result(self, d0, attempt, notes, statistics)
 
     def singular(self, d: Array, rows: npt.NDArray[np.intp]) -> None:
@@ -306,10 +308,16 @@ def _with_fix_hint(exc: RankDeficientError) -> RankDeficientError:
     combo = exc.combination
     if not combo:
         return exc
-    first = next(iter(combo))
-    hint = (f"; to calibrate the rest, hold {first} at its initial value with --fix {first} "
-            f"(Estimator(fix=[{first!r}]) in Python)")
-    return RankDeficientError(f"{exc}{hint}", combo)
+    firsts = list(dict.fromkeys(next(iter(c)) for c in exc.combinations or [combo]))
+    names = ",".join(firsts)
+    what = (f"{firsts[0]} at its initial value" if len(firsts) == 1 else
+            f"{' and '.join(firsts) if len(firsts) < 4 else 'one of each'} at their initial "
+            "values")
+    hint = (f"; to calibrate the rest, hold {what} with --fix {names} (Estimator(fix=[...]) "
+            "in Python)" if len(firsts) > 1 else
+            f"; to calibrate the rest, hold {what} with --fix {names} "
+            f"(Estimator(fix={firsts!r}) in Python)")
+    return RankDeficientError(f"{exc}{hint}", combo, exc.combinations)
 
 
 def _result(problem: Problem, d0: Array, attempt: Attempt, notes: list[str],

@@ -178,6 +178,10 @@ def cmd_select(args: argparse.Namespace) -> int:
             raise _no_poses(robot, sel, how)
         target.set(points_csv(robot, sel.joints, sel.poses, uniform_description(sel)))
         outputs.commit()
+    if sel.step is None:
+        print(f"{len(sel)} calibration poses: the first usable points of a quasi-random "
+              f"sequence over the workspace ({sel.grid_size} points) -> {args.out}")
+        return 0
     print(f"{len(sel)} calibration poses at grid step {sel.step:g} mm ({how}; "
           f"{sel.grid_size} grid poses) -> {args.out}")
     return 0
@@ -503,8 +507,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
             if robot.true is None:
                 raise InputError(f"{args.robot}: a real robot (no [true] section) is validated "
                                  "against held-out measurements: pass --measurements FILE")
-            step = args.step if args.step else select_uniform(robot, budget=args.budget).step
-            v = validate_virtual(robot, params, validation_poses(robot, step))
+            where = args.step if args.step else select_uniform(robot, budget=args.budget)
+            v = validate_virtual(robot, params, validation_poses(robot, where))
         stats = v.as_dict()
         stats["result_converged"] = converged
         floor = noise_floor(robot, noise) if args.measurements else None

@@ -199,13 +199,13 @@ def _solve(provider: Provider, d: Array, free: npt.NDArray[np.bool_], names: tup
                     math.sqrt(lin.rr), None, free)
 
 
-# --- The trace of each iteration (Iteration.values, delta, cost, condition) -------------
+# --- The trace of each iteration (Iteration.values, step, cost, condition) --------------
 
 
 def _trace(d: Array, free: npt.NDArray[np.bool_], delta: Array, lin: Linearization,
            step: NormalStep | Step) -> dict:
     """d_k and Δd_k over the free parameters, the cost and cond(scaled J) at d_k."""
     s = step.singular_values
-    return {"values": tuple(d[free].tolist()), "delta": tuple(delta.tolist()),
+    return {"values": tuple(d[free].tolist()), "step": tuple(delta.tolist()),
             "cost": float(lin.cost), "condition": float(s[0] / s[-1]) if s[-1] > 0
             else math.inf}

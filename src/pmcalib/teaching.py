@@ -33,7 +33,7 @@ def trace_rows(result: CalibrationResult) -> tuple[list[str], list[list[str]]]:
             continue
         row = [str(it.iteration), f"{it.cost:.6g}", f"{it.condition:.3g}",
                f"{it.step_norm:.3e}"]
-        row += [f"{v:.6g} ({dv:+.2e})" for v, dv in zip(it.values, it.delta, strict=True)]
+        row += [f"{v:.6g} ({dv:+.2e})" for v, dv in zip(it.values, it.step, strict=True)]
         rows.append(row)
     final = [str(len(result.history)), "", "", ""] + [
         f"{result.values[result.mechanism.params.index(n)]:.6g}" for n in names]
