@@ -30,7 +30,7 @@ run: $(STAMP)
 	$(PY) -m pmcalib run --out out/
 
 bench: $(STAMP)
-	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE $(PY) benchmarks/run.py
+	env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE OPENBLAS_NUM_THREADS=1 $(PY) benchmarks/run.py
 
 lint: $(STAMP)
 	$(PY) -m ruff check src derive tests benchmarks generated
