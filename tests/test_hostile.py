@@ -747,6 +747,9 @@ def test_a_closed_pipe_is_quiet_and_the_output_still_written(inputs, tmp_path, m
     out = tmp_path / "p.csv"
     assert main(["select", "--robot", "prrr", "--budget", "20", "--out", str(out)]) == 0
     assert main(["mechanisms"]) == 0
+    with pytest.raises(SystemExit) as exit_:  # argparse's --help, into the closed pipe
+        main(["calibrate", "--help"])
+    assert exit_.value.code == 0
     assert out.is_file() and "Traceback" not in capsys.readouterr().err
 
 

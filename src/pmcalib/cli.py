@@ -743,12 +743,14 @@ def _report_warnings(caught: list[warnings.WarningMessage]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The command line; returns the exit code (0, 1 or 2; 130 when interrupted)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """The command line; returns the exit code (0, 1 or 2; 130 when interrupted).
+
+    stdout goes quiet once its reader has gone, --help and usage included (_QuietPipe):
+    the one place a closed pipe is handled."""
     stdout, sys.stdout = sys.stdout, _QuietPipe(sys.stdout)
     caught: list[warnings.WarningMessage] = []
     try:
+        args = build_parser().parse_args(argv)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default", RuntimeWarning)
             return args.func(args)
