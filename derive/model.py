@@ -44,7 +44,7 @@ class Symbol(sp.Symbol):
     """
 
     __slots__ = ("unit", "description", "latex", "reference", "spread", "sample_range",
-                 "positive", "_declaration")
+                 "positive", "zero", "_declaration")
 
     unit: str
     description: str
@@ -53,11 +53,12 @@ class Symbol(sp.Symbol):
     spread: float
     sample_range: tuple[float, float] | None
     positive: bool
+    zero: str
 
     def __new__(cls, name: str, unit: str = "", description: str = "",
                 latex: str | None = None, *, reference: float = 0.0, spread: float = 0.0,
                 sample_range: tuple[float, float] | None = None,
-                positive: bool = False) -> Symbol:
+                positive: bool = False, zero: str = "") -> Symbol:
         obj = sp.Symbol.__xnew__(cls, name, real=True)  # uncached: see the class docstring
         obj.unit = unit
         obj.description = description
@@ -66,14 +67,16 @@ class Symbol(sp.Symbol):
         obj.spread = float(spread)
         obj.sample_range = None if sample_range is None else tuple(map(float, sample_range))
         obj.positive = bool(positive)
+        obj.zero = zero
         obj._declaration = repr((unit, description, obj.latex, obj.reference, obj.spread,
-                                 obj.sample_range, obj.positive))
+                                 obj.sample_range, obj.positive, zero))
         return obj
 
     def __getnewargs_ex__(self):
         return ((self.name, self.unit, self.description, self.latex),
                 {"reference": self.reference, "spread": self.spread,
-                 "sample_range": self.sample_range, "positive": self.positive})
+                 "sample_range": self.sample_range, "positive": self.positive,
+                 "zero": self.zero})
 
     def _hashable_content(self):
         return (*super()._hashable_content(), self._declaration)
@@ -178,14 +181,20 @@ def quantity(
     spread: float = 0.0,
     sample_range: tuple[float, float] | None = None,
     positive: bool = False,
+    zero: str = "",
 ) -> Symbol:
-    """Declare a real input symbol (``positive``: only positive values make sense)."""
+    """Declare a real input symbol (``positive``: only positive values make sense).
+
+    ``zero`` (joints and pose coordinates): where the reading or coordinate is zero and
+    which way it grows, as a user finds it on the machine (the module's ``ZEROS``).
+    """
     return Symbol(name, unit, description, latex, reference=reference, spread=spread,
-                  sample_range=sample_range, positive=positive)
+                  sample_range=sample_range, positive=positive, zero=zero)
 
 
 def sign(name: str, description: str, latex: str | None = None) -> Symbol:
-    """Declare a branch-selecting sign symbol (+1 or -1)."""
+    """Declare a branch-selecting sign symbol (+1 or -1); ``description`` says how to tell
+    the sign on the machine (the module's ``MODE_DESCRIPTIONS``)."""
     return Symbol(name, "±1", description, latex)
 
 

@@ -222,6 +222,10 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
         "POSE": tuple(q.name for q in mech.pose), "CONSTRAINTS": tuple(c.name for c in C),
         "UNITS": {q.name: q.unit for q in mech.inputs},
         "DESCRIPTIONS": {q.name: q.description for q in mech.inputs},
+        "ZEROS": {q.name: q.zero for q in mech.joints + mech.pose},
+        "MODE_DESCRIPTIONS": {s.name: s.description for form in (mech.inverse_kinematics,
+                                                                  mech.forward_kinematics)
+                              if form is not None for s in form.modes},
         "POSITIVE": tuple(q.name for q in P if q.positive),
         "ANGLES": tuple(q.name for q in mech.inputs if q.unit == contract.ANGLE_UNIT),
         "WORKING_MODES": tuple(q.name for q in mech.inverse_kinematics.modes)

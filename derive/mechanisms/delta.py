@@ -44,18 +44,26 @@ endstop = {t: quantity(f"endstop_{t}", "mm", f"nozzle height when carriage {t} t
 # --- Joints q and pose X -----------------------------------------------------
 travel = {t: quantity(f"travel_{t}", "mm", f"carriage {t}'s travel down from its endstop "
                       "trigger (stable position × step distance)", rf"t_{t}",
-                      sample_range=(150.0, 400.0))
+                      sample_range=(150.0, 400.0),
+                      zero=f"0 with carriage {t} at its endstop trigger; grows as the "
+                           "carriage moves down")
           for t in TOWERS}
-x = quantity("x", "mm", "nozzle, x", "x")
-y = quantity("y", "mm", "nozzle, y", "y")
-z = quantity("z", "mm", "nozzle, z (up)", "z")
+x = quantity("x", "mm", "nozzle, x", "x",
+             zero="the centre between the towers, as in Klipper; the angles are measured "
+                  "from this x axis")
+y = quantity("y", "mm", "nozzle, y", "y",
+             zero="the centre between the towers; y is x turned a quarter turn "
+                  "counter-clockwise seen from above")
+z = quantity("z", "mm", "nozzle, z (up)", "z",
+             zero="the height Klipper calls z = 0 (the bed, where position_endstop is "
+                  "measured from); grows upwards")
 
-working = {t: sign(f"s_{t}", f"working mode of tower {t}: its carriage above (+1) or below "
-                   "(-1) the nozzle", rf"s_{t}")
+working = {t: sign(f"s_{t}", f"working mode of tower {t}: +1 with its carriage above the "
+                   "nozzle (every real delta), -1 below it", rf"s_{t}")
            for t in TOWERS}
-sigma = sign("sigma", "assembly mode: the sign of (X − C_a)·((C_b − C_a) × (C_c − C_a)), the "
-             "side of the carriages' plane the nozzle is on (-1, below it, for towers a, b, c "
-             "counter-clockwise seen from above)", r"\sigma")
+sigma = sign("sigma", "assembly mode: -1 with the nozzle below the carriages' plane (every "
+             "real delta, towers a, b, c counter-clockwise seen from above), +1 above it; the "
+             "sign of (X − C_a)·((C_b − C_a) × (C_c − C_a))", r"\sigma")
 
 X = Matrix([x, y, z])
 

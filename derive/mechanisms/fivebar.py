@@ -15,6 +15,9 @@ from sympy import Matrix
 from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
 from derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 
+#: the view in which "left" and "right" of a line are meant
+PLANE = "looking at the plane with x to the right and y up"
+
 # --- Parameters --------------------------------------------------------------
 A1x = quantity("A1x", "mm", "base pivot of leg 1, x", "A_{1x}", reference=-40.0, spread=4.0)
 A1y = quantity("A1y", "mm", "base pivot of leg 1, y", "A_{1y}", reference=0.0, spread=4.0)
@@ -35,16 +38,27 @@ theta2_offset = quantity("theta2_offset", "rad", "zero offset of the actuated jo
 
 # --- Joints q and pose X -----------------------------------------------------
 theta1 = quantity("theta1", "rad", "crank angle of leg 1", r"\theta_1",
-                  sample_range=(-3.14, 3.14))
+                  sample_range=(-3.14, 3.14),
+                  zero="0 with crank 1 (A1–C1) at the angle θ1,0 from the x axis; grows "
+                       "counter-clockwise (from x towards y)")
 theta2 = quantity("theta2", "rad", "crank angle of leg 2", r"\theta_2",
-                  sample_range=(-3.14, 3.14))
-x = quantity("x", "mm", "end effector, x", "x")
-y = quantity("y", "mm", "end effector, y", "y")
+                  sample_range=(-3.14, 3.14),
+                  zero="0 with crank 2 (A2–C2) at the angle θ2,0 from the x axis; grows "
+                       "counter-clockwise (from x towards y)")
+x = quantity("x", "mm", "end effector, x", "x",
+             zero="the origin of the frame the end effector is measured in (A1 and A2 are "
+                  "given in it)")
+y = quantity("y", "mm", "end effector, y", "y",
+             zero="the origin of the frame the end effector is measured in; y is x turned "
+                  "a quarter turn counter-clockwise")
 
-s1 = sign("s1", "working mode of leg 1: elbow C1 on the left (+1) or right (-1) of A1→X", "s_1")
-s2 = sign("s2", "working mode of leg 2: elbow C2 on the left (+1) or right (-1) of A2→X", "s_2")
-sigma = sign("sigma", "assembly mode: sign of the z-component of (C2 − C1) × (X − C1)",
-             r"\sigma")
+s1 = sign("s1", "working mode of leg 1: +1 when the elbow C1 is on the left of the line A1→X, "
+          f"-1 on its right ({PLANE})", "s_1")
+s2 = sign("s2", "working mode of leg 2: +1 when the elbow C2 is on the left of the line A2→X, "
+          f"-1 on its right ({PLANE})", "s_2")
+sigma = sign("sigma", "assembly mode: +1 when X is on the left of the line from the elbow C1 "
+             f"to the elbow C2, -1 on its right ({PLANE}); the sign of the z-component of "
+             "(C2 − C1) × (X − C1)", r"\sigma")
 
 A1 = Matrix([A1x, A1y])
 A2 = Matrix([A2x, A2y])

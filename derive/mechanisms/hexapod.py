@@ -43,17 +43,27 @@ for i in LEGS:
 
 # --- Joints q and pose (x, y, z, roll, pitch, yaw) ------------------------------------
 q = {i: quantity(f"q{i}", "mm", f"actuated length reading of leg {i}", f"q_{i}",
-                 sample_range=(0.0, 110.0))
+                 sample_range=(0.0, 110.0),
+                 zero=f"0 when leg {i} is l{i}0 long between its joints; grows as the leg "
+                      "lengthens")
      for i in LEGS}
-x = quantity("x", "mm", "platform frame origin p, x", "x", sample_range=(-40.0, 40.0))
-y = quantity("y", "mm", "platform frame origin p, y", "y", sample_range=(-40.0, 40.0))
-z = quantity("z", "mm", "platform frame origin p, z (up)", "z", sample_range=(180.0, 230.0))
+_ORIGIN = ("the origin of the base frame, the frame the platform is measured in (the base "
+           "joints a_i are given in it)")
+_LEVEL = ("0 with the platform frame's axes parallel to the base frame's (the platform "
+          "joints b_i are given in the platform frame); R = Rz(yaw)·Ry(pitch)·Rx(roll), "
+          "positive turns counter-clockwise about the axis")
+x = quantity("x", "mm", "platform frame origin p, x", "x", sample_range=(-40.0, 40.0),
+             zero=_ORIGIN)
+y = quantity("y", "mm", "platform frame origin p, y", "y", sample_range=(-40.0, 40.0),
+             zero=_ORIGIN)
+z = quantity("z", "mm", "platform frame origin p, z (up)", "z", sample_range=(180.0, 230.0),
+             zero=_ORIGIN)
 roll = quantity("roll", "rad", "platform orientation: roll, about x", r"\phi",
-                sample_range=(-0.14, 0.14))
+                sample_range=(-0.14, 0.14), zero=_LEVEL)
 pitch = quantity("pitch", "rad", "platform orientation: pitch, about y", r"\theta",
-                 sample_range=(-0.14, 0.14))
+                 sample_range=(-0.14, 0.14), zero=_LEVEL)
 yaw = quantity("yaw", "rad", "platform orientation: yaw, about z", r"\psi",
-               sample_range=(-0.14, 0.14))
+               sample_range=(-0.14, 0.14), zero=_LEVEL)
 
 p = Matrix([x, y, z])
 a = {i: Matrix(a_q[i]) for i in LEGS}

@@ -17,6 +17,9 @@ from sympy import Matrix, sqrt
 from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
 from derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 
+#: the view in which "left" and "right" of a line are meant
+PLANE = "looking at the plane with x to the right and y up"
+
 # --- Parameters d (the seed's vector, in its order) --------------------------
 l21 = quantity("l21", "mm", "passive link O1–X of the prismatic leg", "l_{21}",
                reference=80.0, spread=4.0, positive=True)
@@ -34,16 +37,27 @@ P2x = quantity("P2x", "mm", "pivot of the crank, x", "P_{2x}", reference=50.0, s
 P2y = quantity("P2y", "mm", "pivot of the crank, y", "P_{2y}", reference=-20.0, spread=4.0)
 
 # --- Joints q and pose X -----------------------------------------------------
-d1 = quantity("d1", "mm", "slider travel along the rail", "d_1", sample_range=(20.0, 170.0))
-theta2 = quantity("theta2", "rad", "crank angle", r"\theta_2", sample_range=(-3.14, 3.14))
-x = quantity("x", "mm", "end effector, x", "x")
-y = quantity("y", "mm", "end effector, y", "y")
+d1 = quantity("d1", "mm", "slider travel along the rail", "d_1", sample_range=(20.0, 170.0),
+              zero="0 with the slider O1 at the rail's base point P1; grows along the rail, "
+                   "in the direction (cos γ1, sin γ1)")
+theta2 = quantity("theta2", "rad", "crank angle", r"\theta_2", sample_range=(-3.14, 3.14),
+                  zero="0 with the crank P2–O2 at the angle γ2 from the x axis; grows "
+                       "counter-clockwise (from x towards y)")
+x = quantity("x", "mm", "end effector, x", "x",
+             zero="the origin of the frame the end effector is measured in (P1 and P2 are "
+                  "given in it)")
+y = quantity("y", "mm", "end effector, y", "y",
+             zero="the origin of the frame the end effector is measured in; y is x turned "
+                  "a quarter turn counter-clockwise")
 
-s1 = sign("s1", "working mode of the prismatic leg: which of the two rail points at distance "
-          "l21 from X", "s_1")
-s2 = sign("s2", "working mode of the revolute leg: elbow on the left (+1) or right (-1) of P2→X",
-          "s_2")
-sigma = sign("sigma", "assembly mode: sign of the z-component of (O2 − O1) × (X − O1)", r"\sigma")
+s1 = sign("s1", "working mode of the prismatic leg: +1 when the slider O1 is further along the "
+          "rail (towards larger d1) than the rail point nearest to X, -1 when it is nearer to "
+          "P1 than that point", "s_1")
+s2 = sign("s2", "working mode of the revolute leg: +1 when the elbow O2 is on the left of the "
+          f"line P2→X, -1 on its right ({PLANE})", "s_2")
+sigma = sign("sigma", "assembly mode: +1 when X is on the left of the line from the slider O1 "
+             f"to the elbow O2, -1 on its right ({PLANE}); the sign of the z-component of "
+             "(O2 − O1) × (X − O1)", r"\sigma")
 
 P1 = Matrix([P1x, P1y])
 P2 = Matrix([P2x, P2y])

@@ -47,11 +47,20 @@ for i in (1, 2, 3):
 
 # --- Joints q and pose (x, y, phi) -------------------------------------------
 rho = {i: quantity(f"rho{i}", "mm", f"actuated length reading of leg {i}", rf"\rho_{i}",
-                  sample_range=(20.0, 110.0))
+                  sample_range=(20.0, 110.0),
+                  zero=f"0 when leg {i} is ρ{i},0 long between its pivots; grows as the leg "
+                       "lengthens")
        for i in (1, 2, 3)}
-x = quantity("x", "mm", "platform frame origin P, x", "x", sample_range=(-60.0, 60.0))
-y = quantity("y", "mm", "platform frame origin P, y", "y", sample_range=(-60.0, 60.0))
-phi = quantity("phi", "rad", "platform orientation", r"\varphi", sample_range=(-0.6, 0.6))
+x = quantity("x", "mm", "platform frame origin P, x", "x", sample_range=(-60.0, 60.0),
+             zero="the origin of the base frame, the frame the platform is measured in "
+                  "(the base pivots A_i are given in it)")
+y = quantity("y", "mm", "platform frame origin P, y", "y", sample_range=(-60.0, 60.0),
+             zero="the origin of the base frame; y is x turned a quarter turn "
+                  "counter-clockwise")
+phi = quantity("phi", "rad", "platform orientation", r"\varphi", sample_range=(-0.6, 0.6),
+               zero="0 with the platform frame's axes parallel to the base frame's (the "
+                    "platform pivots B_i are given in the platform frame); grows "
+                    "counter-clockwise")
 
 P = Matrix([x, y])
 A = {i: Matrix([A_q[i][0], A_q[i][1]]) for i in (1, 2, 3)}

@@ -113,6 +113,12 @@ ENTRIES: tuple[Entry, ...] = (
               f"or {ANGLE_UNIT!r} (an angle)"),
     _constant("DESCRIPTIONS", "descriptions", "dict[str, str]", "P + J + X",
               "what each parameter, joint and pose coordinate is"),
+    _constant("ZEROS", "zeros", "dict[str, str]", "J + X",
+              "where each joint reading and pose coordinate is zero and which way it grows, "
+              "as found on the machine"),
+    _constant("MODE_DESCRIPTIONS", "mode_descriptions", "dict[str, str]", "W + A",
+              "how to tell each branch sign of WORKING_MODES and ASSEMBLY_MODES on the "
+              "machine"),
     _constant("POSITIVE", "positive", "tuple[str, ...]", "some of PARAMS",
               "parameters only positive values of which make sense (link lengths)"),
     _constant("ANGLES", "angles", "tuple[str, ...]", "some of P + J + X",
@@ -249,8 +255,16 @@ def _check_value(e: Entry, v: Any, m: Any) -> str | None:
     if e.type == "dict[str, str]":
         if not (isinstance(v, dict) and all(isinstance(s, str) for s in v.values())):
             return "not a dict of strings"
-        if tuple(v) != inputs:
-            return "keys are not PARAMS + JOINTS + POSE, in order"
+        keys, which = {
+            "ZEROS": ((*_names_of(m, "JOINTS"), *_names_of(m, "POSE")), "JOINTS + POSE"),
+            "MODE_DESCRIPTIONS": ((*_names_of(m, "WORKING_MODES"),
+                                   *_names_of(m, "ASSEMBLY_MODES")),
+                                  "WORKING_MODES + ASSEMBLY_MODES"),
+        }.get(e.name, (inputs, "PARAMS + JOINTS + POSE"))
+        if tuple(v) != keys:
+            return f"keys are not {which}, in order"
+        if not all(s.strip() for s in v.values()):
+            return "has an empty text: every name needs one"
         if e.name == "UNITS":
             bad = sorted({u for u in v.values()} - {LENGTH_UNIT, ANGLE_UNIT})
             if bad:

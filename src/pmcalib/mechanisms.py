@@ -51,6 +51,8 @@ class Mechanism:
     constraint_names: tuple[str, ...]
     units: dict[str, str]
     descriptions: dict[str, str]
+    zeros: dict[str, str]
+    mode_descriptions: dict[str, str]
     positive: tuple[str, ...]
     angles: tuple[str, ...]
     working_modes: tuple[str, ...]
