@@ -4,9 +4,22 @@ and a README that follows the command line."""
 
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 
+import numpy as np
+import pytest
+
+import pmcalib
+from pmcalib import io, modes
+from pmcalib.cli import main
+from pmcalib.experiment import measurements_csv
+from pmcalib.robot import load_robot
+from pmcalib.selection import select_uniform
+from pmcalib.simulation import simulate
+
+MECHANISMS = pmcalib.available()
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -20,3 +33,106 @@ def test_the_packaging_asks_for_no_deprecated_licence_table_and_lists_its_data_p
     assert set(data) <= set(setuptools["packages"])
     for package, where in (("pmcalib.robots", ROOT / "src/pmcalib/robots"),):
         assert package in setuptools["packages"] and any(where.glob("*.toml"))
+
+
+# --- pmcalib init: a robot file for a real robot --------------------------------------
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+def test_init_writes_every_name_with_its_unit_meaning_and_zero_and_no_true(name, tmp_path,
+                                                                          capsys):
+    mech = pmcalib.mechanism(name)
+    out = tmp_path / "my.toml"
+    assert main(["init", "--mechanism", name, "--out", str(out)]) == 0
+    text = out.read_text(encoding="utf-8")
+    data = tomllib.loads(text)
+    assert "true" not in data and data["mechanism"] == name
+    flat = " ".join(line.lstrip("# ").strip() for line in text.splitlines())
+    robot = load_robot(out)  # it loads back, as a real robot
+    for n in mech.params:  # the unit the value is written in: delta's angles in degrees
+        assert f"{n} = " in text and f"{robot.display_unit(n)}: {mech.descriptions[n]}" in flat
+    for n in mech.joints + mech.pose:
+        assert mech.descriptions[n] in flat and mech.zeros[n] in flat
+    for sign, how in mech.mode_descriptions.items():
+        assert f"{sign}: {how}" in flat
+    assert f"generated/{name}.png" in flat and "noise_std" in data["measurement"]
+    assert robot.true is None and robot.mechanism is mech
+    assert "pmcalib select --robot" in capsys.readouterr().out
+
+
+def test_init_file_selects_poses_and_is_not_written_over(tmp_path, capsys):
+    out = tmp_path / "my.toml"
+    assert main(["init", "--mechanism", "fivebar", "--out", str(out)]) == 0
+    points = tmp_path / "points.csv"
+    assert main(["select", "--robot", str(out), "--budget", "40", "--out", str(points)]) == 0
+    assert len(io.read_table(points, ("theta1", "theta2"), ("x", "y"))) > 20
+    before = out.read_bytes()
+    capsys.readouterr()
+    assert main(["init", "--mechanism", "fivebar", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "exists" in err and "--force" in err
+    assert out.read_bytes() == before
+    assert main(["init", "--out", str(out)]) == 2  # neither --mechanism nor --robot
+
+
+# --- modes from the measurements --------------------------------------------------------
+
+
+def _measured(name: str, budget: int = 60):
+    robot = load_robot(name)
+    sel = select_uniform(robot, budget=budget)
+    return robot, simulate(robot, sel.joints, seed=0)
+
+
+@pytest.mark.parametrize("name", ["prrr", "fivebar", "delta"])
+def test_the_measurements_show_the_robots_modes_and_name_each_sign_a_file_gets_wrong(name):
+    robot, meas = _measured(name)
+    finding = modes.infer(robot, robot.nominal, meas.joints, meas.poses)
+    assert finding.modes(robot) == (robot.working, robot.assembly)
+    assert modes.contradictions(robot, finding) == []
+    flipped = modes.with_modes(robot, robot.working, tuple(-s for s in robot.assembly))
+    (said,) = modes.contradictions(flipped, finding)
+    sign = robot.mechanism.assembly_modes[0]
+    assert f"assembly gives {sign} = {-robot.assembly[0]:+d}" in said
+    assert f"show {sign} = {robot.assembly[0]:+d}" in said
+
+
+def test_calibrate_says_the_modes_and_uses_the_measured_ones_over_a_wrong_file(tmp_path,
+                                                                               capsys):
+    robot, meas = _measured("prrr", 80)
+    m = tmp_path / "m.csv"
+    m.write_text(measurements_csv(robot, meas, "test"), encoding="utf-8")
+    text = (ROOT / "src/pmcalib/robots/prrr.toml").read_text(encoding="utf-8")
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text(text.replace("working = [1, -1]", "working = [1, 1]"), encoding="utf-8")
+    out, fixed = tmp_path / "r.json", tmp_path / "fixed.toml"
+    assert main(["calibrate", "--robot", str(wrong), "--measurements", str(m), "--out",
+                 str(out), "--write-robot", str(fixed)]) == 0
+    said = capsys.readouterr()
+    assert "contradicts its measurements: [modes] working gives s2 = +1" in said.err
+    assert "s1" not in said.err.split("contradicts")[1].split(";")[0]
+    doc = json.loads(out.read_text())
+    assert doc["modes"]["working"] == [1, -1] and doc["modes"]["assembly"] == [-1]
+    assert load_robot(fixed).working == (1, -1)
+    assert main(["calibrate", "--robot", "prrr", "--measurements", str(m), "--out",
+                 str(out)]) == 0
+    assert "modes: the measurements show working = [1, -1], assembly = -1" in \
+        capsys.readouterr().out
+
+
+def test_init_from_measurements_writes_their_modes_or_a_measured_reference(tmp_path, capsys):
+    robot, meas = _measured("fivebar")
+    m = tmp_path / "m.csv"
+    m.write_text(measurements_csv(robot, meas, "test"), encoding="utf-8")
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text((ROOT / "src/pmcalib/robots/fivebar.toml").read_text(encoding="utf-8")
+                     .replace("working = [1, -1]", "working = [-1, -1]"), encoding="utf-8")
+    out = tmp_path / "my.toml"
+    assert main(["init", "--robot", str(wrong), "--from", str(m), "--out", str(out)]) == 0
+    assert load_robot(out).working == (1, -1) and load_robot(out).true is None
+    robot, meas = _measured("rpr3", 30)
+    m.write_text(measurements_csv(robot, meas, "test"), encoding="utf-8")
+    assert main(["init", "--mechanism", "rpr3", "--from", str(m), "--out", str(out),
+                 "--force"]) == 0
+    ref = load_robot(out).reference_pose
+    assert np.min(np.abs(meas.poses - ref).max(axis=1)) < 1e-5  # a measured pose

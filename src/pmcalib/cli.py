@@ -35,8 +35,8 @@ from pmcalib.values import MAX_DESIGN_POSES, MAX_ITERATIONS, MAX_POSES, shown
 
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
-COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study", "pmcalib.audit",
-                                    "pmcalib.worksheet")
+COMMAND_MODULES: tuple[str, ...] = ("pmcalib.starter", "pmcalib.catalog", "pmcalib.study",
+                                    "pmcalib.audit", "pmcalib.worksheet")
 
 
 def _robot(arg: str | None) -> Robot:
@@ -316,6 +316,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             args.write_robot, "--write-robot")
         table = read_measurements(robot, args.measurements)
         q, x = table.stack(mech.joints), table.stack(mech.pose)
+        robot, finding = modes_from_measurements(robot, q, x)
         held = read_measurements(robot, args.held_out) if args.held_out else None
         estimator, noise = estimator_options(args, robot)
         try:
@@ -342,6 +343,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             robot, result, std_errors=std, measurements=str(args.measurements),
             pose_std=pose_std, outlier_lines=outlier_lines, validation=validation,
             held_out=args.held_out, noise_floor=None if floor is None else floor[0])
+        if finding.votes:
+            doc["modes"] = finding.as_dict(robot)
         result_file.set(io.format_json(doc))
         if report_folder is not None:  # everything is drawn before anything is written
             report_folder.set_files(calibration_report(
@@ -373,6 +376,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             print(f"pmcalib: {args.write_robot} not written: the fit is not believed",
                   file=sys.stderr)
     return 0 if result.converged else 1
+
+
+def modes_from_measurements(robot: Robot, q, x):
+    """The working and assembly modes the measurements show at the nominal parameters
+    (pmcalib.modes), said on the terminal; where they contradict the robot file, a
+    warning naming the sign, and the robot in the measured modes."""
+    from pmcalib import modes
+
+    finding = modes.infer(robot, robot.nominal, q, x)
+    lines, warns = modes.explain(robot, finding)
+    for line in lines:
+        print(line)
+    for warning in warns:
+        print(f"pmcalib: warning: {warning}", file=sys.stderr)
+    if warns:
+        robot = modes.with_modes(robot, *finding.modes(robot))
+    return robot, finding
 
 
 def estimator_options(args: argparse.Namespace, robot: Robot) -> tuple[Estimator, Noise]:
