@@ -136,3 +136,24 @@ def test_init_from_measurements_writes_their_modes_or_a_measured_reference(tmp_p
                  "--force"]) == 0
     ref = load_robot(out).reference_pose
     assert np.min(np.abs(meas.poses - ref).max(axis=1)) < 1e-5  # a measured pose
+
+
+# --- pmcalib mechanisms NAME ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", MECHANISMS)
+def test_mechanisms_name_gives_units_meanings_zeros_modes_and_the_header_simulate_writes(
+        name, capsys):
+    mech = pmcalib.mechanism(name)
+    assert main(["mechanisms", name]) == 0
+    text = capsys.readouterr().out
+    for n in mech.params + mech.joints + mech.pose:
+        assert f"{n} [{mech.units[n]}]" in text and mech.descriptions[n] in text
+    for n in mech.joints + mech.pose:
+        assert mech.zeros[n] in text
+    for sign, how in mech.mode_descriptions.items():
+        assert f"{sign}: {how}" in text
+    robot, meas = _measured(name, 30)
+    written = [line for line in measurements_csv(robot, meas, "x").splitlines()
+               if not line.startswith("#")][0]
+    assert f"\n    {written}\n" in text

@@ -38,6 +38,57 @@ def describe(mech: Mechanism, robots: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _listed(mech: Mechanism, names: tuple[str, ...], zeros: bool = False) -> list[str]:
+    width = max(len(f"{n} [{mech.units[n]}]") for n in names)
+    lines = []
+    for n in names:
+        lines.append(f"    {f'{n} [{mech.units[n]}]':<{width}}  {mech.descriptions[n]}")
+        if zeros:
+            lines.append(f"    {'':<{width}}  {n} = {mech.zeros[n]}" if n in mech.joints else
+                         f"    {'':<{width}}  zero: {mech.zeros[n]}")
+    return lines
+
+
+def detail(mech: Mechanism, robots: list[str]) -> str:
+    """Everything a user of one mechanism needs to name and measure it: every parameter,
+    joint and pose coordinate with its unit, meaning and zero, the branch signs and how
+    to tell them, and the measurements header (all from the generated module)."""
+    header = ",".join(mech.joints + mech.pose)
+    lines = [f"{mech.name}: {mech.title}", "",
+             f"  parameters ({len(mech.params)}, in this order), calibrated:",
+             *_listed(mech, mech.params), "",
+             f"  joints ({len(mech.joints)}), as the controller reads them, and where each "
+             "is zero:", *_listed(mech, mech.joints, zeros=True), "",
+             f"  pose ({len(mech.pose)}), as the instrument measures it:",
+             *_listed(mech, mech.pose, zeros=True), ""]
+    if mech.mode_descriptions:
+        lines.append("  modes (robot file [modes]: working = the signs of inverse kinematics, "
+                     "assembly = those of forward kinematics; each +1 or -1):")
+        lines += [f"    {n}: {t}" for n, t in mech.mode_descriptions.items()]
+    missing = [k for k, has in (("forward", mech.has_forward_kinematics),
+                                ("inverse", mech.has_inverse_kinematics)) if not has]
+    if missing:
+        lines.append(f"  no closed-form {' or '.join(missing)} kinematics: robot file [modes] "
+                     + " and ".join(("reference_pose" if k == "forward" else "reference_joints")
+                                    for k in missing)
+                     + ", a configuration the robot is in; pmcalib follows its branch")
+    lines += ["",
+              f"  inverse kinematics: "
+              f"{_solved(mech, mech.has_inverse_kinematics, mech.working_modes)}",
+              f"  forward kinematics: "
+              f"{_solved(mech, mech.has_forward_kinematics, mech.assembly_modes)}",
+              f"  loop-closure constraints: {', '.join(mech.constraint_names)} (at least "
+              f"{mech.min_poses} poses to calibrate)", "",
+              "  measurements CSV (one row per pose; lines starting with # are comments):",
+              f"    {header}",
+              f"  points CSV (pmcalib select writes it, the same columns; its joints are "
+              "where to measure): " + header, "",
+              f"  built-in robots: {', '.join(robots) if robots else 'none'}",
+              f"  start a robot file: pmcalib init --mechanism {mech.name} --out robot.toml",
+              f"  derivation and figure: generated/{mech.name}.md, generated/{mech.name}.png"]
+    return "\n".join(lines)
+
+
 def robots_by_mechanism() -> dict[str, list[str]]:
     """Built-in robot names per mechanism name."""
     found: dict[str, list[str]] = {name: [] for name in available()}
@@ -49,20 +100,30 @@ def robots_by_mechanism() -> dict[str, list[str]]:
 def cmd_mechanisms(args: argparse.Namespace) -> int:
     robots = robots_by_mechanism()
     names = available()
+    if args.name is not None:
+        print(detail(mechanism(args.name), robots[mechanism(args.name).name]))
+        return 0
     if args.names_only:
         print("\n".join(names))
         return 0
     print("\n\n".join(describe(mechanism(n), robots[n]) for n in names))
-    print("\nRun one with `pmcalib run --robot NAME`; see generated/NAME.md for its derivation.")
+    print("\nRun one with `pmcalib run --robot NAME`; `pmcalib mechanisms NAME` describes one in "
+          "full; generated/NAME.md is its derivation.")
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``pmcalib mechanisms`` to the command line."""
     parser = subparsers.add_parser(
-        "mechanisms", help="list the mechanisms and built-in robots available",
+        "mechanisms", help="list the mechanisms and built-in robots available, or describe one",
         description="List every generated mechanism: its parameters, joints and pose, how "
-                    "its kinematics is solved, and the built-in robots that use it.")
+                    "its kinematics is solved, and the built-in robots that use it; with "
+                    "NAME, that mechanism in full (units, meanings, zeros, modes, the "
+                    "measurements header).")
+    parser.add_argument("name", nargs="?", metavar="NAME",
+                        help="describe this mechanism in full: every parameter, joint and "
+                             "pose coordinate with its unit, meaning and zero, the modes, "
+                             "and the measurements header")
     parser.add_argument("--names-only", action="store_true",
                         help="print only the mechanism names, one per line")
     parser.set_defaults(func=cmd_mechanisms)
