@@ -81,7 +81,7 @@ def detail(mech: Mechanism, robots: list[str]) -> str:
               f"{mech.min_poses} poses to calibrate)", "",
               "  measurements CSV (one row per pose; lines starting with # are comments):",
               f"    {header}",
-              f"  points CSV (pmcalib select writes it, the same columns; its joints are "
+              "  points CSV (pmcalib select writes it, the same columns; its joints are "
               "where to measure): " + header, "",
               f"  built-in robots: {', '.join(robots) if robots else 'none'}",
               f"  start a robot file: pmcalib init --mechanism {mech.name} --out robot.toml",
