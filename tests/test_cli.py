@@ -48,6 +48,25 @@ def test_run_writes_report_figures_and_files(full_run):
     assert "![convergence](fig2_convergence.png)" in report
 
 
+def test_run_report_says_why_its_pose_counts_differ_and_what_r_is_measured_in(full_run):
+    """Issue 17: 250 selected, 244 measured, 247 validation poses, each said in words;
+    ‖r‖ in mm, with σ read back from it."""
+    _, out = full_run
+    md = (out / "report.md").read_text()
+    doc = json.loads((out / "result.json").read_text())
+    dropped = len(doc["measurement"]["dropped_rows"])
+    selected = doc["selection"]["n_points"]
+    assert dropped > 0 and doc["n_poses"] == selected - dropped
+    assert (f"**Poses:** {selected} selected for calibration; {dropped} of them dropped "
+            "because the true robot cannot reach them") in md
+    assert f"{doc['n_poses']} measured and calibrated from" in md
+    assert f"The validation uses {doc['validation']['after']['n']} other poses" in md
+    rows = 2 * doc["n_poses"]
+    assert f"√({rows} − 9) = σ = {doc['sigma']:.3g} mm" in md
+    assert doc["residual_norm"] / np.sqrt(rows - 9) == pytest.approx(doc["sigma"], rel=1e-4)
+    assert "mm-equivalent" not in md and "mixed units" not in md
+
+
 def test_run_result_meets_the_issue_targets(full_run):
     _, out = full_run
     doc = json.loads((out / "result.json").read_text())

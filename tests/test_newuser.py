@@ -12,12 +12,14 @@ import numpy as np
 import pytest
 
 import pmcalib
-from pmcalib import io, modes
+import pmcalib.catalog
+from pmcalib import io, modes, validation
 from pmcalib.cli import main
 from pmcalib.experiment import measurements_csv
+from pmcalib.report import residual_text
 from pmcalib.robot import load_robot
 from pmcalib.selection import select_uniform
-from pmcalib.simulation import simulate
+from pmcalib.simulation import Measurements, simulate
 
 MECHANISMS = pmcalib.available()
 ROOT = Path(__file__).resolve().parents[1]
@@ -153,7 +155,39 @@ def test_mechanisms_name_gives_units_meanings_zeros_modes_and_the_header_simulat
         assert mech.zeros[n] in text
     for sign, how in mech.mode_descriptions.items():
         assert f"{sign}: {how}" in text
-    robot, meas = _measured(name, 30)
+    robot = load_robot(pmcalib.catalog.robots_by_mechanism()[name][0])
+    meas = Measurements(np.zeros((1, len(mech.joints))), np.zeros((1, len(mech.pose))),
+                        np.zeros(1, np.int64), np.zeros(0, np.int64))
     written = [line for line in measurements_csv(robot, meas, "x").splitlines()
-               if not line.startswith("#")][0]
+               if not line.startswith("#")][0]  # the header simulate writes
     assert f"\n    {written}\n" in text
+
+
+# --- reports that explain themselves ----------------------------------------------------
+
+
+def test_with_the_noise_given_r_is_in_multiples_of_it_and_gives_the_variance_factor():
+    robot, meas = _measured("prrr", 80)
+    result = pmcalib.calibrate(robot, robot.nominal, meas.joints, meas.poses,
+                               noise=pmcalib.Noise(pose_std={"x": 0.05, "y": 0.04}))
+    text = residual_text(result)
+    rows = 2 * len(meas)
+    assert "in multiples of that noise (no unit)" in text
+    assert f"‖r‖²/({rows} − 9) is the variance factor, {result.variance_factor:.3g}" in text
+    assert result.residual_norm ** 2 / (rows - 9) == pytest.approx(result.variance_factor)
+
+
+def test_the_noise_floor_is_an_expectation_whose_spread_is_what_noise_alone_gives():
+    """The RMS of n poses' Gaussian noise in k = 2 mm coordinates scatters by
+    rms/√(2kn): checked against 4000 simulated held-out sets."""
+    robot = pmcalib.default_robot()
+    sigma, n = 0.05, 97
+    floor = validation.noise_floor(robot, {"sigma": sigma, "sigma_given": False})
+    rms = np.sqrt((np.random.default_rng(1).normal(0, sigma, (4000, n, 2)) ** 2)
+                  .sum(axis=2).mean(axis=1))
+    assert floor[0] == pytest.approx(rms.mean(), rel=0.01)
+    spread = validation.noise_floor_spread(robot, floor[0], n)
+    assert spread == pytest.approx(rms.std(), rel=0.08)
+    text = validation.noise_floor_text(robot, floor, n)
+    assert f"{floor[0]:.4f} ± {spread:.4f} mm at these {n} poses" in text
+    assert "not a bound" in text and "cannot fall below" not in text

@@ -128,7 +128,7 @@ def _no_poses(robot: Robot, sel, how: str) -> InputError:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import RUN_FOLDER, run
+    from pmcalib.experiment import RUN_FOLDER, VALIDATION_GRID, pose_counts_text, run
 
     robot = _robot(args.robot)
     if robot.true is None:
@@ -156,6 +156,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(v)))
     print(f"\nvalidation at {v.before_stats.n} held-out poses: RMS position error "
           f"{v.before_stats.rms:.3f} mm -> {v.after_stats.rms:.4f} mm")
+    where = (VALIDATION_GRID if outcome.selection.step is not None else
+             "the quasi-random sequence's next usable points")
+    print(pose_counts_text(len(outcome.selection), len(outcome.measurements.dropped),
+                           v.before_stats.n, where).replace("**", ""))
     print(f"report: {Path(args.out) / 'report.md'} (and points.csv, measurements.csv, "
           "result.json, fig1_points.png … fig4_position_std.png)")
     return 0 if outcome.result.converged else 1
@@ -301,7 +305,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from pmcalib.experiment import calibration_report, final_std_errors
     from pmcalib.figures import REPORT_FIGURES
     from pmcalib.robot import calibrated_robot_toml
-    from pmcalib.validation import noise_floor, validate_measured
+    from pmcalib.validation import noise_floor, noise_floor_text, validate_measured
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
@@ -363,7 +367,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"\nheld-out measurements ({args.held_out}, {validation.before_stats.n} poses): "
               f"RMS {validation.before_stats.rms:.4f} mm (nominal) -> "
               f"{validation.after_stats.rms:.4f} mm (calibrated)"
-              + (f"; the measurement noise alone gives about {floor[0]:.4f} mm"
+              + (f"; {noise_floor_text(robot, floor, validation.before_stats.n)}"
                  if floor is not None else ""))
     print(f"\nresult -> {args.out}")
     if report_folder is not None:
@@ -506,6 +510,8 @@ def result_fields(robot: Robot, doc: dict, path: str) -> tuple:
 def cmd_validate(args: argparse.Namespace) -> int:
     from pmcalib.validation import (
         noise_floor,
+        noise_floor_spread,
+        noise_floor_text,
         validate_measured,
         validate_virtual,
         validation_poses,
@@ -534,6 +540,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
         floor = noise_floor(robot, noise) if args.measurements else None
         if floor is not None:
             stats["noise_floor_rms"] = floor[0]
+            stats["noise_floor_spread"] = noise_floor_spread(robot, floor[0],
+                                                             v.before_stats.n)
         if target is not None:
             target.set(io.format_json(stats))
             outputs.commit()
@@ -541,9 +549,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"\n{v.method} at {v.before_stats.n} poses: RMS {v.before_stats.rms:.4f} mm "
           f"(nominal) -> {v.after_stats.rms:.4f} mm (calibrated)")
     if floor is not None:
-        rms, how = floor
-        print(f"the measurement noise alone gives an RMS of about {rms:.4f} mm ({how}); "
-              "what is above it is model error and the calibration's own uncertainty")
+        print(noise_floor_text(robot, floor, v.before_stats.n))
     if not converged:
         print(f"pmcalib: {args.result}: the calibration did not converge (status "
               f"{shown(doc.get('status'), 40)}): its parameters are not believed, and neither "

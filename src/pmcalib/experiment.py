@@ -28,7 +28,7 @@ from pmcalib.selection import (
     usable,
 )
 from pmcalib.simulation import Measurements, simulate
-from pmcalib.validation import Validation, validate_virtual, validation_poses
+from pmcalib.validation import Validation, noise_floor_text, validate_virtual, validation_poses
 from pmcalib.values import MAX_ABS
 
 
@@ -61,10 +61,9 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
         text += (f" {len(outlier_lines)} pose(s) look like outliers (lines {shown}"
                  f"{' …' if len(outlier_lines) > 20 else ''} of `{measurements}`).")
     note = ""
-    if floor is not None:
-        note = (f"The measurement noise alone gives an RMS of about {floor[0]:.4f} mm "
-                f"({floor[1]}): a perfect calibration would not go below it; what is "
-                "above it is model error and the calibration's own uncertainty.")
+    if floor is not None and validation is not None:
+        text_ = noise_floor_text(robot, floor, validation.before_stats.n)
+        note = text_[0].upper() + text_[1:] + "."
     files = [(result_file, "calibrated parameters, standard errors, iterations"
               + (", validation" if validation is not None else "")),
              (measurements, "the measurements calibrated from")]
@@ -129,6 +128,23 @@ def optimal_description(robot: Robot, chosen: Design, margin: float,
     return (f"{len(chosen)} poses {what} at the nominal parameters, from "
             f"{len(chosen.candidates)} usable poses of a fine grid (singularity margin > "
             f"{margin:g}, {guard_text(robot, tolerance)}); {chosen.distinct} distinct")
+
+
+def pose_counts_text(selected: int, dropped: int, validation: int | None = None,
+                     where: str = "") -> str:
+    """Why a run's pose counts differ, in words."""
+    measured = selected - dropped
+    text = f"**Poses:** {selected} selected for calibration"
+    if dropped:
+        text += (f"; {dropped} of them dropped because the true robot cannot reach them "
+                 "(usable at the nominal parameters, out of reach at the true ones, so "
+                 f"nothing could be measured there); {measured} measured and calibrated from")
+    else:
+        text += f", all {measured} measured and calibrated from"
+    if validation is not None:
+        text += (f". The validation uses {validation} other poses ({where}), none of them a "
+                 "calibration pose: its count is that of its own usable poses")
+    return text + "."
 
 
 def check_measured(meas: Measurements, noise_std: float | None) -> None:
@@ -244,6 +260,10 @@ def run(robot: Robot, out: str | None, *, budget: int | None = DEFAULT_BUDGET,
     return outcome
 
 
+#: Where a virtual run validates when its poses come from a grid.
+VALIDATION_GRID = "poses of the workspace grid offset by half a step"
+
+
 def _run(robot, budget, step, margin, seed, noise_std, estimator, stopping, strategy,
          tolerance, log) -> RunOutcome:
     formulation = None if estimator is None else estimator.formulation
@@ -303,12 +323,12 @@ def _run(robot, budget, step, margin, seed, noise_std, estimator, stopping, stra
                         f"σ = {sigma:g} mm (seed {seed}): {len(meas)} poses"
                         + (f"; {meas.dropped_message('calibration pose')}."
                            if len(meas.dropped) else "; all reachable."))
+    where = (VALIDATION_GRID if sel.step is not None else "usable points of the "
+             "quasi-random sequence after those the calibration poses came from")
     folder["report.md"] = report.report_markdown(
         robot, result, std_errors=std,
         selection={"text": selection_text(sel, strategy, guard_text(robot, tolerance))},
         measurement={"text": measurement_text}, validation=val, figures=pngs,
-        uncertainty=report.uncertainty_markdown(robot, result),
-        **({} if sel.step is not None else {
-            "validation_where": "usable points of the quasi-random sequence after those "
-                                "the calibration poses came from"}))
+        uncertainty=report.uncertainty_markdown(robot, result), validation_where=where,
+        counts=pose_counts_text(len(sel), len(meas.dropped), val.before_stats.n, where))
     return RunOutcome(robot, sel, meas, result, val, std, contents=folder)

@@ -123,19 +123,40 @@ CONVERGENCE_HEADER = ["iteration k", "‖r(d_k)‖", "‖Δd_k‖", "step"]
 
 
 def residual_text(result: CalibrationResult) -> str:
-    """What ‖r‖ in the convergence table is, for the result's formulation."""
+    """What ‖r‖ and ‖Δd‖ in the convergence table are measured in, for the result's
+    formulation and noise (and, where it holds, how ‖r‖ gives σ)."""
     formulation = getattr(result, "formulation", "implicit")
-    what = {
-        "implicit": "the stacked raw loop-closure residuals f (mm²)",
-        "weighted": "the loop-closure residuals of every pose whitened by their linearised "
-                    "covariance (the weighted formulation; mm-equivalent, or multiples of "
-                    "the given pose noise)",
-        "explicit": "the position errors between forward kinematics and measurement "
-                    "(the explicit formulation; mm, or multiples of the given pose noise)",
-    }[formulation]
-    return (f"‖r‖ is the Euclidean norm of {what}, ‖Δd‖ that of the parameter update "
-            "(mixed units); *step* is GN for a Gauss-Newton step, LM with its damping λ when "
-            "a Gauss-Newton step would have raised the cost.")
+    mech = result.mechanism
+    m, n = len(mech.constraint_names), result.n_poses
+    free = len(mech.params) - len(result.fixed)
+    given = result.sigma_given
+    of = f"all {n} poses"
+    if formulation == "implicit":
+        what = (f"the raw loop-closure residuals f of {of} ({m} per pose), in mm² for a "
+                "constraint that is a difference of squared lengths: not a position error")
+    elif formulation == "weighted":
+        what = (f"the loop-closure residuals of {of} ({m} per pose), each divided by its "
+                "standard deviation under "
+                + ("the pose noise given: in multiples of that noise (no unit)" if given else
+                   "a pose noise of 1 mm: in mm, as a position error is"))
+    else:
+        what = (f"the differences between the forward kinematics and the measured poses of "
+                f"{of}, " + ("divided by the pose noise given: in multiples of it (no unit)"
+                             if given else "in the pose's units (mm, and rad for an angle)"))
+    check = ""
+    rows = n * m
+    if formulation == "weighted" and result.loss == "linear" and rows > free:
+        if given:
+            check = (f" The final ‖r‖²/({rows} − {free}) is the variance factor, "
+                     f"{result.variance_factor:.3g} (≈ 1 when the noise given is right).")
+        elif result.sigma == result.sigma:  # not NaN
+            check = (f" The final ‖r‖/√({rows} − {free}) = σ = {result.sigma:.3g} mm, the "
+                     f"noise the fit found ({rows} residuals less {free} free parameters).")
+    return (f"‖r‖ is the Euclidean norm of {what}.{check} ‖Δd‖ is the norm of the parameter "
+            "step, its mm and rad added as plain numbers (0.01 rad counts as 0.01 mm): it "
+            "shows the steps shrinking, not a distance in one unit. *step* is GN for a "
+            "Gauss-Newton step, LM with its damping λ when a Gauss-Newton step would have "
+            "raised the cost.")
 
 
 def uncertainty_markdown(robot: Robot, result: CalibrationResult) -> str:
@@ -271,12 +292,13 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
                     figures: dict[str, str], uncertainty: str | None = None,
                     validation_where: str = "poses of the workspace grid offset by half a "
                                             "step",
-                    validation_note: str = "",
+                    validation_note: str = "", counts: str = "",
                     files: tuple[tuple[str, str], ...] = RUN_FILES) -> str:
     """report.md: the outcome of a calibration, readable on its own.
 
     ``validation_where`` says which poses the validation used, ``validation_note``
-    adds a sentence after its table (the noise floor of measured validation);
+    adds a sentence after its table (the noise floor of measured validation),
+    ``counts`` one after the summary (why the pose counts differ);
     ``files`` lists (name, what) of the files that go with the report.
     """
     mech = robot.mechanism
@@ -294,6 +316,8 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
             f"position error fell from **{b.rms:.3f} mm** with the nominal parameters to "
             f"**{a.rms:.4f} mm** after calibration ({validation.improvement:.0f}× smaller; "
             f"worst case {b.max:.3f} → {a.max:.4f} mm).")
+    if counts:
+        lines += ["", counts]
     lines += ["", "## Parameters", ""]
     lines.append(markdown_table(parameter_header(robot, std_errors is not None),
                                 parameter_rows(robot, result, std_errors)))

@@ -146,3 +146,24 @@ def noise_floor(robot: Robot, doc: dict) -> tuple[float, str] | None:
         return (float(sigma) * math.sqrt(len(mm)),
                 f"σ = {sigma:.3g} mm per coordinate, estimated by the calibration")
     return None
+
+
+def noise_floor_spread(robot: Robot, rms: float, n: int) -> float:
+    """How much the RMS error at ``n`` held-out poses scatters from noise alone, one
+    standard deviation: with k length coordinates of Gaussian noise the squared error of
+    a pose is σ²·χ²_k, so its mean over n poses has a relative spread √(2/(k·n)) and
+    the RMS half that (rms / √(2·k·n))."""
+    k = max(1, int(robot.mechanism.length_mask(robot.mechanism.pose).sum()))
+    return float(rms / math.sqrt(2 * k * max(n, 1)))
+
+
+def noise_floor_text(robot: Robot, floor: tuple[float, str], n: int) -> str:
+    """The sentence that says what the noise floor is: the error expected from the noise
+    of the held-out measurements alone, with its spread; not a bound."""
+    rms, how = floor
+    spread = noise_floor_spread(robot, rms, n)
+    return (f"the measurement noise alone is expected to give an RMS of {rms:.4f} ± "
+            f"{spread:.4f} mm at these {n} poses ({how}): what a perfect calibration would "
+            "show against noisy measurements, an expectation with that spread, not a bound "
+            "(a calibrated RMS a little below it is chance); what is well above it is "
+            "model error and the calibration's own uncertainty")
