@@ -147,7 +147,7 @@ def test_unreachable_inputs_give_nan_rows_without_warnings(name):
 
 
 def test_prrr_assembly_mode_is_the_sign_of_the_cross_product():
-    """DESIGN.md: assembly = sign of z of (O2 − O1) × (X − O1)."""
+    """The assembly mode (MODE_DESCRIPTIONS): the sign of z of (O2 − O1) × (X − O1)."""
     robot = pmcalib.default_robot()
     mech = robot.mechanism
     _, q, _, _ = configurations("prrr", np.random.default_rng(5))

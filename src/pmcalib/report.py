@@ -247,7 +247,7 @@ def result_document(robot: Robot, result: CalibrationResult, *,
                     measurement: dict | None = None, validation: Validation | None = None,
                     held_out: str | None = None,
                     noise_floor: float | None = None) -> dict:
-    """result.json, built in one place: DESIGN.md's fields (the result's as_dict()),
+    """result.json, built in one place: the README's fields (the result's as_dict()),
     the robot, and, for a virtual robot, the true parameters and the errors; then
     what the command knows, each under its key when given: the measurements file,
     the pose noise the calibration was told (validate reads it), the file lines of

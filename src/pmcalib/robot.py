@@ -227,8 +227,8 @@ def default_robot_name() -> str:
 
 
 def default_robot() -> Robot:
-    """The default built-in robot (default_robot_name(); DESIGN.md's embedded virtual
-    robot)."""
+    """The default built-in robot (default_robot_name(); the PR-RR robot of the course
+    report pmcalib grew from, as a virtual robot)."""
     return load_robot(default_robot_name())
 
 

@@ -1,0 +1,61 @@
+"""The README's command synopsis, rendered from the argparse definitions.
+
+:func:`markdown` is every subcommand's usage line as ``pmcalib COMMAND --help``
+prints it (at a fixed width) and its one-line help; a test compares the README's
+section between :data:`BEGIN` and :data:`END` with it, and
+``python -m pmcalib.synopsis README.md`` rewrites that section.  So the synopsis
+cannot drift from the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+from pathlib import Path
+
+BEGIN = "<!-- synopsis: begin (rendered from the argparse definitions: python -m pmcalib.synopsis README.md) -->"
+END = "<!-- synopsis: end -->"
+#: The width the usage lines are wrapped at (argparse would take the terminal's).
+WIDTH = 92
+
+
+def commands() -> list[tuple[str, str, str]]:
+    """(name, one-line help, usage) of every subcommand, in the order of ``--help``."""
+    from pmcalib.cli import build_parser
+
+    parser = build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    helps = {c.dest: c.help for c in action._choices_actions}
+    out = []
+    for name, sub in action.choices.items():
+        sub.formatter_class = functools.partial(argparse.HelpFormatter, width=WIDTH)
+        first, *rest = sub.format_usage().rstrip().split("\n")
+        indent = len("usage: ")  # argparse aligns the continuation lines after it
+        usage = "\n".join([first.removeprefix("usage: ")] + [line[indent:] for line in rest])
+        out.append((name, helps.get(name) or "", usage))
+    return out
+
+
+def markdown() -> str:
+    """The synopsis section: one usage block per command, its help above it."""
+    lines = [BEGIN, ""]
+    for name, help_, usage in commands():
+        lines += [f"**`{name}`**: {help_}", "", "```", usage, "```", ""]
+    lines.append(END)
+    return "\n".join(lines)
+
+
+def update(path: Path) -> bool:
+    """Rewrite the synopsis section of the Markdown file ``path``; True if it changed."""
+    text = path.read_text(encoding="utf-8")
+    start, stop = text.index(BEGIN), text.index(END) + len(END)
+    new = text[:start] + markdown() + text[stop:]
+    if new != text:
+        path.write_text(new, encoding="utf-8")
+    return new != text
+
+
+if __name__ == "__main__":  # python -m pmcalib.synopsis README.md
+    for arg in sys.argv[1:]:
+        print(f"{arg}: synopsis {'rewritten' if update(Path(arg)) else 'up to date'}")
