@@ -16,10 +16,10 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 generate: $(STAMP)
-	$(PY) -m derive --out generated
+	$(PY) -m pmcalib.derive --out generated
 
 check-generated: $(STAMP)
-	$(PY) -m derive --check generated
+	$(PY) -m pmcalib.derive --check generated
 
 # The tests regenerate generated/ once (tests/conftest.py) and compare it with the
 # committed files, so `test` does not run `check-generated` (which a git hook uses) first.

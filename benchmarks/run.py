@@ -17,7 +17,7 @@ in the test suite.
    a per-pose loop.
 3. The default call at N = 10³ … 10⁶: time and peak memory, in a child
    process.
-4. `python -m derive --out <tmp>` (what `make generate` runs) from clean, and
+4. `python -m pmcalib.derive --out <tmp>` (what `make generate` runs) from clean, and
    `python -c "import pmcalib"`.
 5. `pmcalib select --robot prrr --strategy d-optimal --budget 250`, end to end in
    a child process, beside the uniform select; and its exchange (design.d_optimal)
@@ -46,7 +46,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))  # for derive/
 
 SUPERSCRIPT = str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹")
 ROWS: list[tuple[str, str, str, str, str, str, str]] = []
@@ -250,10 +249,10 @@ def random_poses(robot, n: int, seed: int = 0):
 
 def bench_evaluation(repeats: int, n: int = 100_000) -> None:
     import sympy as sp
+    from pmcalib.derive import calculus
+    from pmcalib.derive.generate import discover
 
     import pmcalib
-    from derive import calculus
-    from derive.generate import discover
 
     robot = pmcalib.default_robot()
     gen = robot.mechanism
@@ -387,7 +386,7 @@ def bench_startup(repeats: int) -> None:
 
     def generate():
         with tempfile.TemporaryDirectory() as tmp:
-            subprocess.run([py, "-m", "derive", "--out", tmp], check=True, cwd=ROOT,
+            subprocess.run([py, "-m", "pmcalib.derive", "--out", tmp], check=True, cwd=ROOT,
                            capture_output=True)
 
     probe = ("import sys, pmcalib; bad = [m for m in ('sympy', 'matplotlib', 'scipy') "
@@ -407,7 +406,7 @@ def bench_startup(repeats: int) -> None:
                  "scipy": import_scipy_optimize}, repeats, dict.fromkeys(
                      ("pmcalib", "numpy", "scipy"), 1))
     t_imp, t_np, t_sc = t["pmcalib"], t["numpy"], t["scipy"]
-    row("4. start-up", "python -m derive --out <tmp>", "all mechanisms", t_gen, "",
+    row("4. start-up", "python -m pmcalib.derive --out <tmp>", "all mechanisms", t_gen, "",
         "what `make generate` runs")
     row("4. start-up", 'python -c "import pmcalib"', "", t_imp, "1",
         "no sympy, matplotlib, scipy")

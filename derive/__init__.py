@@ -1,0 +1,61 @@
+"""pmcalib.derive: describe a mechanism in SymPy; get its code, its proofs and its document.
+
+Installed with the ``derive`` extra (``pip install "pmcalib[derive]"``, which brings
+SymPy and jinja2).  A mechanism file declares its quantities, writes its vector loop
+and loop-closure constraints, optionally its closed-form kinematics and a drawing, and
+ends with one ``MECHANISM = Mechanism(...)``; ``pmcalib derive FILE`` (or, for the
+built-in mechanisms in ``pmcalib.derive.mechanisms``, ``make generate``) checks,
+differentiates, verifies and renders it.  The public names, by what they are for:
+
+* quantities and signs: :func:`quantity` (a parameter, joint or pose coordinate, with
+  its unit ``"mm"`` or ``"rad"``, meaning and LaTeX), :func:`sign` (a branch sign, ±1);
+* vectors and rotations: :func:`unit`, :func:`rotate`, :func:`norm2`;
+* loops: :class:`Loop` (named intermediate points and scalars, in order);
+* constraints: :class:`Constraint`;
+* closed forms: :class:`ClosedForm`, with :func:`two_link_angle` and
+  :func:`circle_intersection` for the constructions planar legs keep meeting;
+* drawings: :class:`Drawing`;
+* the whole: :class:`Mechanism`; what is refused raises :class:`GenerationError`.
+
+The README's section *Your own mechanism* walks through a complete file.
+"""
+
+try:
+    import sympy  # noqa: F401
+except ImportError as exc:  # pragma: no cover - depends on the installation
+    raise ImportError(
+        "pmcalib.derive needs SymPy and jinja2, which come with the derive extra: "
+        'pip install "pmcalib[derive]"') from exc
+
+from .model import (
+    ClosedForm,
+    Constraint,
+    Drawing,
+    GenerationError,
+    Mechanism,
+    Step,
+    Symbol,
+    quantity,
+    sign,
+    step,
+)
+from .vectors import Loop, circle_intersection, norm2, rotate, two_link_angle, unit
+
+__all__ = [
+    "ClosedForm",
+    "Constraint",
+    "Drawing",
+    "GenerationError",
+    "Loop",
+    "Mechanism",
+    "Step",
+    "Symbol",
+    "circle_intersection",
+    "norm2",
+    "quantity",
+    "rotate",
+    "sign",
+    "step",
+    "two_link_angle",
+    "unit",
+]

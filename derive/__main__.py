@@ -1,7 +1,7 @@
-"""``python -m derive``: regenerate generated/ (see derive/generate.py)."""
+"""``python -m pmcalib.derive``: regenerate generated/ (see pmcalib/derive/generate.py)."""
 
 import sys
 
-from derive.generate import main
+from .generate import main
 
 sys.exit(main())

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from derive.model import Mechanism, Step, Symbol
+from .model import Mechanism, Step, Symbol
 
 
 @dataclass(frozen=True)

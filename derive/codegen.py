@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 
-from derive.declarations import check_declared
-from derive.model import GenerationError, Step
+from .declarations import check_declared
+from .model import GenerationError, Step
 
 
 class Printer(NumPyPrinter):

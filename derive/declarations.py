@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sympy as sp
 
-from derive.model import GenerationError, Mechanism
+from .model import GenerationError, Mechanism
 
 
 def check_declared(expr: sp.Expr, allowed: set[sp.Symbol], where: str) -> None:

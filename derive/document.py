@@ -30,11 +30,11 @@ from collections.abc import Sequence
 
 import sympy as sp
 
-from derive import calculus
-from derive.identifiability import PARAMETER_SETS, POSES, generic_ranks
-from derive.model import Mechanism
-from derive.readable import differences, readable
-from derive.specs import ClosedFormSection, DocumentSpec, Equation
+from . import calculus
+from .identifiability import PARAMETER_SETS, POSES, generic_ranks
+from .model import Mechanism
+from .readable import differences, readable
+from .specs import ClosedFormSection, DocumentSpec, Equation
 
 
 class Latex:
@@ -366,8 +366,8 @@ def correlations(mech: Mechanism, threshold: float = 0.5) -> tuple[dict, ...]:
     over random valid poses (unit pose noise): full rank, yet nearly dependent."""
     import numpy as np
 
-    from derive.identifiability import POSES, SEED
-    from derive.sampling import Sampler
+    from .identifiability import POSES, SEED
+    from .sampling import Sampler
 
     sampler = Sampler(mech)
     rng = np.random.default_rng(SEED)

@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 import sympy as sp
 
-from derive.calculus import expand_steps
-from derive.document import Latex, distance_form, point_latex
-from derive.model import Mechanism
-from derive.sampling import Sampler
+from .calculus import expand_steps
+from .document import Latex, distance_form, point_latex
+from .model import Mechanism
+from .sampling import Sampler
 
 SEED = 7
 ANGLE_SHOW = 2.0  # illustrative angles: reference + ANGLE_SHOW * spread, so each is visible

@@ -1,7 +1,7 @@
 """Generate ``generated/<mechanism>.py`` and ``generated/<mechanism>.md``.
 
-    python -m derive --out generated        # what `make generate` runs
-    python -m derive --check generated      # what `make check-generated` runs
+    python -m pmcalib.derive --out generated        # what `make generate` runs
+    python -m pmcalib.derive --check generated      # what `make check-generated` runs
 
 Every mechanism module in ``derive/mechanisms/`` is checked (declared symbols),
 differentiated, its closed forms verified, and rendered through the jinja2
@@ -22,12 +22,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-import jinja2
+try:
+    import jinja2
+except ImportError as exc:  # pragma: no cover - depends on the installation
+    raise ImportError('pmcalib.derive needs jinja2 to render code and documents; it comes '
+                      'with the derive extra: pip install "pmcalib[derive]"') from exc
 
-from derive import calculus, declarations, document, figure, module, verification
-from derive.model import GenerationError, Mechanism
-from derive.specs import Spec
 from pmcalib import contract
+
+from . import calculus, declarations, document, figure, module, verification
+from .model import GenerationError, Mechanism
+from .specs import Spec
 
 ROOT = Path(__file__).resolve().parent
 TEMPLATES = ROOT / "templates"
@@ -35,11 +40,11 @@ TEMPLATES = ROOT / "templates"
 
 def discover() -> list[Mechanism]:
     """Every ``MECHANISM`` defined in a module of ``derive.mechanisms``, by name."""
-    import derive.mechanisms as package
+    from . import mechanisms as package
 
     found = []
     for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda i: i.name):
-        source = importlib.import_module(f"derive.mechanisms.{info.name}")
+        source = importlib.import_module(f"{package.__name__}.{info.name}")
         mech = getattr(source, "MECHANISM", None)
         if isinstance(mech, Mechanism):
             if mech.name != info.name:
@@ -211,7 +216,8 @@ def check(target: Path) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m derive", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m pmcalib.derive",
+                                     description=__doc__.split("\n")[0])
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--out", type=Path, help="write the generated files here")
     group.add_argument("--check", type=Path, help="fail if this folder is not up to date")

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 import sympy as sp
 
-from derive.calculus import expand_steps
-from derive.model import GenerationError, Mechanism, Symbol
-from derive.sampling import Sampler
+from .calculus import expand_steps
+from .model import GenerationError, Mechanism, Symbol
+from .sampling import Sampler
 
 RANK_TOLERANCE = 1e-8  # singular values below this (relative) count as zero
 SEED = 20211209

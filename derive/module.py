@@ -11,11 +11,12 @@ from __future__ import annotations
 import textwrap
 from collections.abc import Sequence
 
-from derive import codegen
-from derive.calculus import Partial
-from derive.model import ClosedForm, Mechanism, Symbol
-from derive.specs import Constant, Function, ModuleSpec
 from pmcalib import contract
+
+from . import codegen
+from .calculus import Partial
+from .model import ClosedForm, Mechanism, Symbol
+from .specs import Constant, Function, ModuleSpec
 
 COMMENT_WIDTH = 100
 

@@ -22,9 +22,10 @@ import numpy as np
 import numpy.typing as npt
 import sympy as sp
 
-from derive.calculus import expand_steps
-from derive.model import GenerationError, Mechanism
 from pmcalib import kinematics
+
+from .calculus import expand_steps
+from .model import GenerationError, Mechanism
 
 Array = npt.NDArray[np.float64]
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from derive.codegen import Body
+from .codegen import Body
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import sympy as sp
 
-from derive.model import Step, step
+from .model import Step, step
 
 
 def unit(angle: sp.Expr) -> sp.Matrix:

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import mpmath
 import sympy as sp
 
-from derive.calculus import expand_steps
-from derive.model import ClosedForm, GenerationError, Mechanism, Symbol
+from .calculus import expand_steps
+from .model import ClosedForm, GenerationError, Mechanism, Symbol
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ HASH_SEED = "54321" if os.environ.get("PYTHONHASHSEED") == "12345" else "12345"
 
 
 class _Regeneration:
-    """`python -m derive --out` into a temporary folder, in a subprocess under
+    """`python -m pmcalib.derive --out` into a temporary folder, in a subprocess under
     PYTHONHASHSEED=HASH_SEED, started as soon as the collected tests are known to need
     it, so that it runs beside the first tests (it takes seconds)."""
 
@@ -34,7 +34,7 @@ class _Regeneration:
         self.log = tempfile.TemporaryFile("w+")
         env = {**os.environ, "PYTHONHASHSEED": HASH_SEED}
         # one worker: it shares the machine with the tests meanwhile
-        command = [sys.executable, "-m", "derive", "--jobs", "1", "--out",
+        command = [sys.executable, "-m", "pmcalib.derive", "--jobs", "1", "--out",
                    str(self.out / "generated")]
         self.process = subprocess.Popen(command, cwd=ROOT, env=env,
                                         stdout=subprocess.DEVNULL, stderr=self.log)
@@ -42,7 +42,7 @@ class _Regeneration:
     def result(self) -> Path:
         code = self.process.wait()
         self.log.seek(0)
-        assert code == 0, f"python -m derive failed:\n{self.log.read()}"
+        assert code == 0, f"python -m pmcalib.derive failed:\n{self.log.read()}"
         return self.out / "generated"
 
     def close(self) -> None:

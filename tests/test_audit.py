@@ -170,7 +170,7 @@ def test_without_sympy_the_command_says_how_to_install(tmp_path):
             f"sys.exit(main(['audit', {str(claims)!r}]))")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert run.returncode == 2
-    assert 'pip install -e ".[derive]"' in run.stderr
+    assert 'pip install "pmcalib[derive]"' in run.stderr
 
 
 def test_the_command_line_does_not_import_sympy():

@@ -17,9 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import sympy as sp
-
-from derive.generate import discover
-from derive.sampling import Sampler
+from pmcalib.derive.generate import discover
+from pmcalib.derive.sampling import Sampler
 
 ROOT = Path(__file__).resolve().parents[1]
 MECHANISMS = {m.name: m for m in discover()}
@@ -142,8 +141,8 @@ def test_document_teaches_each_step_and_has_its_figure(name):
 
 def _five_bar():
     """A mechanism with no closed forms, to check that the document code is generic."""
-    from derive.model import Constraint, Drawing, Mechanism, quantity
-    from derive.vectors import Loop, norm2, unit
+    from pmcalib.derive.model import Constraint, Drawing, Mechanism, quantity
+    from pmcalib.derive.vectors import Loop, norm2, unit
 
     def q(name, unit_, latex, ref, spread):
         return quantity(name, unit_, name, latex, reference=ref, spread=spread)
@@ -176,7 +175,7 @@ def _five_bar():
 
 
 def test_document_is_generic_for_a_mechanism_without_closed_forms(tmp_path):
-    from derive.generate import render
+    from pmcalib.derive.generate import render
 
     render([_five_bar()], tmp_path)
     text = (tmp_path / "fivebarmock.md").read_text(encoding="utf-8")

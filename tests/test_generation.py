@@ -10,10 +10,9 @@ import sys
 import pytest
 import sympy as sp
 from conftest import HASH_SEED, ROOT
-
-from derive import verification
-from derive.generate import STALE, compare, discover, render, render_code
-from derive.model import ClosedForm, Constraint, GenerationError
+from pmcalib.derive import verification
+from pmcalib.derive.generate import STALE, compare, discover, render, render_code
+from pmcalib.derive.model import ClosedForm, Constraint, GenerationError
 
 
 def test_committed_generated_folder_is_up_to_date(regenerated):
@@ -93,8 +92,8 @@ def test_symbolic_check_proves_true_and_rejects_false_identities():
 def test_a_declared_quantity_is_a_symbol_that_keeps_its_declaration():
     import pickle
 
-    from derive.mechanisms import prrr
-    from derive.model import quantity
+    from pmcalib.derive.mechanisms import prrr
+    from pmcalib.derive.model import quantity
 
     assert isinstance(prrr.l21, sp.Symbol) and prrr.l21.is_real
     assert (prrr.l21**2).free_symbols == {prrr.l21}

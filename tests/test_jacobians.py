@@ -67,9 +67,8 @@ def _sympy_reference(name):
     substituted first, then differentiated, independently of the chain rule the
     generator uses."""
     import sympy as sp
-
-    from derive.calculus import expand_steps
-    from derive.generate import discover
+    from pmcalib.derive.calculus import expand_steps
+    from pmcalib.derive.generate import discover
 
     m = next(mm for mm in discover() if mm.name == name)
     syms = [q for q in m.params + m.joints + m.pose]
@@ -106,7 +105,7 @@ def _load(path, module_name):
 
 
 def test_cse_and_no_cse_give_the_same_numbers(tmp_path):
-    from derive.generate import discover, render_code
+    from pmcalib.derive.generate import discover, render_code
 
     render_code(discover(), tmp_path, cse=False)
     for name in MECHANISMS:

@@ -225,7 +225,8 @@ def test_readme_section_is_the_contract_table():
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     start, stop = text.index(contract.BEGIN), text.index(contract.END) + len(contract.END)
     assert text[start:stop] == contract.markdown(), (
-        "README.md's contract section is stale: run `python -m derive --contract README.md`")
+        "README.md's contract section is stale: run "
+        "`python -m pmcalib.derive --contract README.md`")
 
 
 def test_mechanism_holds_every_contract_entry_under_its_attribute():

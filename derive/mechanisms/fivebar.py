@@ -10,10 +10,9 @@ Two revolute legs carry the end effector X = (x, y):
 Closing the loop A1 -> C1 -> X <- C2 <- A2 gives one equation per distal link.
 """
 
+from pmcalib.derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
+from pmcalib.derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 from sympy import Matrix
-
-from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
-from derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 
 # --- Parameters --------------------------------------------------------------
 A1x = quantity("A1x", "mm", "base pivot of leg 1, x", "A_{1x}", reference=-40.0, spread=4.0)

@@ -12,10 +12,9 @@ Two legs carry the end effector X = (x, y):
 Closing the loop P1 -> O1 -> X <- O2 <- P2 gives one equation per passive link.
 """
 
+from pmcalib.derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
+from pmcalib.derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 from sympy import Matrix, sqrt
-
-from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
-from derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 
 # --- Parameters d (the seed's vector, in its order) --------------------------
 l21 = quantity("l21", "mm", "passive link O1–X of the prismatic leg", "l_{21}",

@@ -18,10 +18,9 @@ only A_i − R(phi)·B_i can be told apart, rank 9).  No parameter is fixed by
 convention.
 """
 
+from pmcalib.derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity
+from pmcalib.derive.vectors import Loop, norm2, rotate
 from sympy import Matrix, sqrt
-
-from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity
-from derive.vectors import Loop, norm2, rotate
 
 # --- Parameters --------------------------------------------------------------
 # base points A_i in the base frame and platform points B_i in the platform frame

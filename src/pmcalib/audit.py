@@ -39,8 +39,8 @@ Exit status: 0 every claim correct; 1 some claim wrong or unanswered; 2 the
 file cannot be read, holds no claim, or has an unreadable (or too large) claim.
 ``--json`` prints the same as one JSON document (schema: :data:`JSON_SCHEMA`).
 
-SymPy and the ``derive/`` folder of a source checkout are needed (``pip
-install -e ".[derive]"``); ``import pmcalib`` never imports SymPy.
+SymPy is needed (the derive extra, which brings ``pmcalib.derive``: ``pip install
+"pmcalib[derive]"``); ``import pmcalib`` never imports SymPy.
 """
 
 from __future__ import annotations
@@ -61,7 +61,6 @@ import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from pmcalib.notation import (
@@ -81,8 +80,8 @@ __all__ = ["FUNCTIONS", "CONSTANTS", "Unreadable", "Derivation", "Outcome", "aud
            "audit_text", "exit_code", "JSON_SCHEMA"]
 
 INSTALL_HINT = (
-    'pmcalib audit needs SymPy and the derivation in derive/: from a source checkout run\n'
-    '    pip install -e ".[derive]"'
+    'pmcalib audit needs SymPy (the derive extra): pip install "pmcalib[derive]", or from a '
+    'source checkout pip install -e ".[derive]"'
 )
 
 MAX_LINE = 2000  # characters in one claim
@@ -115,7 +114,7 @@ _ALLOWED_NODES = (ast.Expression, ast.Load, ast.Name, ast.Constant, ast.Call, as
 
 
 class NeedsDerive(Exception):
-    """SymPy or the derive/ folder is missing."""
+    """SymPy (the derive extra) is missing."""
 
 
 class TooLargeToCheck(Exception):
@@ -303,16 +302,16 @@ class Derivation:
     """One mechanism's derivation (derive/), with what a claim may name."""
 
     def __init__(self, name: Any) -> None:
-        """``name``: a mechanism of derive/mechanisms, or a ``derive.model.Mechanism``."""
+        """``name``: a mechanism of pmcalib.derive.mechanisms, or a ``pmcalib.derive.Mechanism``."""
         import numpy as np
         import sympy as sp
 
-        from derive import calculus, readable
-        from derive.sampling import Sampler
+        from pmcalib.derive import calculus, readable
+        from pmcalib.derive.sampling import Sampler
 
         if isinstance(name, str):
             try:
-                module = importlib.import_module(f"derive.mechanisms.{name}")
+                module = importlib.import_module(f"pmcalib.derive.mechanisms.{name}")
             except ModuleNotFoundError:
                 raise KeyError(name) from None
             mech = module.MECHANISM
@@ -1038,22 +1037,12 @@ def as_json(path: str, audit: Audit, inferred: bool = False) -> dict:
 
 
 def _import_derive() -> None:
-    """Make ``derive`` importable (from a source checkout), or raise NeedsDerive."""
+    """Import ``pmcalib.derive`` (it needs SymPy), or raise NeedsDerive."""
     try:
         import sympy  # noqa: F401
     except ImportError:
         raise NeedsDerive(INSTALL_HINT) from None
-    try:
-        importlib.import_module("derive.calculus")
-        return
-    except ModuleNotFoundError as exc:
-        if not (exc.name or "").startswith("derive"):
-            raise NeedsDerive(f"{INSTALL_HINT}\n({exc})") from None
-    root = Path(__file__).resolve().parents[2]
-    if not (root / "derive" / "calculus.py").is_file():
-        raise NeedsDerive(INSTALL_HINT)
-    sys.path.insert(0, str(root))
-    importlib.import_module("derive.calculus")
+    importlib.import_module("pmcalib.derive.calculus")
 
 
 def read_claims(path: str) -> str:
@@ -1093,7 +1082,7 @@ def read_claims(path: str) -> str:
 def _mechanism_names() -> list[str]:
     import pkgutil
 
-    import derive.mechanisms as package
+    import pmcalib.derive.mechanisms as package
 
     return [i.name for i in sorted(pkgutil.iter_modules(package.__path__), key=lambda i: i.name)]
 
@@ -1105,7 +1094,7 @@ def infer_mechanism(lines: list[str], rename: Mapping[str, str]) -> tuple[str, s
     scores: dict[str, tuple[int, int]] = {}
     for name in _mechanism_names():
         try:
-            mech = importlib.import_module(f"derive.mechanisms.{name}").MECHANISM
+            mech = importlib.import_module(f"pmcalib.derive.mechanisms.{name}").MECHANISM
         except Exception:  # noqa: BLE001 - a broken mechanism file is not this file's
             continue
         vocab = vocabulary(mech).with_renames(rename)
@@ -1218,7 +1207,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "derivation: correct, wrong (with the kind of mistake, the correct "
                     "expression and a numeric counterexample), unanswered, unreadable or too "
                     "large to check. Exit 0 all correct, 1 some wrong or unanswered, 2 "
-                    'unreadable file or claim. Needs the derive extra: pip install -e ".[derive]".')
+                    "unreadable file or claim. Needs the derive extra: "
+                    'pip install "pmcalib[derive]".')
     p.add_argument("file", metavar="FILE", help="the claims, one per line")
     p.add_argument("--mechanism", metavar="NAME",
                    help="mechanism to audit against (default: a '# mechanism: NAME' line in "

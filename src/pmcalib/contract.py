@@ -5,7 +5,7 @@ One table (:data:`ENTRIES`), read three ways:
 * ``derive/`` renders the comments and docstrings of each generated module from
   it (with the mechanism's numbers in the shapes);
 * the README's section on the contract is :func:`markdown` (a test compares;
-  ``python -m derive --contract README.md`` rewrites it);
+  ``python -m pmcalib.derive --contract README.md`` rewrites it);
 * :func:`problems` checks a module against it, which :mod:`pmcalib.mechanisms`
   does on load, naming what is missing or malformed.
 
