@@ -9,17 +9,23 @@ from __future__ import annotations
 
 import sympy as sp
 
-from .model import GenerationError, Mechanism
+from .model import GenerationError, Mechanism, Origin
+from .model import where as at
 
 
-def check_declared(expr: sp.Expr, allowed: set[sp.Symbol], where: str) -> None:
-    """Refuse an expression that uses a symbol that is not a declared input."""
+def check_declared(expr: sp.Expr, allowed: set[sp.Symbol], where: str,
+                   origin: Origin | None = None) -> None:
+    """Refuse an expression that uses a symbol that is not a declared input.
+
+    ``origin`` is where the expression was put into the mechanism (its file and line);
+    the error starts with it and lists the undeclared names (``GenerationError.undeclared``).
+    """
     unknown = sorted(s.name for s in expr.free_symbols - allowed)
     if unknown:
         raise GenerationError(
-            f"{where} uses undeclared symbol(s) {', '.join(unknown)}; declare them as "
-            "parameters, joints, pose coordinates or intermediate steps"
-        )
+            f"{at(origin)}{where} uses undeclared symbol(s) {', '.join(unknown)}; declare them "
+            "as parameters, joints, pose coordinates or intermediate steps",
+            origin=origin, undeclared=tuple(unknown))
 
 
 def check_mechanism(mech: Mechanism) -> None:
@@ -27,13 +33,14 @@ def check_mechanism(mech: Mechanism) -> None:
     names = [q.name for q in mech.inputs] + [s.symbol.name for s in mech.intermediates]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
-        raise GenerationError(f"{mech.name}: symbol(s) declared twice: {', '.join(dupes)}")
+        raise GenerationError(f"{at(mech.origin)}{mech.name}: symbol(s) declared twice: "
+                              f"{', '.join(dupes)}", origin=mech.origin)
     allowed = set(mech.inputs)
     for s in mech.intermediates:
-        check_declared(s.expr, allowed, f"{mech.name}: intermediate {s.symbol.name}")
+        check_declared(s.expr, allowed, f"{mech.name}: intermediate {s.symbol.name}", s.origin)
         allowed.add(s.symbol)
     for c in mech.constraints:
-        check_declared(c.expr, allowed, f"{mech.name}: constraint {c.name}")
+        check_declared(c.expr, allowed, f"{mech.name}: constraint {c.name}", c.origin)
     if mech.drawing is not None:
         for name, (px, py) in mech.drawing.points.items():
             check_declared(px, allowed, f"{mech.name}: drawing point {name}")
@@ -47,12 +54,12 @@ def check_mechanism(mech: Mechanism) -> None:
             continue
         if set(form.outputs) != solved:
             raise GenerationError(
-                f"{mech.name}: {label} must give exactly "
-                f"{', '.join(sorted(s.name for s in solved))}"
+                f"{at(form.origin)}{mech.name}: {label} must give exactly "
+                f"{', '.join(sorted(s.name for s in solved))}", origin=form.origin
             )
         ok = params | given | set(form.modes)
         for s in form.steps:
-            check_declared(s.expr, ok, f"{mech.name}: {label} step {s.symbol.name}")
+            check_declared(s.expr, ok, f"{mech.name}: {label} step {s.symbol.name}", s.origin)
             ok.add(s.symbol)
         for out, expr in form.outputs.items():
-            check_declared(expr, ok, f"{mech.name}: {label} of {out.name}")
+            check_declared(expr, ok, f"{mech.name}: {label} of {out.name}", form.origin)

@@ -34,7 +34,7 @@ from . import calculus
 from .identifiability import PARAMETER_SETS, POSES, generic_ranks
 from .model import Mechanism
 from .readable import differences, readable
-from .specs import ClosedFormSection, DocumentSpec, Equation
+from .specs import ClosedFormSection, DocumentSpec, Equation, Provenance
 
 
 class Latex:
@@ -392,13 +392,14 @@ def correlations(mech: Mechanism, threshold: float = 0.5) -> tuple[dict, ...]:
                  for _, i, j in pairs)
 
 
-def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = ""
-         ) -> DocumentSpec:
+def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = "",
+         provenance: Provenance | None = None) -> DocumentSpec:
     """The derivation document of ``mech``: every section's items, already LaTeX."""
     sparsity = [[j for j, pt in enumerate(row) if not pt.is_zero] for row in partials["params"]]
     return DocumentSpec(
         mech=mech,
         input_hash=input_hash,
+        provenance=provenance or Provenance.of_built_in(mech.name),
         figure=f"{mech.name}.png" if mech.drawing is not None else None,
         points=points(mech, tex),
         lessons=lessons(mech, tex),

@@ -32,7 +32,7 @@ from pmcalib import contract
 
 from . import calculus, declarations, document, figure, module, verification
 from .model import GenerationError, Mechanism
-from .specs import Spec
+from .specs import Provenance, Spec
 
 ROOT = Path(__file__).resolve().parent
 TEMPLATES = ROOT / "templates"
@@ -93,15 +93,42 @@ def _block(lines: list[str], width: int) -> str:
 
 
 def build(mech: Mechanism, *, cse: bool = True, verify: bool = True,
-          input_hash: str = "") -> Spec:
-    """Check, differentiate and verify ``mech``; the specs of its module and its document."""
+          input_hash: str = "", provenance: Provenance | None = None) -> Spec:
+    """Check, differentiate and verify ``mech``; the specs of its module and its document.
+
+    ``provenance`` is what the banners say (default: a mechanism of
+    pmcalib.derive.mechanisms, remade by ``make generate``).
+    """
     declarations.check_mechanism(mech)
     verifications = verification.verify(mech) if verify else []
     tex = document.Latex()
     partials = _partials(mech)
-    code = module.spec(mech, partials, tex, cse=cse, input_hash=input_hash)
-    doc = document.spec(mech, tex, partials, verifications, input_hash=input_hash)
+    code = module.spec(mech, partials, tex, cse=cse, input_hash=input_hash,
+                       provenance=provenance)
+    doc = document.spec(mech, tex, partials, verifications, input_hash=input_hash,
+                        provenance=provenance)
     return Spec(code, doc)
+
+
+def outputs(mech: Mechanism, *, cse: bool = True, input_hash: str = "",
+            provenance: Provenance | None = None) -> dict[str, bytes]:
+    """Every file of ``mech`` (name -> content), made in memory: the module, the
+    document and, where the mechanism says how to draw itself, the figure."""
+    spec = build(mech, cse=cse, input_hash=input_hash, provenance=provenance)
+    return files(mech, spec)
+
+
+def files(mech: Mechanism, spec: Spec) -> dict[str, bytes]:
+    """The files of ``spec`` (see :func:`outputs`)."""
+    env = environment()
+    made = {}
+    for template, suffix, context in (("mechanism.py.jinja", ".py", spec.module),
+                                      ("mechanism.md.jinja", ".md", spec.document)):
+        text = env.get_template(template).render(spec=context)
+        made[f"{mech.name}{suffix}"] = text.encode("utf-8")
+    if spec.document.figure is not None:
+        made[spec.document.figure] = figure.draw(mech, document.Latex())
+    return made
 
 
 def _partials(mech: Mechanism) -> dict[str, list[list[calculus.Partial]]]:
@@ -114,18 +141,11 @@ _PENDING: list[Mechanism] = []
 
 def _render_one(index: int, out: str, cse: bool, digest: str) -> list[str]:
     """Build and write the files of ``_PENDING[index]``; return their paths."""
-    mech = _PENDING[index]
-    env = environment()
-    spec = build(mech, cse=cse, input_hash=digest)
     written = []
-    for template, suffix, context in (("mechanism.py.jinja", ".py", spec.module),
-                                      ("mechanism.md.jinja", ".md", spec.document)):
-        text = env.get_template(template).render(spec=context)
-        path = Path(out) / f"{mech.name}{suffix}"
-        path.write_text(text, encoding="utf-8", newline="\n")
+    for name, content in outputs(_PENDING[index], cse=cse, input_hash=digest).items():
+        path = Path(out) / name
+        path.write_bytes(content)
         written.append(str(path))
-    if spec.document.figure is not None:
-        written.append(str(figure.write(mech, Path(out) / spec.document.figure)))
     return written
 
 

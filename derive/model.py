@@ -11,13 +11,60 @@ writes ``l21**2``.  Nothing here knows any particular mechanism;
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass, field
 
 import sympy as sp
 
+#: Where a piece of a mechanism was written: (file, line) in the mechanism's file.
+Origin = tuple[str, int]
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def caller() -> Origin | None:
+    """The (file, line) of the innermost caller outside pmcalib.derive's machinery and
+    SymPy: the line of the mechanism file that declared a quantity, a step, a constraint
+    or a closed form.  Mechanism files (also those in pmcalib.derive.mechanisms) count."""
+    frame = sys._getframe(1)
+    while frame is not None:
+        name = frame.f_code.co_filename
+        folder = os.path.dirname(os.path.abspath(name))
+        if not (name.startswith("<") or folder == _HERE or f"{os.sep}sympy{os.sep}" in name):
+            return name, frame.f_lineno
+        frame = frame.f_back
+    return None
+
+
+def where(at: Origin | None) -> str:
+    """``"file:line: "`` for an origin (the file relative to the current folder when it
+    is inside it), or nothing."""
+    if at is None:
+        return ""
+    name = at[0]
+    try:
+        relative = os.path.relpath(name)
+        if not relative.startswith(os.pardir):
+            name = relative
+    except ValueError:  # another drive (Windows)
+        pass
+    return f"{name}:{at[1]}: "
+
 
 class GenerationError(Exception):
-    """The mechanism description cannot be turned into code."""
+    """The mechanism description cannot be turned into code.
+
+    ``origin`` is where in the mechanism file the part at fault was written (its
+    message starts with it); ``undeclared`` names the symbols an expression used but
+    nobody declared, which :mod:`pmcalib.derive.source` looks up in the user's file.
+    """
+
+    def __init__(self, message: str, *, origin: Origin | None = None,
+                 undeclared: tuple[str, ...] = ()) -> None:
+        super().__init__(message)
+        self.origin = origin
+        self.undeclared = tuple(undeclared)
 
 
 class Symbol(sp.Symbol):
@@ -44,7 +91,7 @@ class Symbol(sp.Symbol):
     """
 
     __slots__ = ("unit", "description", "latex", "reference", "spread", "sample_range",
-                 "positive", "_declaration")
+                 "positive", "_declaration", "origin")
 
     unit: str
     description: str
@@ -53,6 +100,8 @@ class Symbol(sp.Symbol):
     spread: float
     sample_range: tuple[float, float] | None
     positive: bool
+    #: where the mechanism file declared it (not part of its identity)
+    origin: Origin | None
 
     def __new__(cls, name: str, unit: str = "", description: str = "",
                 latex: str | None = None, *, reference: float = 0.0, spread: float = 0.0,
@@ -68,6 +117,7 @@ class Symbol(sp.Symbol):
         obj.positive = bool(positive)
         obj._declaration = repr((unit, description, obj.latex, obj.reference, obj.spread,
                                  obj.sample_range, obj.positive))
+        obj.origin = caller()
         return obj
 
     def __getnewargs_ex__(self):
@@ -90,6 +140,10 @@ class Step:
     expr: sp.Expr
 
     @property
+    def origin(self) -> Origin | None:
+        return self.symbol.origin
+
+    @property
     def comment(self) -> str:
         return self.symbol.description
 
@@ -106,6 +160,7 @@ class Constraint:
     expr: sp.Expr
     comment: str
     latex: str
+    origin: Origin | None = field(default_factory=caller, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -121,6 +176,7 @@ class ClosedForm:
     modes: tuple[Symbol, ...]
     explanation: str
     wrap: tuple[Symbol, ...] = ()
+    origin: Origin | None = field(default_factory=caller, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -147,6 +203,7 @@ class Mechanism:
     forward_kinematics: ClosedForm | None = None
     drawing: Drawing | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    origin: Origin | None = field(default_factory=caller, compare=False, repr=False)
 
     @property
     def inputs(self) -> tuple[Symbol, ...]:

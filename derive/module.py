@@ -16,7 +16,7 @@ from pmcalib import contract
 from . import codegen
 from .calculus import Partial
 from .model import ClosedForm, Mechanism, Symbol
-from .specs import Constant, Function, ModuleSpec
+from .specs import Constant, Function, ModuleSpec, Provenance
 
 COMMENT_WIDTH = 100
 
@@ -118,7 +118,8 @@ class _Builder:
 
 
 def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
-         cse: bool = True, input_hash: str = "") -> ModuleSpec:
+         cse: bool = True, input_hash: str = "",
+         provenance: Provenance | None = None) -> ModuleSpec:
     """The constants and functions of ``generated/<mech.name>.py``."""
     P, C = mech.params, mech.constraints
     m = len(C)
@@ -228,7 +229,8 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
          "Vectorised over N poses; NumPy only.  The derivation of every formula is in",
          f"{mech.name}.md beside this file.  The constants and functions are pmcalib's",
          "generated-module contract (pmcalib.contract, listed in the README)."),
-        tuple(b.printer.used()), constants, tuple(b.functions))
+        tuple(b.printer.used()), constants, tuple(b.functions),
+        provenance or Provenance.of_built_in(mech.name))
 
 
 def _closed(b: _Builder, name: str, form: ClosedForm, given: str, solved: Sequence[Symbol],

@@ -14,6 +14,27 @@ from .codegen import Body
 
 
 @dataclass(frozen=True)
+class Provenance:
+    """Where a generated file comes from and how to make it again: its banner.
+
+    ``source`` is the mechanism file as the banner names it and ``link`` the same as a
+    path relative to the generated file; ``built_in`` is True for the mechanisms of
+    pmcalib.derive.mechanisms, which ``make generate`` writes into generated/.
+    """
+
+    generator: str
+    source: str
+    link: str
+    remake: str
+    built_in: bool
+
+    @classmethod
+    def of_built_in(cls, name: str) -> Provenance:
+        return cls("derive/generate.py", f"derive/mechanisms/{name}.py",
+                   f"../derive/mechanisms/{name}.py", "make generate", True)
+
+
+@dataclass(frozen=True)
 class Constant:
     """``name = value`` at module level, after its ``#:`` comment lines."""
 
@@ -53,6 +74,7 @@ class ModuleSpec:
     imports: tuple[str, ...]  # names imported from numpy
     constants: tuple[Constant, ...]
     functions: tuple[Function, ...]
+    provenance: Provenance
 
 
 @dataclass(frozen=True)
@@ -85,6 +107,7 @@ class DocumentSpec:
 
     mech: Any  # derive.model.Mechanism: names, LaTeX, units, descriptions
     input_hash: str
+    provenance: Provenance
     figure: str | None
     points: list[dict]
     lessons: list[dict]

@@ -20,7 +20,7 @@ import mpmath
 import sympy as sp
 
 from .calculus import expand_steps
-from .model import ClosedForm, GenerationError, Mechanism, Symbol
+from .model import ClosedForm, GenerationError, Mechanism, Symbol, where
 
 
 @dataclass(frozen=True)
@@ -246,14 +246,17 @@ def verify_numerically(
     angular = [q.unit == "rad" for q in mech.joints]
 
     def assert_closed(label: str, p, q, x) -> None:
-        residual = max(abs(v) for v in num.f(*p, *q, *x))
+        values = [abs(v) for v in num.f(*p, *q, *x)]
+        residual = max(values)
         if residual > tolerance:
+            worst = mech.constraints[values.index(residual)].name
+            form = mech.forward_kinematics if label.startswith("forward") else \
+                mech.inverse_kinematics
             raise GenerationError(
-                f"{mech.name}: {label} does not satisfy the constraints: |f| = "
-                f"{mpmath.nstr(residual, 3)} > {tolerance:g} at params="
-                f"{[float(v) for v in p]}, joints={[float(v) for v in q]}, "
-                f"pose={[float(v) for v in x]}"
-            )
+                f"{where(form.origin)}{mech.name}: the {label} does not satisfy the "
+                f"constraints: |{worst}| = {mpmath.nstr(residual, 3)} > {tolerance:g} "
+                f"(30 significant digits) at {configuration(mech, p, q, x)}",
+                origin=form.origin)
 
     sampled = mech.joints if num.fk else mech.pose
     unranged = [s.name for s in sampled if s.sample_range is None]
@@ -295,11 +298,12 @@ def verify_numerically(
                 trip = trip or same
             if ik_modes:
                 if not trip:
+                    origin = mech.inverse_kinematics.origin
                     raise GenerationError(
-                        f"{mech.name}: no working mode of the inverse kinematics gives the "
-                        f"joints {[float(v) for v in q]} back from the pose "
-                        f"{[float(v) for v in x]}"
-                    )
+                        f"{where(origin)}{mech.name}: no working mode of the inverse "
+                        "kinematics gives the joints back from the pose the forward "
+                        f"kinematics ({_mode_label(fk_mode)}) gives at "
+                        f"{configuration(mech, p, q, x)}", origin=origin)
                 trips["inverse kinematics"] += 1
                 trips["forward kinematics"] += 1
     for label, n in checked.items():
@@ -328,3 +332,11 @@ def verify(mech: Mechanism, tolerance: float = 1e-12) -> list[Verification]:
     return result
 
 
+def configuration(mech: Mechanism, p: Sequence, q: Sequence, x: Sequence) -> str:
+    """``l21 = 80.3, …; d1 = 12.5, …; x = …`` : a configuration by name, to check by hand."""
+    def named(symbols, values) -> str:
+        return ", ".join(f"{s.name} = {mpmath.nstr(v, 8)}" for s, v in
+                         zip(symbols, values, strict=True))
+
+    return (f"parameters {named(mech.params, p)}; joints {named(mech.joints, q)}; "
+            f"pose {named(mech.pose, x)}")

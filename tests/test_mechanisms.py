@@ -234,7 +234,9 @@ def test_mechanism_holds_every_contract_entry_under_its_attribute():
 
     from pmcalib import contract
 
-    assert [f.name for f in fields(pmcalib.Mechanism)] == [e.attribute for e in contract.ENTRIES]
+    # and, last, where a mechanism loaded by path came from (not a contract entry)
+    assert [f.name for f in fields(pmcalib.Mechanism)] == [
+        *(e.attribute for e in contract.ENTRIES), "file"]
     assert not hasattr(pmcalib.Mechanism, "__getattr__")
 
 

@@ -26,7 +26,8 @@ from pmcalib.simulation import simulate
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
 COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study", "pmcalib.audit",
-                                    "pmcalib.worksheet")
+                                    "pmcalib.worksheet", "pmcalib.derivation",
+                                    )
 
 
 def _robot(arg: str | None) -> Robot:

@@ -142,6 +142,8 @@ class CalibrationResult:
         ci = self.intervals
         out = {
             "mechanism": self.mechanism.name,
+            "mechanism_hash": self.mechanism.input_hash,
+            **({"mechanism_file": self.mechanism.file} if self.mechanism.file else {}),
             "formulation": self.formulation,
             "loss": self.loss,
             "parameters": self.parameters,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import ast
 import math
 import operator
+import os
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -20,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import CalibrationError, InputError
-from pmcalib.mechanisms import Mechanism, available, mechanism
+from pmcalib.mechanisms import Mechanism, available, is_path, mechanism
 
 if TYPE_CHECKING:
     from pmcalib.result import CalibrationResult
@@ -173,11 +174,7 @@ def parse_robot(text: str, source: str) -> Robot:
                              f"{', '.join(sorted(known))}")
     if "mechanism" not in data:
         raise InputError(f"{source}: missing 'mechanism' (one of {', '.join(available())})")
-    name = data["mechanism"]
-    if not isinstance(name, str) or name not in available():
-        raise InputError(f"{source}: unknown mechanism {name!r}; available: "
-                         f"{', '.join(available())}")
-    mech = mechanism(name)
+    mech = robot_mechanism(data["mechanism"], source)
 
     def table(key: str, required: bool = True) -> dict[str, Any] | None:
         value = data.get(key)
@@ -310,9 +307,26 @@ def parse_robot(text: str, source: str) -> Robot:
                                      f"{key!r}, which mechanism {mech.name} does not have")
                 joint_noise[mech.joints.index(key)] = parse_number(
                     v, f"{source}: [measurement] joint_noise_std {key}")
-    label = data.get("name", Path(source).stem if not source.startswith("<") else name)
+    label = data.get("name", Path(source).stem if not source.startswith("<") else mech.name)
     return Robot(mech, source, str(label), nominal, limits, working, assembly, workspace,
                  true, noise, joint_noise, data, reference_pose, reference_joints, angle_noise)
+
+
+def robot_mechanism(name: Any, source: str) -> Mechanism:
+    """A robot file's ``mechanism``: a built-in mechanism's name, or the path of a
+    generated module (``pmcalib derive``'s NAME.py), relative to the robot file."""
+    if isinstance(name, str) and is_path(name):
+        base = Path(source).parent if not source.startswith("<") else Path()
+        path = Path(name) if Path(name).is_absolute() else base / name
+        try:
+            return mechanism(path)
+        except InputError as exc:
+            raise InputError(f"{source}: mechanism = {name!r}: {exc}") from None
+    if not isinstance(name, str) or name not in available():
+        raise InputError(f"{source}: unknown mechanism {name!r}; available: "
+                         f"{', '.join(available())}, or the path of a module `pmcalib derive` "
+                         "wrote (generated/NAME.py, relative to the robot file)")
+    return mechanism(name)
 
 
 # --- Writing a calibrated robot ---------------------------------------------------
@@ -330,11 +344,13 @@ def _toml_value(value: Any) -> str:
     raise InputError(f"cannot write {value!r} to a robot file")
 
 
-def calibrated_robot_toml(robot: Robot, result: CalibrationResult) -> str:
+def calibrated_robot_toml(robot: Robot, result: CalibrationResult,
+                          folder: str | Path | None = None) -> str:
     """A robot file whose ``[nominal]`` values are the calibrated ones.
 
     Every other section of the robot's file is kept as it was; a comment
-    block records where the values came from and their standard errors.
+    block records where the values came from and their standard errors.  A
+    mechanism named by path is named relative to ``folder`` (where the file goes).
     """
     mech = result.mechanism
     if robot.mechanism.name != mech.name:
@@ -345,6 +361,9 @@ def calibrated_robot_toml(robot: Robot, result: CalibrationResult) -> str:
              f"{result.formulation} formulation, {result.loss} loss"
              + (f", fixed {', '.join(result.fixed)}" if result.fixed else "") + ".",
              "# [nominal] holds the calibrated values (standard errors in the comments)."]
+    if mech.file is not None:  # the generated module, from where the new file goes
+        data["mechanism"] = Path(os.path.relpath(mech.file, Path(folder or ".").resolve())
+                                 ).as_posix()
     for key, value in data.items():
         if not isinstance(value, dict) and key != "nominal":
             lines.append(f"{key} = {_toml_value(value)}")
@@ -382,4 +401,4 @@ def write_robot(robot: Robot, result: CalibrationResult, path: str | Path) -> Pa
     if not result.converged:
         raise CalibrationError(f"{out}: will not write a robot file from a calibration that is "
                                f"not believed ({result.status}: {result.message})")
-    return io.atomic_write(out, calibrated_robot_toml(robot, result))
+    return io.atomic_write(out, calibrated_robot_toml(robot, result, out.parent))
