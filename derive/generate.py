@@ -30,7 +30,7 @@ except ImportError as exc:  # pragma: no cover - depends on the installation
 
 from pmcalib import contract
 
-from . import calculus, declarations, document, figure, module, verification
+from . import calculus, declarations, document, exported, figure, module, verification
 from .model import GenerationError, Mechanism
 from .specs import Provenance, Spec
 
@@ -107,7 +107,9 @@ def build(mech: Mechanism, *, cse: bool = True, verify: bool = True,
                        provenance=provenance)
     doc = document.spec(mech, tex, partials, verifications, input_hash=input_hash,
                         provenance=provenance)
-    return Spec(code, doc)
+    header, twin = (exported.spec(mech, partials, backend=b, cse=cse, input_hash=input_hash,
+                                  provenance=provenance) for b in exported.BACKENDS)
+    return Spec(code, doc, header, twin)
 
 
 def outputs(mech: Mechanism, *, cse: bool = True, input_hash: str = "",
@@ -123,7 +125,9 @@ def files(mech: Mechanism, spec: Spec) -> dict[str, bytes]:
     env = environment()
     made = {}
     for template, suffix, context in (("mechanism.py.jinja", ".py", spec.module),
-                                      ("mechanism.md.jinja", ".md", spec.document)):
+                                      ("mechanism.md.jinja", ".md", spec.document),
+                                      ("mechanism.h.jinja", ".h", spec.header),
+                                      ("kinematics.py.jinja", "_kinematics.py", spec.twin)):
         text = env.get_template(template).render(spec=context)
         made[f"{mech.name}{suffix}"] = text.encode("utf-8")
     if spec.document.figure is not None:
@@ -150,7 +154,8 @@ def _render_one(index: int, out: str, cse: bool, digest: str) -> list[str]:
 
 
 def render_code(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[Path]:
-    """Write only ``<name>.py`` for each mechanism (no verification, document or figure).
+    """Write only the code, ``<name>.py``, ``<name>.h`` and ``<name>_kinematics.py``, for
+    each mechanism (no verification, document or figure).
 
     The code is what :func:`render` writes (the tests compare it under another hash
     seed, and against code without CSE).
@@ -159,11 +164,17 @@ def render_code(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> 
     digest, env, written = input_hash(), environment(), []
     for mech in mechanisms:
         declarations.check_mechanism(mech)
-        code = module.spec(mech, _partials(mech), document.Latex(), cse=cse, input_hash=digest)
-        path = out / f"{mech.name}.py"
-        path.write_text(env.get_template("mechanism.py.jinja").render(spec=code),
-                        encoding="utf-8", newline="\n")
-        written.append(path)
+        partials = _partials(mech)
+        code = module.spec(mech, partials, document.Latex(), cse=cse, input_hash=digest)
+        header, twin = (exported.spec(mech, partials, backend=b, cse=cse, input_hash=digest)
+                        for b in exported.BACKENDS)
+        for template, suffix, context in (("mechanism.py.jinja", ".py", code),
+                                          ("mechanism.h.jinja", ".h", header),
+                                          ("kinematics.py.jinja", "_kinematics.py", twin)):
+            path = out / f"{mech.name}{suffix}"
+            path.write_text(env.get_template(template).render(spec=context),
+                            encoding="utf-8", newline="\n")
+            written.append(path)
     return written
 
 
@@ -194,7 +205,7 @@ def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True,
     return written
 
 
-GENERATED = (".py", ".md", ".png")
+GENERATED = (".py", ".md", ".png", ".h")
 
 
 def compare(fresh: Path, target: Path) -> tuple[int, str]:

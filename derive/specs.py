@@ -130,3 +130,5 @@ class Spec:
 
     module: ModuleSpec
     document: DocumentSpec
+    header: Any  # derive.exported.KinematicsSpec: the C header
+    twin: Any  # derive.exported.KinematicsSpec: its NumPy twin (<name>_kinematics.py)

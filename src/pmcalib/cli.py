@@ -27,7 +27,7 @@ from pmcalib.simulation import simulate
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
 COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study", "pmcalib.audit",
                                     "pmcalib.worksheet", "pmcalib.derivation",
-                                    )
+                                    "pmcalib.export")
 
 
 def _robot(arg: str | None) -> Robot:

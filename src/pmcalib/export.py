@@ -1,0 +1,262 @@
+"""``pmcalib export``: a calibration's kinematics out, as C99 or as one NumPy module.
+
+    pmcalib export --result result.json --lang c --out kinematics.h
+    pmcalib export --result result.json --lang python --out kinematics.py
+
+The code is generated with the mechanism (``make generate`` for the built-in ones,
+``pmcalib derive`` for a user's): ``<name>.h``, a dependency-free C99 header, and
+its NumPy twin ``<name>_kinematics.py``, both printed from the same SymPy
+expressions as the mechanism module.  Export needs no SymPy: it checks that the
+result and the generated files belong to the mechanism, and writes the generated
+file with, in front (C) or at its end (Python), the calibrated parameters as named
+constants, and a banner with the result's provenance: the file, its hash, how it
+was calibrated, every parameter with its standard error.
+
+Nothing here knows any mechanism.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import textwrap
+from importlib import resources
+from pathlib import Path
+
+from pmcalib import io
+from pmcalib.errors import CalibrationError, InputError
+from pmcalib.mechanisms import Mechanism, is_path, mechanism
+
+LANGUAGES = {"c": ".h", "python": "_kinematics.py"}
+SUFFIXES = {".h": "c", ".py": "python"}
+#: Largest result file read.
+MAX_RESULT_BYTES = 64 << 20
+
+
+def generated_file(mech: Mechanism, lang: str) -> tuple[str, str]:
+    """(where, text) of the generated code of ``mech`` in ``lang``: beside the module
+    for a mechanism loaded by path, in pmcalib.generated for a built-in one."""
+    name = f"{mech.name}{LANGUAGES[lang]}"
+    if mech.file is not None:
+        path = Path(mech.file).with_name(name)
+        where = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise InputError(f"{path}: not found; `pmcalib derive` writes it beside "
+                             f"{Path(mech.file).name}: derive the mechanism again") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: cannot read it ({exc})") from None
+    else:
+        where = f"pmcalib.generated/{name}"
+        text = resources.files("pmcalib.generated").joinpath(name).read_text(encoding="utf-8")
+    if f"Input hash: {mech.input_hash}" not in text[:2000]:
+        raise InputError(f"{where} was not generated with {mech.name}'s module (input hash "
+                         f"{mech.input_hash}); generate them again together")
+    return where, text
+
+
+def _mechanism(doc: dict, result: str, given: str | None) -> Mechanism:
+    """The mechanism the result was calibrated with: --mechanism, else the module the
+    result names, else the built-in mechanism of that name."""
+    name = doc.get("mechanism")
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{result}: no 'mechanism' (is it a result.json of pmcalib "
+                         "calibrate or run?)")
+    file = doc.get("mechanism_file")
+    if given is not None:
+        mech = mechanism(given if is_path(given) else given)
+    elif isinstance(file, str) and file:
+        if not Path(file).is_file():
+            raise InputError(f"{result}: calibrated with the mechanism module {file}, which "
+                             "is not there any more; give it with --mechanism FILE")
+        mech = mechanism(Path(file))
+    else:
+        mech = mechanism(name)
+    if mech.name != name:
+        raise InputError(f"{result}: the result is for mechanism {name!r}, the module is "
+                         f"{mech.name!r}")
+    return mech
+
+
+def _number(value: object, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or \
+            not math.isfinite(value):
+        raise InputError(f"{where}: {value!r} is not a finite number")
+    return float(value)
+
+
+def calibration(path: str, given: str | None = None) -> dict:
+    """What an export needs of ``path`` (result.json), checked: the mechanism, the
+    parameters and standard errors in PARAMS order, and the lines of the banner."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            data = f.read(MAX_RESULT_BYTES + 1)
+    except FileNotFoundError:
+        raise InputError(f"{path}: result file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a result file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read result file ({exc.strerror})") from None
+    if len(data) > MAX_RESULT_BYTES:
+        raise InputError(f"{path}: larger than {MAX_RESULT_BYTES >> 20} MB; not a result file")
+    doc = io.read_json(p)
+    mech = _mechanism(doc, path, given)
+    params, se = doc.get("parameters"), doc.get("std_errors") or {}
+    if not isinstance(params, dict):
+        raise InputError(f"{path}: no 'parameters' table")
+    if not isinstance(se, dict):
+        raise InputError(f"{path}: 'std_errors' is not a table")
+    unknown = [n for n in params if n not in mech.params]
+    missing = [n for n in mech.params if n not in params]
+    if unknown or missing:
+        raise InputError(f"{path}: the parameters do not match mechanism {mech.name}'s "
+                         + (f"(unknown: {', '.join(map(str, unknown))}) " if unknown else "")
+                         + (f"(missing: {', '.join(missing)})" if missing else ""))
+    values = [_number(params[n], f"{path}: parameters {n}") for n in mech.params]
+    errors = [_number(se[n], f"{path}: std_errors {n}") if n in se else math.nan
+              for n in mech.params]
+    for n, v in zip(mech.params, values, strict=True):
+        if n in mech.positive and not v > 0:
+            raise InputError(f"{path}: parameters {n} = {v:g}: {mech.descriptions[n]} must be "
+                             "positive")
+    if doc.get("converged") is not True:
+        raise CalibrationError(f"{path}: will not export a calibration that is not believed "
+                               f"({doc.get('status', 'not converged')}: "
+                               f"{doc.get('message', 'converged is not true')})")
+    fixed = doc.get("fixed") if isinstance(doc.get("fixed"), list) else []
+    how = [f"{doc.get('n_poses', '?')} poses, {doc.get('formulation', '?')} formulation, "
+           f"{doc.get('loss', '?')} loss; converged after "
+           f"{len(doc.get('iterations') or [])} iterations"
+           + (f"; residual RMS {doc['residual_rms']:.4g}"
+              if isinstance(doc.get("residual_rms"), int | float) else "")]
+    notes = []
+    calibrated_with = doc.get("mechanism_hash")
+    if isinstance(calibrated_with, str) and calibrated_with != mech.input_hash:
+        notes.append(f"calibrated with the mechanism's input hash {calibrated_with}; the "
+                     f"module is {mech.input_hash} (the parameters are taken by name)")
+    return {"mech": mech, "values": values, "errors": errors, "fixed": fixed, "how": how,
+            "notes": notes, "source": path,
+            "sha256": hashlib.sha256(data).hexdigest()[:16]}
+
+
+def _parameter_lines(cal: dict, prefix: str) -> list[str]:
+    mech = cal["mech"]
+    width = max(len(prefix + n) for n in mech.params)
+    lines = []
+    for n, v, s in zip(mech.params, cal["values"], cal["errors"], strict=True):
+        unit = mech.units[n]
+        err = "held fixed" if n in cal["fixed"] else \
+            ("± ?" if math.isnan(s) else f"± {s:.3g} {unit}")
+        lines.append(f"{(prefix + n).ljust(width)} = {v!r:>22} {unit:<3}  {err}")
+    return lines
+
+
+def banner(cal: dict, where: str, comment: str) -> list[str]:
+    """The provenance lines (without comment marks)."""
+    mech = cal["mech"]
+    def wrapped(text: str) -> list[str]:
+        return textwrap.wrap(text, 76, subsequent_indent="  ") or [""]
+
+    return [*wrapped(f"Calibrated kinematics of the {mech.title} ({mech.name}), exported "
+                     f"by `pmcalib export` from {cal['source']} — do not edit; export "
+                     "again."),
+            "",
+            *wrapped(f"The calibration: {cal['source']} (sha256 {cal['sha256']}…), "
+                     f"{cal['how'][0]}."),
+            *(line for note in cal["notes"] for line in wrapped(f"Note: {note}.")),
+            f"The parameters ({comment}) and their standard errors:",
+            *("  " + line for line in _parameter_lines(cal, "")),
+            "",
+            *wrapped(f"Below: {where} (input hash {mech.input_hash}), unchanged"
+                     + ("." if comment.startswith("#define") else
+                        "; the calibration at its end."))]
+
+
+def c_header(cal: dict) -> str:
+    mech = cal["mech"]
+    where, text = generated_file(mech, "c")
+    M = mech.name.upper()
+    head = banner(cal, where, f"#define {M}_<name>, in PARAMS order")
+    lines = ["/* " + "=" * 77, *(f" * {line}".rstrip() for line in head), " " + "=" * 77 + " */",
+             f"#define {M}_CALIBRATED 1"]
+    lines += [f"#define {M}_{n} {v!r}" for n, v in zip(mech.params, cal["values"], strict=True)]
+    return "\n".join(lines) + "\n\n" + text
+
+
+def python_module(cal: dict) -> str:
+    mech = cal["mech"]
+    where, text = generated_file(mech, "python")
+    head = banner(cal, where, "PARAMETER_VALUES, STD_ERRORS, P")
+    lines = ["# " + "=" * 78, *(f"# {line}".rstrip() for line in head), "# " + "=" * 78]
+    values = ["", "", "# --- The calibration (pmcalib export, from "
+              f"{cal['source']}) " + "-" * 10,
+              "#: The calibrated parameters by name, in PARAMS order (mm, rad).",
+              "PARAMETER_VALUES = {"]
+    values += [f'    "{n}": {v!r},' for n, v in zip(mech.params, cal["values"], strict=True)]
+    values += ["}", "#: Their standard errors (0.0 for a parameter held fixed, NaN if unknown).",
+               "STD_ERRORS = {"]
+    values += [f'    "{n}": {0.0 if n in cal["fixed"] else s!r},'.replace("nan,", 'float("nan"),')
+               for n, s in zip(mech.params, cal["errors"], strict=True)]
+    values += ["}", "#: The calibrated parameter vector p, in PARAMS order.",
+               "P = np.array([PARAMETER_VALUES[n] for n in PARAMS])", ""]
+    return "\n".join(lines) + "\n" + text + "\n".join(values)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    lang = args.lang
+    out = Path(args.out)
+    if lang is None:
+        lang = SUFFIXES.get(out.suffix)
+        if lang is None:
+            raise InputError(f"--out {out}: give --lang c or --lang python (or name the file "
+                             "NAME.h or NAME.py)")
+    if out.exists() and out.is_dir():
+        raise InputError(f"--out {out}: is a folder; give the file to write")
+    cal = calibration(args.result, args.mechanism)
+    text = c_header(cal) if lang == "c" else python_module(cal)
+    io.refuse_overwrite(out, args.result, cal["mech"].file)
+    io.atomic_write(out, text)
+    mech = cal["mech"]
+    kind = "C99 header" if lang == "c" else "NumPy module"
+    print(f"{mech.name}: the calibrated kinematics ({len(mech.params)} parameters from "
+          f"{args.result}) -> {out} ({kind})")
+    if lang == "c":
+        M, pre = mech.name.upper(), mech.name.lower()
+        functions = [f"{pre}_solve_inverse"] if mech.has_inverse_kinematics else []
+        functions += [f"{pre}_solve_forward"] if mech.has_forward_kinematics else []
+        functions += [f"{pre}_newton_forward", f"{pre}_newton_inverse", f"{pre}_constraints"]
+        print(f"  {', '.join(functions)} (and _batch, _p); status {M}_OK or an error code; "
+              f"compile with e.g. cc -std=c99 -O2 ... -lm")
+    else:
+        functions = ["solve_inverse"] if mech.has_inverse_kinematics else []
+        functions += ["solve_forward"] if mech.has_forward_kinematics else []
+        functions += ["newton_forward", "newton_inverse", "constraints"]
+        print(f"  {', '.join(functions)} (and _p), each returning (values, status); NumPy "
+              "only, no pmcalib needed")
+    for note in cal["notes"]:
+        print(f"note: {note}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``pmcalib export`` to the command line."""
+    p = subparsers.add_parser(
+        "export", help="the calibrated kinematics as a C99 header or one NumPy module",
+        description="Write the mechanism's inverse and forward kinematics (closed form where "
+                    "it exists, Newton's method from a given start both ways) with the "
+                    "calibrated parameters of RESULT baked in as named constants: a "
+                    "dependency-free C99 header, or a single NumPy module that needs no "
+                    "pmcalib. Every function returns a status code (unreachable poses are a "
+                    "code); the modes are arguments; the banner records the result's "
+                    "provenance and every parameter's standard error.")
+    p.add_argument("--result", required=True, metavar="FILE",
+                   help="result.json of pmcalib calibrate or run")
+    p.add_argument("--lang", choices=tuple(LANGUAGES),
+                   help="c (a .h file) or python (a .py file); default: from --out's suffix")
+    p.add_argument("--out", required=True, metavar="FILE", help="the file to write")
+    p.add_argument("--mechanism", metavar="NAME|FILE",
+                   help="the mechanism module (default: the one the result names)")
+    p.set_defaults(func=cmd_export)
