@@ -57,14 +57,18 @@ class GenerationError(Exception):
 
     ``origin`` is where in the mechanism file the part at fault was written (its
     message starts with it); ``undeclared`` names the symbols an expression used but
-    nobody declared, which :mod:`pmcalib.derive.source` looks up in the user's file.
+    nobody declared, which :mod:`pmcalib.derive.source` looks up in the user's file;
+    ``detail`` is what follows the message (the whole configuration where a closed
+    form fails), which a command line may print on its own.
     """
 
     def __init__(self, message: str, *, origin: Origin | None = None,
-                 undeclared: tuple[str, ...] = ()) -> None:
-        super().__init__(message)
+                 undeclared: tuple[str, ...] = (), detail: str = "") -> None:
+        super().__init__(f"{message}; {detail}" if detail else message)
+        self.message = message
         self.origin = origin
         self.undeclared = tuple(undeclared)
+        self.detail = detail
 
 
 class Symbol(sp.Symbol):

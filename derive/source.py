@@ -129,8 +129,8 @@ def _located(exc: GenerationError, path: Path, data: bytes) -> GenerationError:
             notes.append(f"{name} first appears at {path}:{line} ({text[:80]})")
     if not notes:
         return exc
-    return GenerationError(f"{exc}; {'; '.join(notes)}", origin=exc.origin,
-                           undeclared=exc.undeclared)
+    return GenerationError(f"{exc.message}; {'; '.join(notes)}", origin=exc.origin,
+                           undeclared=exc.undeclared, detail=exc.detail)
 
 
 def provenance(path: Path, out: Path) -> Provenance:
@@ -148,12 +148,19 @@ def input_hash(data: bytes) -> str:
     return h.hexdigest()[:16]
 
 
-def outputs(path: str | Path, out: str | Path) -> tuple[Spec, dict[str, bytes]]:
+def file_names(mech: Mechanism) -> tuple[str, ...]:
+    """The files :func:`outputs` makes for ``mech``."""
+    return (f"{mech.name}.py", f"{mech.name}.md", f"{mech.name}.h",
+            f"{mech.name}_kinematics.py", *((f"{mech.name}.png",) if mech.drawing else ()))
+
+
+def outputs(path: str | Path, out: str | Path,
+            loaded: tuple[Mechanism, bytes] | None = None) -> tuple[Spec, dict[str, bytes]]:
     """The specs of the mechanism in ``path`` and its generated files (name -> content)
     for the folder ``out``, all made before anything is written; GenerationError on any
-    failure, located in the file."""
+    failure, located in the file.  ``loaded``: what :func:`load` gave for ``path``."""
     path, out = Path(path), Path(out)
-    mech, data = load(path)
+    mech, data = loaded if loaded is not None else load(path)
     try:
         spec = generate.build(mech, input_hash=input_hash(data),
                               provenance=provenance(path, out))

@@ -255,8 +255,8 @@ def verify_numerically(
             raise GenerationError(
                 f"{where(form.origin)}{mech.name}: the {label} does not satisfy the "
                 f"constraints: |{worst}| = {mpmath.nstr(residual, 3)} > {tolerance:g} "
-                f"(30 significant digits) at {configuration(mech, p, q, x)}",
-                origin=form.origin)
+                f"(30 significant digits) at the pose {named(mech.pose, x)}",
+                origin=form.origin, detail=configuration(mech, p, q, x))
 
     sampled = mech.joints if num.fk else mech.pose
     unranged = [s.name for s in sampled if s.sample_range is None]
@@ -302,8 +302,9 @@ def verify_numerically(
                     raise GenerationError(
                         f"{where(origin)}{mech.name}: no working mode of the inverse "
                         "kinematics gives the joints back from the pose the forward "
-                        f"kinematics ({_mode_label(fk_mode)}) gives at "
-                        f"{configuration(mech, p, q, x)}", origin=origin)
+                        f"kinematics ({_mode_label(fk_mode)}) gives at the joints "
+                        f"{named(mech.joints, q)}", origin=origin,
+                        detail=configuration(mech, p, q, x))
                 trips["inverse kinematics"] += 1
                 trips["forward kinematics"] += 1
     for label, n in checked.items():
@@ -332,11 +333,14 @@ def verify(mech: Mechanism, tolerance: float = 1e-12) -> list[Verification]:
     return result
 
 
-def configuration(mech: Mechanism, p: Sequence, q: Sequence, x: Sequence) -> str:
-    """``l21 = 80.3, …; d1 = 12.5, …; x = …`` : a configuration by name, to check by hand."""
-    def named(symbols, values) -> str:
-        return ", ".join(f"{s.name} = {mpmath.nstr(v, 8)}" for s, v in
-                         zip(symbols, values, strict=True))
+def named(symbols: Sequence[Symbol], values: Sequence) -> str:
+    """``x = 12.5, y = -3.25``: values by name, 8 significant digits."""
+    return ", ".join(f"{s.name} = {mpmath.nstr(v, 8)}" for s, v in
+                     zip(symbols, values, strict=True))
 
-    return (f"parameters {named(mech.params, p)}; joints {named(mech.joints, q)}; "
-            f"pose {named(mech.pose, x)}")
+
+def configuration(mech: Mechanism, p: Sequence, q: Sequence, x: Sequence) -> str:
+    """``the configuration: parameters l21 = 80.3, …; joints d1 = 12.5, …; pose x = …``:
+    a configuration by name, to check by hand."""
+    return (f"the configuration: parameters {named(mech.params, p)}; joints "
+            f"{named(mech.joints, q)}; pose {named(mech.pose, x)}")

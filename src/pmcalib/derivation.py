@@ -19,8 +19,8 @@ import argparse
 import time
 from pathlib import Path
 
-from pmcalib import io
 from pmcalib.errors import InputError
+from pmcalib.outputs import Outputs
 
 DEFAULT_OUT = "generated"
 INSTALL_HINT = ('pmcalib derive needs SymPy and jinja2, which come with the derive extra: '
@@ -61,15 +61,21 @@ def cmd_derive(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: --out must be a folder; it is a file")
     start = time.perf_counter()
-    try:
-        spec, files = source.outputs(path, out)
-    except GenerationError as exc:
-        raise InputError(_one_line(exc)) from None
-    folder = io.OutputFolder(out)
-    for name, content in files.items():
-        io.refuse_overwrite(out / name, path)
-        folder.add(name, content)
-    written = folder.commit()
+    with Outputs("derive", {"FILE": args.file}) as outputs:
+        try:
+            mech, data = source.load(path)
+            targets = {name: outputs.file(out / name, "--out")
+                       for name in source.file_names(mech)}
+            spec, files = source.outputs(path, out, loaded=(mech, data))
+        except GenerationError as exc:
+            if exc.detail:  # the whole configuration: more than the error's one line
+                print(_one_line(f"{path}: {exc.detail}"))
+            raise InputError(_one_line(exc.message)
+                             + (" (the whole configuration is printed above)"
+                                if exc.detail else "")) from None
+        for name, content in files.items():
+            targets[name].set(content)
+        written = outputs.commit()
     seconds = time.perf_counter() - start
     mech = spec.document.mech
     print(f"{mech.name}: {mech.title}: {len(mech.params)} parameters, {len(mech.joints)} "

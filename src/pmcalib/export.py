@@ -20,18 +20,19 @@ from __future__ import annotations
 import argparse
 import hashlib
 import math
+import os
 import textwrap
 from importlib import resources
 from pathlib import Path
 
 from pmcalib import io
 from pmcalib.errors import CalibrationError, InputError
-from pmcalib.mechanisms import Mechanism, is_path, mechanism
+from pmcalib.mechanisms import Mechanism, mechanism
+from pmcalib.outputs import Outputs
+from pmcalib.values import MAX_RESULT_BYTES, number, shown
 
 LANGUAGES = {"c": ".h", "python": "_kinematics.py"}
 SUFFIXES = {".h": "c", ".py": "python"}
-#: Largest result file read.
-MAX_RESULT_BYTES = 64 << 20
 
 
 def generated_file(mech: Mechanism, lang: str) -> tuple[str, str]:
@@ -66,7 +67,7 @@ def _mechanism(doc: dict, result: str, given: str | None) -> Mechanism:
                          "calibrate or run?)")
     file = doc.get("mechanism_file")
     if given is not None:
-        mech = mechanism(given if is_path(given) else given)
+        mech = mechanism(given)
     elif isinstance(file, str) and file:
         if not Path(file).is_file():
             raise InputError(f"{result}: calibrated with the mechanism module {file}, which "
@@ -75,34 +76,17 @@ def _mechanism(doc: dict, result: str, given: str | None) -> Mechanism:
     else:
         mech = mechanism(name)
     if mech.name != name:
-        raise InputError(f"{result}: the result is for mechanism {name!r}, the module is "
-                         f"{mech.name!r}")
+        raise InputError(f"{result}: the result is for mechanism {shown(name)}, the module "
+                         f"is {mech.name!r}")
     return mech
 
-
-def _number(value: object, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or \
-            not math.isfinite(value):
-        raise InputError(f"{where}: {value!r} is not a finite number")
-    return float(value)
 
 
 def calibration(path: str, given: str | None = None) -> dict:
     """What an export needs of ``path`` (result.json), checked: the mechanism, the
     parameters and standard errors in PARAMS order, and the lines of the banner."""
-    p = Path(path)
-    try:
-        with open(p, "rb") as f:
-            data = f.read(MAX_RESULT_BYTES + 1)
-    except FileNotFoundError:
-        raise InputError(f"{path}: result file not found") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a folder, not a result file") from None
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read result file ({exc.strerror})") from None
-    if len(data) > MAX_RESULT_BYTES:
-        raise InputError(f"{path}: larger than {MAX_RESULT_BYTES >> 20} MB; not a result file")
-    doc = io.read_json(p)
+    doc = io.read_json(path)
+    data = io.read_text(path, "result", MAX_RESULT_BYTES).encode("utf-8")
     mech = _mechanism(doc, path, given)
     params, se = doc.get("parameters"), doc.get("std_errors") or {}
     if not isinstance(params, dict):
@@ -113,10 +97,11 @@ def calibration(path: str, given: str | None = None) -> dict:
     missing = [n for n in mech.params if n not in params]
     if unknown or missing:
         raise InputError(f"{path}: the parameters do not match mechanism {mech.name}'s "
-                         + (f"(unknown: {', '.join(map(str, unknown))}) " if unknown else "")
+                         + (f"(unknown: {shown(', '.join(map(str, unknown)))}) " if unknown
+                            else "")
                          + (f"(missing: {', '.join(missing)})" if missing else ""))
-    values = [_number(params[n], f"{path}: parameters {n}") for n in mech.params]
-    errors = [_number(se[n], f"{path}: std_errors {n}") if n in se else math.nan
+    values = [number(params[n], f"{path}: parameters {n}") for n in mech.params]
+    errors = [number(se[n], f"{path}: std_errors {n}") if n in se else math.nan
               for n in mech.params]
     for n, v in zip(mech.params, values, strict=True):
         if n in mech.positive and not v > 0:
@@ -213,13 +198,14 @@ def cmd_export(args: argparse.Namespace) -> int:
         if lang is None:
             raise InputError(f"--out {out}: give --lang c or --lang python (or name the file "
                              "NAME.h or NAME.py)")
-    if out.exists() and out.is_dir():
-        raise InputError(f"--out {out}: is a folder; give the file to write")
-    cal = calibration(args.result, args.mechanism)
-    text = c_header(cal) if lang == "c" else python_module(cal)
-    io.refuse_overwrite(out, args.result, cal["mech"].file)
-    io.atomic_write(out, text)
-    mech = cal["mech"]
+    with Outputs("export", {"--result": args.result, "--mechanism": args.mechanism}) as outputs:
+        target = outputs.file(out, "--out")
+        cal = calibration(args.result, args.mechanism)
+        mech = cal["mech"]
+        if mech.file is not None and os.path.realpath(mech.file) == os.path.realpath(out):
+            raise InputError(f"--out {out}: is the mechanism module; choose another file")
+        target.set(c_header(cal) if lang == "c" else python_module(cal))
+        outputs.commit()
     kind = "C99 header" if lang == "c" else "NumPy module"
     print(f"{mech.name}: the calibrated kinematics ({len(mech.params)} parameters from "
           f"{args.result}) -> {out} ({kind})")
