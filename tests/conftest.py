@@ -56,15 +56,62 @@ class _Regeneration:
 _REGENERATION: list[_Regeneration] = []
 
 
+class _Tutorial:
+    """The README's tutorial begun in a folder outside the repository: a user's copy of
+    examples/3rrr/ (mechanism.py, robot.toml) and `pmcalib derive mechanism.py` in it,
+    in a subprocess started with the session (it takes seconds), as _Regeneration."""
+
+    FILES = ("mechanism.py", "robot.toml")
+
+    def __init__(self) -> None:
+        self.folder = Path(tempfile.mkdtemp(prefix="pmcalib-tutorial-"))
+        for name in self.FILES:
+            shutil.copy(ROOT / "examples" / "3rrr" / name, self.folder / name)
+        self.log = tempfile.TemporaryFile("w+")
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "pmcalib", "derive", "mechanism.py"], cwd=self.folder,
+            stdout=self.log, stderr=subprocess.STDOUT)
+
+    def result(self) -> tuple[Path, str]:
+        code = self.process.wait()
+        self.log.seek(0)
+        output = self.log.read()
+        assert code == 0, f"pmcalib derive mechanism.py failed:\n{output}"
+        return self.folder, output
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        self.log.close()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+_TUTORIAL: list[_Tutorial] = []
+
+
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config,
                                   items: list[pytest.Item]) -> None:
     if any("regenerated" in getattr(item, "fixturenames", ()) for item in items):
         _REGENERATION.append(_Regeneration())
+    if any("tutorial" in getattr(item, "fixturenames", ()) for item in items):
+        _TUTORIAL.append(_Tutorial())
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     while _REGENERATION:
         _REGENERATION.pop().close()
+    while _TUTORIAL:
+        _TUTORIAL.pop().close()
+
+
+@pytest.fixture(scope="session")
+def tutorial() -> tuple[Path, str]:
+    """(the folder, what `pmcalib derive` printed): a user's folder outside the
+    repository after the tutorial's first step (see _Tutorial), once per test run."""
+    if not _TUTORIAL:
+        _TUTORIAL.append(_Tutorial())
+    return _TUTORIAL[0].result()
 
 
 @pytest.fixture(scope="session")

@@ -63,6 +63,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from pmcalib.mechanisms import is_path
 from pmcalib.notation import (
     CONSTANTS,
     FUNCTIONS,
@@ -309,7 +310,11 @@ class Derivation:
         from pmcalib.derive import calculus, readable
         from pmcalib.derive.sampling import Sampler
 
-        if isinstance(name, str):
+        if isinstance(name, str) and is_path(name):
+            from pmcalib.derive.source import derivation_of
+
+            mech = derivation_of(name)  # GenerationError: the file, what is wrong
+        elif isinstance(name, str):
             try:
                 module = importlib.import_module(f"pmcalib.derive.mechanisms.{name}")
             except ModuleNotFoundError:
@@ -1180,7 +1185,14 @@ def cmd_audit(args: argparse.Namespace) -> int:
         derivation = _DERIVATIONS.get(name) or _DERIVATIONS.setdefault(name, Derivation(name))
     except KeyError:
         print(f"pmcalib audit: unknown mechanism {cut(name, 40)!r}; available: "
-              f"{', '.join(_mechanism_names())}", file=sys.stderr)
+              f"{', '.join(_mechanism_names())}, or the path of a mechanism file (or of the "
+              "module pmcalib derive made from it)", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - GenerationError of a user's mechanism file
+        if type(exc).__name__ != "GenerationError":
+            raise
+        print(f"pmcalib audit: --mechanism: {' '.join(str(exc).split())[:380]}",
+              file=sys.stderr)
         return 2
     audit = audit_text(derivation, lines, rename)
     if note:
@@ -1210,9 +1222,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "unreadable file or claim. Needs the derive extra: "
                     'pip install "pmcalib[derive]".')
     p.add_argument("file", metavar="FILE", help="the claims, one per line")
-    p.add_argument("--mechanism", metavar="NAME",
-                   help="mechanism to audit against (default: a '# mechanism: NAME' line in "
-                        "FILE, else the one whose names FILE uses)")
+    p.add_argument("--mechanism", metavar="NAME|FILE",
+                   help="mechanism to audit against: a built-in one's name, or a mechanism "
+                        "file of your own (or the module pmcalib derive made from it); "
+                        "default: a '# mechanism: NAME' line in FILE, else the built-in one "
+                        "whose names FILE uses")
     p.add_argument("--rename", metavar="MINE=NAME[,MINE=NAME]", action="append",
                    help="read the student's name MINE as the mechanism's NAME (as a "
                         "'# rename: …' line in FILE does)")

@@ -213,18 +213,25 @@ def cmd_export(args: argparse.Namespace) -> int:
         M, pre = mech.name.upper(), mech.name.lower()
         functions = [f"{pre}_solve_inverse"] if mech.has_inverse_kinematics else []
         functions += [f"{pre}_solve_forward"] if mech.has_forward_kinematics else []
-        functions += [f"{pre}_newton_forward", f"{pre}_newton_inverse", f"{pre}_constraints"]
+        functions += [f"{pre}_{f}" for f in _newtons(mech)] + [f"{pre}_constraints"]
         print(f"  {', '.join(functions)} (and _batch, _p); status {M}_OK or an error code; "
               f"compile with e.g. cc -std=c99 -O2 ... -lm")
     else:
         functions = ["solve_inverse"] if mech.has_inverse_kinematics else []
         functions += ["solve_forward"] if mech.has_forward_kinematics else []
-        functions += ["newton_forward", "newton_inverse", "constraints"]
+        functions += [*_newtons(mech), "constraints"]
         print(f"  {', '.join(functions)} (and _p), each returning (values, status); NumPy "
               "only, no pmcalib needed")
     for note in cal["notes"]:
         print(f"note: {note}")
     return 0
+
+
+def _newtons(mech: Mechanism) -> list[str]:
+    """The Newton functions the exported code has (where the system is square)."""
+    m = len(mech.constraint_names)
+    return ([] if len(mech.pose) != m else ["newton_forward"]) + \
+        ([] if len(mech.joints) != m else ["newton_inverse"])
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -246,3 +253,96 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mechanism", metavar="NAME|FILE",
                    help="the mechanism module (default: the one the result names)")
     p.set_defaults(func=cmd_export)
+
+
+# --- The exported C, compiled and called from Python (tests, benchmarks, a user's check) ---
+
+#: The compiler flags the header is tested with.
+C_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2")
+
+
+class CLibrary:
+    """An exported C header compiled into a shared library and called through ctypes.
+
+    ``header`` is a file `pmcalib export --lang c` wrote for ``mech``; it is compiled
+    with ``cc`` and :data:`C_FLAGS` into ``folder``, its functions given external
+    linkage.  Each method calls the header's ``_batch`` function over the N rows and
+    returns (values (N, k), status (N,)), like the exported NumPy module.  Needs a C
+    compiler; a compiler error raises InputError with its output.
+    """
+
+    def __init__(self, header: str | Path, mech: Mechanism, folder: str | Path,
+                 cc: str = "cc") -> None:
+        import ctypes
+        import subprocess
+
+        self.mech, self.prefix, macro = mech, mech.name.lower(), mech.name.upper()
+        folder = Path(folder)
+        shim = folder / f"{self.prefix}_shim.c"
+        shim.write_text(f"#define {macro}_API\n#include \"{Path(header).resolve()}\"\n",
+                        encoding="utf-8")
+        library = folder / f"lib{self.prefix}_kinematics.so"
+        run = subprocess.run([cc, *C_FLAGS, "-shared", "-fPIC", "-o", str(library), str(shim),
+                              "-lm"], capture_output=True, text=True)
+        if run.returncode != 0:
+            raise InputError(f"{header}: {cc} {' '.join(C_FLAGS)} failed:\n{run.stderr}")
+        self.library = ctypes.CDLL(str(library))
+        self._ctypes = ctypes
+
+    def _call(self, name: str, arrays: list, out: int):
+        import numpy as np
+
+        ctypes = self._ctypes
+        n = len(arrays[0])
+        values = np.empty((n, out))
+        status = np.empty(n, dtype=np.int32)
+        args = [ctypes.c_long(n)]
+        for a in arrays:
+            args.append(a.ctypes.data_as(ctypes.c_void_p))
+        args += [values.ctypes.data_as(ctypes.c_void_p), status.ctypes.data_as(ctypes.c_void_p)]
+        getattr(self.library, f"{self.prefix}_{name}_batch")(*args)
+        return values, status
+
+    @staticmethod
+    def _rows(a, k: int):
+        import numpy as np
+
+        return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, k))
+
+    @staticmethod
+    def _modes(modes, k: int, n: int):
+        import numpy as np
+
+        m = np.asarray(modes, dtype=np.int32)
+        return np.ascontiguousarray(np.broadcast_to(m.reshape(-1, k) if m.ndim else
+                                                    m.reshape(1, 1), (n, k)))
+
+    def solve_inverse(self, x, working=()):
+        m = self.mech
+        x = self._rows(x, len(m.pose))
+        arrays = [x] + ([self._modes(working, len(m.working_modes), len(x))]
+                        if m.working_modes else [])
+        return self._call("solve_inverse", arrays, len(m.joints))
+
+    def solve_forward(self, q, assembly=()):
+        m = self.mech
+        q = self._rows(q, len(m.joints))
+        arrays = [q] + ([self._modes(assembly, len(m.assembly_modes), len(q))]
+                        if m.assembly_modes else [])
+        return self._call("solve_forward", arrays, len(m.pose))
+
+    def newton_forward(self, q, start):
+        m = self.mech
+        return self._call("newton_forward", [self._rows(q, len(m.joints)),
+                                             self._rows(start, len(m.pose))], len(m.pose))
+
+    def newton_inverse(self, x, start):
+        m = self.mech
+        return self._call("newton_inverse", [self._rows(x, len(m.pose)),
+                                             self._rows(start, len(m.joints))], len(m.joints))
+
+    def constraints(self, q, x):
+        m = self.mech
+        return self._call("constraints", [self._rows(q, len(m.joints)),
+                                          self._rows(x, len(m.pose))],
+                          len(m.constraint_names))

@@ -1,0 +1,164 @@
+"""The README's tutorial, as a user follows it, in a folder outside the repository: a
+copy of examples/3rrr/mechanism.py through `pmcalib derive`, `pmcalib run --robot
+robot.toml` and `pmcalib export --lang c`; the exported header compiles and agrees
+with the NumPy module; every command takes the mechanism by path."""
+
+from __future__ import annotations
+
+import itertools
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from test_export import CC, assert_agree, box, needs_cc
+
+import pmcalib
+from pmcalib import kinematics
+from pmcalib.cli import main
+from pmcalib.export import CLibrary
+from pmcalib.io import read_json
+
+
+def test_derive_writes_the_module_its_proofs_document_figure_and_c(tutorial, capsys,
+                                                                   monkeypatch):
+    folder, printed = tutorial
+    assert not folder.resolve().is_relative_to(ROOT.resolve())
+    names = {p.name for p in (folder / "generated").iterdir()}
+    assert {"rrr3.py", "rrr3.md", "rrr3.png", "rrr3.h", "rrr3_kinematics.py"} <= names
+    assert re.search(r"inverse kinematics: proved symbolically for 6 of 6 .* at \d+ random "
+                     r"configurations \(30 significant digits\)", printed), printed
+    assert "forward kinematics: no closed form" in printed
+    head = (folder / "generated" / "rrr3.py").read_text().splitlines()[:5]
+    assert any("from ../mechanism.py" in line for line in head)
+    monkeypatch.chdir(folder)
+    assert main(["mechanisms", "generated"]) == 0
+    out = capsys.readouterr().out
+    assert "rrr3: Planar 3-RRR parallel manipulator" in out and "parameters (21)" in out
+
+
+@needs_cc
+def test_run_then_export_c_agrees_with_numpy(tutorial, capsys, monkeypatch):
+    folder, _ = tutorial
+    monkeypatch.chdir(folder)
+    assert main(["run", "--robot", "robot.toml", "--budget", "60", "--out", "out"]) == 0
+    printed = capsys.readouterr().out
+    before, after = map(float, re.search(r"RMS position error ([\d.]+) mm -> ([\d.]+) mm",
+                                         printed).groups())
+    assert after < before / 10
+    assert main(["export", "--result", "out/result.json", "--lang", "c",
+                 "--out", "kinematics.h"]) == 0
+    assert main(["export", "--result", "out/result.json", "--out", "kinematics.py"]) == 0
+    robot = pmcalib.load_robot("robot.toml")
+    mech = robot.mechanism
+    values = np.array([read_json("out/result.json")["parameters"][n] for n in mech.params])
+    assert "± " in (folder / "kinematics.h").read_text().split("*/")[0]
+    lib = CLibrary(folder / "kinematics.h", mech, folder, cc=CC)
+    rng = np.random.default_rng(3)
+    lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
+    for working in itertools.product((1, -1), repeat=3):
+        x = box(lo, hi, 10_000, rng, 1.0)  # far beyond the workspace: many out of reach
+        ref = mech.inverse_kinematics(values, x, np.array(working, dtype=float))
+        reach = np.isfinite(ref).all(axis=1).mean()
+        assert 0.05 < reach < 0.95
+        assert_agree(*lib.solve_inverse(x, working), ref, f"IK {working}")
+    # the forward kinematics by Newton from near the pose, as pmcalib's Newton
+    x = box(lo, hi, 4000, rng, 0.0)
+    q = mech.inverse_kinematics(values, x, np.array(robot.working, dtype=float))
+    x, q = x[np.isfinite(q).all(axis=1)][:2000], q[np.isfinite(q).all(axis=1)][:2000]
+    start = x + rng.uniform(-0.5, 0.5, size=x.shape) * [1, 1, 0.01]
+    got, status = lib.newton_forward(q, start)
+    ref = kinematics.newton(mech, values, "q", q, start)
+    assert (status == ref.status).all() and (status == 0).mean() > 0.99
+    ok = status == 0
+    assert np.allclose(got[ok], x[ok], rtol=0, atol=1e-8)
+    rel = np.abs(got[ok] - ref.values[ok]) / np.maximum(1.0, np.abs(ref.values[ok]))
+    assert rel.max() <= 10 * kinematics.XTOL
+
+
+def test_every_command_takes_the_mechanism_by_path(tutorial, capsys, monkeypatch):
+    folder, _ = tutorial
+    monkeypatch.chdir(folder)
+    assert main(["select", "--robot", "robot.toml", "--out", "points.csv",
+                 "--budget", "40"]) == 0
+    assert main(["simulate", "--robot", "robot.toml", "--points", "points.csv",
+                 "--out", "measured.csv"]) == 0
+    assert main(["calibrate", "--robot", "robot.toml", "--measurements", "measured.csv",
+                 "--pose-std", "x=0.05,y=0.05,phi=0.0005", "--out", "result.json",
+                 "--write-robot", "calibrated.toml"]) == 0
+    assert main(["validate", "--robot", "robot.toml", "--result", "result.json",
+                 "--budget", "40"]) == 0
+    assert main(["validate", "--robot", "calibrated.toml", "--result", "result.json",
+                 "--measurements", "measured.csv"]) == 0
+    assert main(["study", "--robot", "robot.toml", "--trials", "2", "--step", "20"]) == 0
+    (folder / "claims.txt").write_text("df1/db1 = -2*b1\ndf2/da1 = 0\n")
+    assert main(["audit", "claims.txt", "--mechanism", "generated/rrr3.py"]) == 0
+    assert main(["audit", "claims.txt", "--mechanism", "mechanism.py"]) == 0
+    capsys.readouterr()
+    # a robot file that names the derivation instead of the module is told which to name
+    (folder / "wrong.toml").write_text((folder / "robot.toml").read_text().replace(
+        'mechanism = "generated/rrr3.py"', 'mechanism = "mechanism.py"'))
+    assert main(["select", "--robot", "wrong.toml", "--out", "p2.csv"]) == 2
+    err = capsys.readouterr().err
+    assert "pmcalib derive" in err and err.count("\n") == 1
+    assert not (folder / "p2.csv").exists()
+
+
+@pytest.mark.parametrize("mistake, expect", [
+    (("- offset[i]\n", "+ offset[i]\n"), ("the inverse kinematics (s1 = ", "does not satisfy",
+                                          "at the pose x = ")),
+    (("f = {i: norm2(Bw[i] - C[i]) - b[i]**2 for i in LEGS}",
+      "f = {i: norm2(Bw[i] - C[i]) - b[i]**2 + wobble for i in LEGS}\nwobble = 0"),
+     ("NameError",)),
+])
+def test_a_wrong_mechanism_file_is_refused_with_its_line(mistake, expect, tmp_path, capsys):
+    source = (ROOT / "examples" / "3rrr" / "mechanism.py").read_text()
+    old, new = mistake
+    assert old in source
+    path = tmp_path / "mine.py"
+    path.write_text(source.replace(old, new, 1))
+    assert main(["derive", str(path), "--out", str(tmp_path / "generated")]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert err.count("\n") == 0 and re.search(rf"{re.escape(str(path))}:\d+: ", err), err
+    for text in expect:
+        assert text in err, err
+    if "does not satisfy" in err:  # the whole configuration, by name, to check by hand
+        assert "the configuration: parameters A1x = " in captured.out
+    assert not (tmp_path / "generated").exists()
+
+
+def test_an_undeclared_symbol_is_named_with_its_line(tmp_path, capsys):
+    source = (ROOT / "examples" / "3rrr" / "mechanism.py").read_text()
+    source = source.replace("from sympy import Matrix\n",
+                            "from sympy import Matrix, Symbol\n\nwobble = Symbol('wobble')\n")
+    source = source.replace("- b[i]**2 for i in LEGS}", "- b[i]**2 + wobble for i in LEGS}")
+    path = tmp_path / "mine.py"
+    path.write_text(source)
+    assert main(["derive", str(path), "--out", str(tmp_path / "generated")]) == 2
+    err = capsys.readouterr().err
+    line = next(i for i, text in enumerate(source.splitlines(), 1) if "wobble = Symbol" in text)
+    assert "constraint f1 uses undeclared symbol(s) wobble" in err
+    assert f"wobble first appears at {path}:{line}" in err
+    assert not (tmp_path / "generated").exists()
+
+
+def test_derive_refuses_what_is_not_a_mechanism_file(tmp_path, capsys):
+    cases = {"syntax.py": ("x = (\n", ":1: "),
+             "empty.py": ("x = 1\n", "defines no MECHANISM"),
+             "old.py": ("from derive.model import quantity\n", "imports from pmcalib.derive")}
+    for name, (text, expect) in cases.items():
+        (tmp_path / name).write_text(text)
+        if name == "old.py":  # in the user's folder (from the repository derive/ imports)
+            run = subprocess.run([sys.executable, "-m", "pmcalib", "derive", name, "--out",
+                                  "g"], cwd=tmp_path, capture_output=True, text=True)
+            code, err = run.returncode, run.stderr
+        else:
+            code = main(["derive", str(tmp_path / name), "--out", str(tmp_path / "g")])
+            err = capsys.readouterr().err
+        assert code == 2 and expect in err and err.count("\n") == 1, err
+    assert main(["derive", str(tmp_path / "none.py")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()
