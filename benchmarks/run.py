@@ -23,6 +23,10 @@ in the test suite.
    a child process, beside the uniform select; and its exchange (design.d_optimal)
    beside the plain exchange that evaluates every candidate's gain at every step
    (pmcalib's algorithm before issue 11, kept here as the reference): the same poses.
+6. The exported kinematics of the default robot: IK and FK of the C header (`pmcalib
+   export --lang c`, cc -std=c99 -O2, its _batch functions through ctypes) and of the
+   exported NumPy module against the generated NumPy module, 10⁵ poses, poses per
+   second and the ratio in one run.
 
     python benchmarks/run.py            # everything (a few minutes)
     python benchmarks/run.py --quick    # fewer repeats, N up to 10⁵
@@ -31,6 +35,7 @@ in the test suite.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import glob
 import json
@@ -500,6 +505,74 @@ def bench_select(repeats: int, budget: int = 250) -> None:
 # --- the table ----------------------------------------------------------------------------
 
 
+# --- 6. the exported kinematics ----------------------------------------------------
+
+
+def bench_export(repeats: int, n: int = 100_000) -> None:
+    """IK and FK of the default robot's exported C (`pmcalib export --lang c`, compiled
+    with cc -std=c99 -O2 …, called through its _batch functions) against the generated
+    NumPy module, on n poses of the workspace (and the joints IK gives there), poses per
+    second and their ratio in one run; the exported NumPy module beside them."""
+    import importlib.util
+    import shutil
+
+    import pmcalib
+    from pmcalib.cli import main as cli
+    from pmcalib.export import CLibrary
+
+    robot = pmcalib.default_robot()
+    mech, p = robot.mechanism, robot.true
+    if shutil.which("cc") is None:
+        row("6. exported IK, FK", "no C compiler (cc): not measured", "", (math.nan,) * 2)
+        return
+    rng = np.random.default_rng(0)
+    lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
+    x = rng.uniform(lo, hi, size=(n, len(lo)))
+    working = np.array(robot.working, dtype=float)
+    q = mech.inverse_kinematics(p, x, working)
+    assembly = robot.assembly_arg
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        result = folder / "result.json"
+        result.write_text(json.dumps({
+            "mechanism": mech.name, "parameters": robot.by_name(p), "converged": True,
+            "std_errors": {k: 0.0 for k in mech.params}}))
+        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+            for lang, out in (("c", "kinematics.h"), ("python", "kinematics.py")):
+                cli(["export", "--result", str(result), "--lang", lang,
+                     "--out", str(folder / out)])
+        lib = CLibrary(folder / "kinematics.h", mech, folder)
+        spec = importlib.util.spec_from_file_location("kinematics", folder / "kinematics.py")
+        py = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(py)
+        reach = f"{np.isfinite(q).all(axis=1).mean():.0%} reachable"
+        for label, fns, note in (
+                ("6. exported IK", {
+                    "generated NumPy inverse_kinematics": lambda: mech.inverse_kinematics(
+                        p, x, working),
+                    "exported C solve_inverse_batch": lambda: lib.solve_inverse(
+                        x, robot.working),
+                    "exported NumPy solve_inverse": lambda: py.solve_inverse(x, working)},
+                 f"poses of the workspace, {reach}"),
+                ("6. exported FK", {
+                    "generated NumPy forward_kinematics": lambda: mech.forward_kinematics(
+                        p, q, assembly),
+                    "exported C solve_forward_batch": lambda: lib.solve_forward(
+                        q, robot.assembly),
+                    "exported NumPy solve_forward": lambda: py.solve_forward(q, assembly)},
+                 "the joints IK gives there")):
+            stats = compare(fns, repeats)
+            base = stats[next(iter(fns))][1]
+            for i, (impl, st) in enumerate(stats.items()):
+                rate = n / st[1]
+                row(label, impl, "10⁵ poses", st, f"{st[1] / base:.2f}",
+                    f"{rate / 1e6:.1f} M poses/s" + (f"; {note}" if i == 0 else ""))
+            c = stats[list(fns)[1]][1]
+            target(f"(6) {label[3:]}: exported C faster than the generated NumPy module",
+                   c < base, f"{base / c:.1f}× the poses per second "
+                   f"({n / c / 1e6:.1f} M/s against {n / base / 1e6:.1f} M/s)")
+
+
 def print_table() -> None:
     head = ("benchmark", "implementation", "N", "min", "median", "ratio (median)", "notes")
     print()
@@ -519,6 +592,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats, N ≤ 1e5")
     parser.add_argument("--strict", action="store_true", help="exit 1 if a target is missed")
+    parser.add_argument("--only", type=int, nargs="+", metavar="K",
+                        help="run only these benchmarks (1-6)")
     parser.add_argument("--child-scale", nargs="+", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child_scale:
@@ -528,12 +603,16 @@ def main() -> int:
     repeats = 5 if args.quick else 15
     print(f"pmcalib benchmarks: Python {sys.version.split()[0]}, NumPy {np.__version__}, "
           f"{os.cpu_count()} cores; {blas_core()}")
-    bench_default(repeats)
-    bench_evaluation(max(3, repeats // 3))
-    bench_scale([1_000, 10_000, 100_000] + ([] if args.quick else [1_000_000]),
-                max(3, repeats // 2))
-    bench_startup(max(5, repeats // 2))
-    bench_select(max(3, repeats // 3))
+    chosen = set(args.only or range(1, 7))
+    runs = {1: lambda: bench_default(repeats),
+            2: lambda: bench_evaluation(max(3, repeats // 3)),
+            3: lambda: bench_scale([1_000, 10_000, 100_000]
+                                   + ([] if args.quick else [1_000_000]), max(3, repeats // 2)),
+            4: lambda: bench_startup(max(5, repeats // 2)),
+            5: lambda: bench_select(max(3, repeats // 3)),
+            6: lambda: bench_export(max(5, repeats // 2))}
+    for k in sorted(chosen & set(runs)):
+        runs[k]()
     print_table()
     return 1 if args.strict and not all(ok for _, ok, _ in TARGETS) else 0
 

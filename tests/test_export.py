@@ -57,11 +57,16 @@ def exported(tmp_path, mech, values):
     for lang, out in (("c", "kinematics.h"), ("python", f"{mech.name}_export.py")):
         assert main(["export", "--result", str(result), "--lang", lang,
                      "--out", str(tmp_path / out)]) == 0
-    # the header as a user includes it: static inline, every warning an error
+    # the header as a user includes it (static inline), and with external linkage (for a
+    # shared library), every warning an error
     check = tmp_path / "check.c"
     check.write_text('#include "kinematics.h"\nint main(void) { return 0; }\n')
     subprocess.run([CC, *C_FLAGS, "-pedantic", "-o", str(tmp_path / "check"), str(check),
                     "-lm"], check=True, capture_output=True, text=True)
+    shared = tmp_path / "shared.c"
+    shared.write_text(f'#define {mech.name.upper()}_API\n#include "kinematics.h"\n')
+    subprocess.run([CC, *C_FLAGS, "-pedantic", "-c", "-fPIC", "-o", str(tmp_path / "shared.o"),
+                    str(shared)], check=True, capture_output=True, text=True)
     return (CLibrary(tmp_path / "kinematics.h", mech, tmp_path),
             import_path(tmp_path / f"{mech.name}_export.py", f"_export_{mech.name}"))
 

@@ -264,11 +264,12 @@ C_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2")
 class CLibrary:
     """An exported C header compiled into a shared library and called through ctypes.
 
-    ``header`` is a file `pmcalib export --lang c` wrote for ``mech``; it is compiled
-    with ``cc`` and :data:`C_FLAGS` into ``folder``, its functions given external
-    linkage.  Each method calls the header's ``_batch`` function over the N rows and
-    returns (values (N, k), status (N,)), like the exported NumPy module.  Needs a C
-    compiler; a compiler error raises InputError with its output.
+    ``header`` is a file `pmcalib export --lang c` wrote for ``mech``; it is included,
+    as a user's code includes it (its functions static inline), in a file that gives
+    each ``_batch`` function an external name, compiled with ``cc`` and
+    :data:`C_FLAGS` into ``folder``.  Each method calls one of them over the N rows
+    and returns (values (N, k), status (N,)), like the exported NumPy module.  Needs a
+    C compiler; a compiler error raises InputError with its output.
     """
 
     def __init__(self, header: str | Path, mech: Mechanism, folder: str | Path,
@@ -276,11 +277,24 @@ class CLibrary:
         import ctypes
         import subprocess
 
-        self.mech, self.prefix, macro = mech, mech.name.lower(), mech.name.upper()
+        self.mech, self.prefix = mech, mech.name.lower()
         folder = Path(folder)
         shim = folder / f"{self.prefix}_shim.c"
-        shim.write_text(f"#define {macro}_API\n#include \"{Path(header).resolve()}\"\n",
-                        encoding="utf-8")
+        arrays = {"constraints": 3,
+                  "solve_inverse": 3 if mech.working_modes else 2,
+                  "solve_forward": 3 if mech.assembly_modes else 2,
+                  "newton_forward": 3, "newton_inverse": 3}
+        present = ["constraints", *_newtons(mech)]
+        present += ["solve_inverse"] if mech.has_inverse_kinematics else []
+        present += ["solve_forward"] if mech.has_forward_kinematics else []
+        lines = [f"#include \"{Path(header).resolve()}\""]
+        for fn in present:
+            k = arrays[fn]
+            params = ", ".join([*(f"const void *a{i}" for i in range(k - 1)), "void *out"])
+            call = ", ".join([*(f"a{i}" for i in range(k - 1)), "out"])
+            lines.append(f"void pmcalib_{fn}(long n, {params}, int *status) "
+                         f"{{ {self.prefix}_{fn}_batch(n, {call}, status); }}")
+        shim.write_text("\n".join(lines) + "\n", encoding="utf-8")
         library = folder / f"lib{self.prefix}_kinematics.so"
         run = subprocess.run([cc, *C_FLAGS, "-shared", "-fPIC", "-o", str(library), str(shim),
                               "-lm"], capture_output=True, text=True)
@@ -300,7 +314,7 @@ class CLibrary:
         for a in arrays:
             args.append(a.ctypes.data_as(ctypes.c_void_p))
         args += [values.ctypes.data_as(ctypes.c_void_p), status.ctypes.data_as(ctypes.c_void_p)]
-        getattr(self.library, f"{self.prefix}_{name}_batch")(*args)
+        getattr(self.library, f"pmcalib_{name}")(*args)
         return values, status
 
     @staticmethod
