@@ -1,6 +1,7 @@
 """How a mechanism is described to the generator.
 
-A mechanism file in ``derive/mechanisms/`` builds one :class:`Mechanism`: its
+A mechanism file (one of ``pmcalib.derive.mechanisms``, or a user's own, which
+``pmcalib derive FILE`` runs) builds one :class:`Mechanism`: its
 declared inputs (parameters, joints, pose coordinates), the named intermediate
 points of its vector loop, the loop-closure constraints, and optionally the
 closed-form inverse and forward kinematics.  A declared input *is* a SymPy

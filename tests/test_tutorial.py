@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import re
+import shutil
 import subprocess
 import sys
 
@@ -18,7 +19,7 @@ from test_export import CC, assert_agree, box, needs_cc
 import pmcalib
 from pmcalib import kinematics
 from pmcalib.cli import main
-from pmcalib.export import CLibrary
+from pmcalib.export import C_FLAGS, CLibrary
 from pmcalib.io import read_json
 
 
@@ -55,6 +56,12 @@ def test_run_then_export_c_agrees_with_numpy(tutorial, capsys, monkeypatch):
     mech = robot.mechanism
     values = np.array([read_json("out/result.json")["parameters"][n] for n in mech.params])
     assert "± " in (folder / "kinematics.h").read_text().split("*/")[0]
+    # the tutorial's controller program
+    shutil.copy(ROOT / "examples" / "3rrr" / "main.c", folder / "main.c")
+    subprocess.run([CC, *C_FLAGS, "-o", "main", "main.c", "-lm"], check=True, cwd=folder)
+    printed = subprocess.run(["./main"], cwd=folder, capture_output=True, text=True,
+                             check=True).stdout
+    assert "(status 0)" in printed and "far     status 2" in printed
     lib = CLibrary(folder / "kinematics.h", mech, folder, cc=CC)
     rng = np.random.default_rng(3)
     lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]

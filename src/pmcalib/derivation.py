@@ -75,7 +75,8 @@ def cmd_derive(args: argparse.Namespace) -> int:
                                 if exc.detail else "")) from None
         for name, content in files.items():
             targets[name].set(content)
-        written = outputs.commit()
+        outputs.commit()
+        written = [out / name for name in files]
     seconds = time.perf_counter() - start
     mech = spec.document.mech
     print(f"{mech.name}: {mech.title}: {len(mech.params)} parameters, {len(mech.joints)} "
