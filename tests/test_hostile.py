@@ -182,6 +182,7 @@ OUTPUTS = [
                   "{held}", "--out"), "--out", False),
     ("study", ("study", "--trials", "2", "--step", "20", "--out"), "--out", True),
     ("worksheet", ("worksheet", "--mechanism", "prrr", "--out"), "--out", True),
+    ("export", ("export", "--result", "{result}", "--lang", "c", "--out"), "--out", False),
 ]
 
 #: (label, path in {d}, make, what the message says for a file output, for a folder one)
@@ -251,6 +252,9 @@ OUTPUT_CASES = {
         ("simulate", "--robot", "{robot}", "--points", "{points}", "--out", "{d}/h.csv"), 2,
         "refusing to overwrite the --points file",
         lambda d: os.symlink(_SHARED["points"], d / "h.csv")),
+    "export-out-is-the-result": Case(
+        ("export", "--result", "{result}", "--lang", "python", "--out", "{result}"), 2,
+        "refusing to overwrite the --result file"),
     "validate-out-is-the-result": Case(
         ("validate", "--robot", "{robot}", "--result", "{result}", "--out", "{result}"), 2,
         "refusing to overwrite"),

@@ -169,3 +169,21 @@ def test_derive_refuses_what_is_not_a_mechanism_file(tmp_path, capsys):
     assert main(["derive", str(tmp_path / "none.py")]) == 2
     assert "cannot read" in capsys.readouterr().err
     assert not (tmp_path / "g").exists()
+
+
+def test_derive_refuses_an_output_folder_it_cannot_use(tutorial, tmp_path, capsys):
+    """Before the pipeline runs: an empty --out, a file where the folder goes, a file of
+    the module's name that is the derivation itself."""
+    folder, _ = tutorial
+    source = folder / "mechanism.py"
+    (tmp_path / "file").write_text("x")
+    for out, says in (("", "the path is empty"), (str(tmp_path / "file"), "is not a folder")):
+        assert main(["derive", str(source), "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert says in err and err.count("\n") == 1, err
+    mine = tmp_path / "rrr3.py"  # the derivation named as its module would be
+    mine.write_text(source.read_text())
+    assert main(["derive", str(mine), "--out", str(tmp_path)]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
+    assert mine.read_text() == source.read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "rrr3.py"]

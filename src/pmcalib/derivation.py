@@ -57,9 +57,12 @@ def cmd_derive(args: argparse.Namespace) -> int:
         from pmcalib.derive.model import GenerationError
     except ImportError:
         raise InputError(INSTALL_HINT) from None
+    if not args.out.strip():
+        raise InputError("--out: the path is empty; give the folder for the generated files")
     path, out = Path(args.file), Path(args.out)
     if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: --out must be a folder; it is a file")
+        raise InputError(f"--out {out}: is not a folder; give the folder for the generated "
+                         "files")
     start = time.perf_counter()
     with Outputs("derive", {"FILE": args.file}) as outputs:
         try:

@@ -199,7 +199,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise InputError(f"--out {out}: give --lang c or --lang python (or name the file "
                              "NAME.h or NAME.py)")
     with Outputs("export", {"--result": args.result, "--mechanism": args.mechanism}) as outputs:
-        target = outputs.file(out, "--out")
+        target = outputs.file(args.out, "--out")
         cal = calibration(args.result, args.mechanism)
         mech = cal["mech"]
         if mech.file is not None and os.path.realpath(mech.file) == os.path.realpath(out):
