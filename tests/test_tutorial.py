@@ -187,3 +187,14 @@ def test_derive_refuses_an_output_folder_it_cannot_use(tutorial, tmp_path, capsy
     assert "refusing to overwrite" in capsys.readouterr().err
     assert mine.read_text() == source.read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "rrr3.py"]
+
+
+@pytest.mark.parametrize("missing", ["sympy", "jinja2"])
+def test_without_the_derive_extra_derive_says_what_to_install(missing, tmp_path):
+    (tmp_path / "m.py").write_text("x = 1\n")
+    code = (f"import sys; sys.modules[{missing!r}] = None; from pmcalib.cli import main; "
+            "sys.exit(main(['derive', 'm.py']))")
+    run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True)
+    assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
+    assert 'pip install "pmcalib[derive]"' in run.stderr and "Traceback" not in run.stderr
