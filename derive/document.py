@@ -393,8 +393,10 @@ def correlations(mech: Mechanism, threshold: float = 0.5) -> tuple[dict, ...]:
 
 
 def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = "",
-         provenance: Provenance | None = None) -> DocumentSpec:
-    """The derivation document of ``mech``: every section's items, already LaTeX."""
+         provenance: Provenance | None = None,
+         identified: list[dict] | None = None) -> DocumentSpec:
+    """The derivation document of ``mech``: every section's items, already LaTeX
+    (``identified``: :func:`identifiability`'s items, where they were made elsewhere)."""
     sparsity = [[j for j, pt in enumerate(row) if not pt.is_zero] for row in partials["params"]]
     return DocumentSpec(
         mech=mech,
@@ -410,7 +412,7 @@ def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = "",
         example_difference=next((d.latex for c in mech.constraints
                                  for d in differences(c.expr)), None),
         closed_forms=closed_form_sections(mech, tex, verifications),
-        identifiability=identifiability(mech, tex),
+        identifiability=identifiability(mech, tex) if identified is None else identified,
         link_angle=link_angle(mech),
         pose_points=pose_points(mech, tex),
         solver=solver(),

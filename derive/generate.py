@@ -93,23 +93,60 @@ def _block(lines: list[str], width: int) -> str:
 
 
 def build(mech: Mechanism, *, cse: bool = True, verify: bool = True,
-          input_hash: str = "", provenance: Provenance | None = None) -> Spec:
+          input_hash: str = "", provenance: Provenance | None = None,
+          parallel: bool = False) -> Spec:
     """Check, differentiate and verify ``mech``; the specs of its module and its document.
 
     ``provenance`` is what the banners say (default: a mechanism of
-    pmcalib.derive.mechanisms, remade by ``make generate``).
+    pmcalib.derive.mechanisms, remade by ``make generate``).  With ``parallel`` (and
+    more than one core), the document's identifiability analysis runs in a forked
+    worker beside the verification; the output is the same.
     """
     declarations.check_mechanism(mech)
-    verifications = verification.verify(mech) if verify else []
-    tex = document.Latex()
-    partials = _partials(mech)
-    code = module.spec(mech, partials, tex, cse=cse, input_hash=input_hash,
-                       provenance=provenance)
-    doc = document.spec(mech, tex, partials, verifications, input_hash=input_hash,
-                        provenance=provenance)
+    with _Beside(mech, parallel) as identified:
+        verifications = verification.verify(mech) if verify else []
+        tex = document.Latex()
+        partials = _partials(mech)
+        code = module.spec(mech, partials, tex, cse=cse, input_hash=input_hash,
+                           provenance=provenance)
+        doc = document.spec(mech, tex, partials, verifications, input_hash=input_hash,
+                            provenance=provenance, identified=identified.result())
     header, twin = (exported.spec(mech, partials, backend=b, cse=cse, input_hash=input_hash,
                                   provenance=provenance) for b in exported.BACKENDS)
     return Spec(code, doc, header, twin)
+
+
+_BESIDE: list[Mechanism] = []
+
+
+def _identified(index: int) -> list[dict]:
+    """document.identifiability of ``_BESIDE[index]`` (in a forked worker)."""
+    return document.identifiability(_BESIDE[index], document.Latex())
+
+
+class _Beside:
+    """The identifiability analysis of one mechanism in a forked worker, started on
+    entering; ``result()`` waits for it (None where it runs in the process instead:
+    one core, no fork, or not asked for).  Leaving ends the worker."""
+
+    def __init__(self, mech: Mechanism, parallel: bool) -> None:
+        self.pool = None
+        if parallel and (os.cpu_count() or 1) > 1 and \
+                "fork" in multiprocessing.get_all_start_methods():
+            _BESIDE[:] = [mech]
+            self.pool = multiprocessing.get_context("fork").Pool(1)
+
+    def __enter__(self) -> _Beside:
+        self.pending = None if self.pool is None else self.pool.apply_async(_identified, (0,))
+        return self
+
+    def result(self) -> list[dict] | None:
+        return None if self.pending is None else self.pending.get()
+
+    def __exit__(self, *exc) -> None:
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
 
 
 def outputs(mech: Mechanism, *, cse: bool = True, input_hash: str = "",

@@ -163,7 +163,7 @@ def outputs(path: str | Path, out: str | Path,
     mech, data = loaded if loaded is not None else load(path)
     try:
         spec = generate.build(mech, input_hash=input_hash(data),
-                              provenance=provenance(path, out))
+                              provenance=provenance(path, out), parallel=True)
         return spec, generate.files(mech, spec)
     except GenerationError as exc:
         raise _located(exc, path, data) from None
