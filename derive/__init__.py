@@ -9,11 +9,14 @@ differentiates, verifies and renders it.  The public names, by what they are for
 
 * quantities and signs: :func:`quantity` (a parameter, joint or pose coordinate, with
   its unit ``"mm"`` or ``"rad"``, meaning and LaTeX), :func:`sign` (a branch sign, ±1);
-* vectors and rotations: :func:`unit`, :func:`rotate`, :func:`norm2`;
+* vectors and rotations: :func:`unit`, :func:`rotate`, :func:`norm2`, :func:`cross`,
+  :func:`rotation_x`, :func:`rotation_y`, :func:`rotation_z`, :func:`roll_pitch_yaw`
+  (R = Rz(yaw)·Ry(pitch)·Rx(roll));
 * loops: :class:`Loop` (named intermediate points and scalars, in order);
 * constraints: :class:`Constraint`;
 * closed forms: :class:`ClosedForm`, with :func:`two_link_angle` and
-  :func:`circle_intersection` for the constructions planar legs keep meeting;
+  :func:`circle_intersection` for the constructions planar legs keep meeting,
+  :func:`sphere_intersection` (trilateration) and :func:`platform_point` in space;
 * drawings: :class:`Drawing`;
 * the whole: :class:`Mechanism`; what is refused raises :class:`GenerationError`.
 
@@ -39,7 +42,21 @@ from .model import (
     sign,
     step,
 )
-from .vectors import Loop, circle_intersection, norm2, rotate, two_link_angle, unit
+from .vectors import (
+    Loop,
+    circle_intersection,
+    cross,
+    norm2,
+    platform_point,
+    roll_pitch_yaw,
+    rotate,
+    rotation_x,
+    rotation_y,
+    rotation_z,
+    sphere_intersection,
+    two_link_angle,
+    unit,
+)
 
 __all__ = [
     "ClosedForm",
@@ -51,10 +68,17 @@ __all__ = [
     "Step",
     "Symbol",
     "circle_intersection",
+    "cross",
     "norm2",
+    "platform_point",
     "quantity",
+    "roll_pitch_yaw",
     "rotate",
+    "rotation_x",
+    "rotation_y",
+    "rotation_z",
     "sign",
+    "sphere_intersection",
     "step",
     "two_link_angle",
     "unit",

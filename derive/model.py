@@ -174,6 +174,12 @@ class ClosedForm:
 
     ``modes`` are sign symbols (each +1 or -1) that select a branch.
     ``wrap`` names outputs that are angles to be wrapped to (-pi, pi].
+    ``prove``: try to show symbolically that the constraints vanish (a Gröbner basis
+    over the square roots and sines); ``False`` leaves the form to the numeric check
+    at 30 digits alone, for constructions beyond SymPy's reach in reasonable time (a
+    trilateration's nested roots).  An attempt that runs past
+    :data:`pmcalib.derive.verification.PROOF_SECONDS` is refused rather than dropped,
+    so what the document says was proved never depends on how busy the machine was.
     """
 
     steps: tuple[Step, ...]
@@ -181,15 +187,31 @@ class ClosedForm:
     modes: tuple[Symbol, ...]
     explanation: str
     wrap: tuple[Symbol, ...] = ()
+    prove: bool = True
     origin: Origin | None = field(default_factory=caller, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
 class Drawing:
-    """What the runtime draws for a pose: named points (as expressions) and links between them."""
+    """What the runtime draws for a pose: named points (as expressions) and links between them.
 
-    points: dict[str, tuple[sp.Expr, sp.Expr]]
+    Each point has one coordinate per entry of ``axes``: (x, y) in the plane,
+    (x, y, z) in space, in the base frame.  ``modes`` picks the branch the
+    derivation's figure shows (sign symbol → +1 or -1; default: any).
+    """
+
+    points: dict[str, tuple[sp.Expr, ...]]
     links: tuple[tuple[str, str, str], ...]  # (from, to, style: "rail" | "link" | "ground")
+    axes: tuple[str, ...] = ("x", "y")
+    modes: dict[Symbol, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, coords in self.points.items():
+            if len(coords) != len(self.axes):
+                raise GenerationError(f"drawing point {name} has {len(coords)} coordinates, "
+                                      f"not one per axis {', '.join(self.axes)}")
+        object.__setattr__(self, "points", {n: tuple(sp.sympify(c) for c in xy)
+                                            for n, xy in self.points.items()})
 
 
 @dataclass

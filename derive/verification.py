@@ -33,6 +33,7 @@ class Verification:
     configurations: int  # random configurations checked numerically
     round_trips: int  # of which IK/FK gave the configuration back
     tolerance: float
+    attempted: bool = True  # False: the form says prove=False (numeric check only)
 
 
 def _mode_values(modes: Sequence[Symbol]) -> list[dict[sp.Symbol, int]]:
@@ -62,12 +63,15 @@ def _substituted(mech: Mechanism, form: ClosedForm, modes: dict[sp.Symbol, int])
     own = [s for s in form.steps if s.symbol not in atomic_symbols]
     outs = {k: expand_steps(v, own).subs(modes) for k, v in form.outputs.items()}
     expand = [s for s in mech.intermediates if s.symbol not in atomic_symbols]
+    # a named point that only repeats another (a carriage's x = its tower's x) is one
+    # symbol on both sides
+    alias = {s.symbol: s.expr for s in atomic if isinstance(s.expr, sp.Symbol)}
     result = []
     for c in mech.constraints:
         f = expand_steps(c.expr, expand)
         if not (f.free_symbols & solved):
             continue
-        result.append((c.name, f.subs(outs), modes))
+        result.append((c.name, f.subs(outs).xreplace(alias), modes))
     return result
 
 
@@ -145,41 +149,85 @@ def _is_zero_symbolically(expr: sp.Expr) -> bool:
     return sp.expand(remainder) == 0
 
 
+#: the time one closed form's symbolic proof may take before generation is refused:
+#: far above what the built-in forms need (under 1 s each), so that a busy machine
+#: never changes what a document says was proved
+PROOF_SECONDS = 60.0
+
+
 def verify_symbolically(
-    mech: Mechanism, form: ClosedForm, seconds: float = 2.0
+    mech: Mechanism, form: ClosedForm, label: str = "closed form",
+    seconds: float = PROOF_SECONDS,
 ) -> tuple[list[str], list[str]]:
-    """Try to prove each constraint zero under each mode; returns (shown, left)."""
-    shown, left, seen = [], [], set()
+    """Try to prove each constraint zero under each mode; returns (shown, left).
+
+    ``left`` are the cases SymPy's reduction could not show (or all of them, for a
+    form with ``prove=False``).  The whole attempt on one form may take ``seconds``;
+    past that it raises GenerationError naming the form and the way out
+    (``prove=False``), rather than leave a time-dependent remainder to the document.
+    """
+    shown, left, labels = [], [], []
+    dependence = _mode_dependence(mech, form)
     for modes in _mode_values(form.modes):
-        for name, expr, _ in _substituted(mech, form, modes):
-            relevant = {k: v for k, v in modes.items() if k in _mode_dependence(mech, form, name)}
-            label = f"{name} with {_mode_label(relevant)}" if relevant else name
-            if label in seen:
-                continue
-            seen.add(label)
-            try:
-                with _time_limit(seconds):
-                    ok = _is_zero_symbolically(expr)
-            except TimeoutError:
-                ok = False
-            (shown if ok else left).append(label)
+        todo = []
+        for name, used in dependence.items():
+            relevant = {k: v for k, v in modes.items() if k in used}
+            case = f"{name} with {_mode_label(relevant)}" if relevant else name
+            if case not in labels:
+                labels.append(case)
+                todo.append((name, case))
+        if not form.prove:
+            left += [case for _, case in todo]
+            continue
+        if not todo:
+            continue
+        try:
+            with _time_limit(seconds):
+                exprs = {n: e for n, e, _ in _substituted(mech, form, modes)}
+                for name, case in todo:
+                    (shown if _is_zero_symbolically(exprs[name]) else left).append(case)
+        except TimeoutError:
+            raise GenerationError(
+                f"the symbolic proof of the {label} took over {seconds:g} s; give its "
+                "ClosedForm prove=False to leave it to the numeric check at 30 digits",
+                origin=form.origin) from None
     return shown, left
 
 
-def _mode_dependence(mech: Mechanism, form: ClosedForm, constraint: str) -> set[sp.Symbol]:
-    """The mode symbols that reach ``constraint`` through the outputs it uses."""
-    c = next(c for c in mech.constraints if c.name == constraint)
-    f = expand_steps(c.expr, mech.intermediates)
+def _dependencies(expr: sp.Expr, steps, known: dict[sp.Symbol, set]) -> set:
+    """The free symbols of ``expr`` with the named steps followed to what they use."""
+    out: set = set()
+    for s in expr.free_symbols:
+        out |= known.get(s, {s})
+    return out
+
+
+def _mode_dependence(mech: Mechanism, form: ClosedForm) -> dict[str, set[sp.Symbol]]:
+    """For each constraint that uses the closed form's outputs, the mode symbols that
+    reach it through them (followed through the named steps, nothing expanded)."""
+    loop: dict[sp.Symbol, set] = {}
+    for s in mech.intermediates:
+        loop[s.symbol] = _dependencies(s.expr, mech.intermediates, loop)
+    own: dict[sp.Symbol, set] = {}
+    for s in form.steps:
+        own[s.symbol] = _dependencies(s.expr, form.steps, own)
     modes = set(form.modes)
-    found: set[sp.Symbol] = set()
-    for out, expr in form.outputs.items():
-        if out in f.free_symbols:
-            found |= expand_steps(expr, form.steps).free_symbols & modes
+    found = {}
+    for c in mech.constraints:
+        used = _dependencies(c.expr, mech.intermediates, loop) & set(form.outputs)
+        if used:
+            found[c.name] = set().union(*(_dependencies(form.outputs[o], form.steps, own)
+                                          for o in used)) & modes
     return found
 
 
 class _Numeric:
-    """The mechanism's equations as mpmath functions of plain numbers."""
+    """The mechanism's equations as mpmath functions of plain numbers.
+
+    A closed form is evaluated step by step (each named step from the inputs and
+    the steps before it), as the generated code does, not as one expanded
+    expression, which for a long chain of steps (trilateration) is very large.
+    """
 
     def __init__(self, mech: Mechanism) -> None:
         self.mech = mech
@@ -195,8 +243,20 @@ class _Numeric:
     def _closed(form: ClosedForm | None, args: list, outputs: list):
         if form is None:
             return None
-        exprs = [expand_steps(form.outputs[o], form.steps) for o in outputs]
-        return sp.lambdify(args + list(form.modes), exprs, modules="mpmath")
+        known = args + list(form.modes)
+        steps = []
+        for s in form.steps:
+            steps.append(sp.lambdify(list(known), s.expr, modules="mpmath"))
+            known.append(s.symbol)
+        out = sp.lambdify(known, [form.outputs[o] for o in outputs], modules="mpmath")
+
+        def evaluate(*values):
+            values = list(values)
+            for fn in steps:
+                values.append(fn(*values))
+            return out(*values)
+
+        return evaluate
 
 
 def _real(values: Sequence) -> list[mpmath.mpf] | None:
@@ -327,9 +387,10 @@ def verify(mech: Mechanism, tolerance: float = 1e-12) -> list[Verification]:
     ):
         if form is None:
             continue
-        shown, left = verify_symbolically(mech, form)
+        shown, left = verify_symbolically(mech, form, label)
         n, trips = numeric[label]
-        result.append(Verification(label, tuple(shown), tuple(left), n, trips, tolerance))
+        result.append(Verification(label, tuple(shown), tuple(left), n, trips, tolerance,
+                                   form.prove))
     return result
 
 

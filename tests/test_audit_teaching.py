@@ -239,9 +239,9 @@ def test_calibrate_trace_records_every_iteration(tmp_path, capsys):
     meas = pmcalib.simulate(robot, q[ok], seed=0)
     result = pmcalib.calibrate(robot.mechanism, robot.nominal, meas.joints, meas.poses)
     first = result.history[0]
-    assert first.values == tuple(robot.nominal) and len(first.delta) == 9
+    assert first.values == tuple(robot.nominal) and len(first.step) == 9
     assert first.cost > result.history[-1].cost and first.condition > 1
-    np.testing.assert_allclose(np.add(result.history[-1].values, result.history[-1].delta),
+    np.testing.assert_allclose(np.add(result.history[-1].values, result.history[-1].step),
                                result.values)
     header, rows = trace_rows(result)
     assert header[:4] == ["k", "cost S(d_k)", "cond(J)", "‖Δd_k‖"]

@@ -89,6 +89,20 @@ def test_symbolic_check_proves_true_and_rejects_false_identities():
     assert not verification._is_zero_symbolically(sp.sqrt(x**2) - x)
 
 
+def test_what_a_document_says_was_proved_never_depends_on_the_clock():
+    """A closed form is proved symbolically, left by its prove=False, or refused when
+    its proof runs past the limit: never silently demoted to the numeric check."""
+    mechs = {m.name: m for m in discover()}
+    prrr, delta = mechs["prrr"], mechs["delta"]
+    shown, left = verification.verify_symbolically(prrr, prrr.inverse_kinematics)
+    assert len(shown) == 4 and not left
+    assert delta.forward_kinematics.prove is False
+    shown, left = verification.verify_symbolically(delta, delta.forward_kinematics)
+    assert not shown and len(left) == 6  # not attempted: instant, the same every time
+    with pytest.raises(GenerationError, match="took over .* prove=False"):
+        verification.verify_symbolically(prrr, prrr.inverse_kinematics, seconds=1e-4)
+
+
 def test_a_declared_quantity_is_a_symbol_that_keeps_its_declaration():
     import pickle
 

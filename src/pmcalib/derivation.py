@@ -36,7 +36,8 @@ def _verified(spec) -> list[str]:
     lines = []
     for section in spec.document.closed_forms:
         v = section.verification
-        proved = f"proved symbolically for {len(v.symbolic)}" if v.symbolic else "no proof"
+        proved = (f"proved symbolically for {len(v.symbolic)}" if v.symbolic else
+                  "no proof" if v.attempted else "no proof attempted (prove=False)")
         total = len(v.symbolic) + len(v.numeric)
         lines.append(f"  {v.label}: {proved} of {total} constraint and branch cases; "
                      f"satisfies the constraints to {v.tolerance:g} at {v.configurations} "

@@ -43,7 +43,7 @@ class Iteration(NamedTuple):
     # the trace (calibrate --trace; a course): d_k and Δd_k over the calibrated parameters,
     # the cost the step was judged by and the condition number of the column-scaled J at d_k
     values: tuple[float, ...] = ()
-    delta: tuple[float, ...] = ()
+    step: tuple[float, ...] = ()
     cost: float = math.nan
     condition: float = math.nan
 
@@ -52,7 +52,7 @@ class Iteration(NamedTuple):
                 "step_norm": self.step_norm, "method": self.method,
                 "damping": self.damping, "scale": self.scale,
                 "formulation": self.formulation, "parameters": list(self.values),
-                "step": list(self.delta), "cost": self.cost, "condition": self.condition}
+                "step": list(self.step), "cost": self.cost, "condition": self.condition}
 
 
 @dataclass(frozen=True, kw_only=True)
