@@ -30,11 +30,11 @@ from collections.abc import Sequence
 
 import sympy as sp
 
-from derive import calculus
-from derive.identifiability import PARAMETER_SETS, POSES, generic_ranks
-from derive.model import Mechanism
-from derive.readable import differences, readable
-from derive.specs import ClosedFormSection, DocumentSpec, Equation
+from . import calculus
+from .identifiability import PARAMETER_SETS, POSES, generic_ranks
+from .model import Mechanism
+from .readable import differences, readable
+from .specs import ClosedFormSection, DocumentSpec, Equation, Provenance
 
 
 class Latex:
@@ -369,8 +369,8 @@ def correlations(mech: Mechanism, threshold: float = 0.5) -> tuple[dict, ...]:
     over random valid poses (unit pose noise): full rank, yet nearly dependent."""
     import numpy as np
 
-    from derive.identifiability import POSES, SEED
-    from derive.sampling import Sampler
+    from .identifiability import POSES, SEED
+    from .sampling import Sampler
 
     sampler = Sampler(mech)
     rng = np.random.default_rng(SEED)
@@ -395,13 +395,16 @@ def correlations(mech: Mechanism, threshold: float = 0.5) -> tuple[dict, ...]:
                  for _, i, j in pairs)
 
 
-def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = ""
-         ) -> DocumentSpec:
-    """The derivation document of ``mech``: every section's items, already LaTeX."""
+def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = "",
+         provenance: Provenance | None = None,
+         identified: list[dict] | None = None) -> DocumentSpec:
+    """The derivation document of ``mech``: every section's items, already LaTeX
+    (``identified``: :func:`identifiability`'s items, where they were made elsewhere)."""
     sparsity = [[j for j, pt in enumerate(row) if not pt.is_zero] for row in partials["params"]]
     return DocumentSpec(
         mech=mech,
         input_hash=input_hash,
+        provenance=provenance or Provenance.of_built_in(mech.name),
         figure=f"{mech.name}.png" if mech.drawing is not None else None,
         points=points(mech, tex),
         lessons=lessons(mech, tex),
@@ -412,7 +415,7 @@ def spec(mech: Mechanism, tex, partials, verifications, *, input_hash: str = ""
         example_difference=next((d.latex for c in mech.constraints
                                  for d in differences(c.expr)), None),
         closed_forms=closed_form_sections(mech, tex, verifications),
-        identifiability=identifiability(mech, tex),
+        identifiability=identifiability(mech, tex) if identified is None else identified,
         link_angle=link_angle(mech),
         pose_points=pose_points(mech, tex),
         solver=solver(),

@@ -231,7 +231,8 @@ def test_readme_section_is_the_contract_table():
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     start, stop = text.index(contract.BEGIN), text.index(contract.END) + len(contract.END)
     assert text[start:stop] == contract.markdown(), (
-        "README.md's contract section is stale: run `python -m derive --contract README.md`")
+        "README.md's contract section is stale: run "
+        "`python -m pmcalib.derive --contract README.md`")
 
 
 def test_mechanism_holds_every_contract_entry_under_its_attribute():
@@ -239,7 +240,9 @@ def test_mechanism_holds_every_contract_entry_under_its_attribute():
 
     from pmcalib import contract
 
-    assert [f.name for f in fields(pmcalib.Mechanism)] == [e.attribute for e in contract.ENTRIES]
+    # and, last, where a mechanism loaded by path came from (not a contract entry)
+    assert [f.name for f in fields(pmcalib.Mechanism)] == [
+        *(e.attribute for e in contract.ENTRIES), "file"]
     assert not hasattr(pmcalib.Mechanism, "__getattr__")
 
 

@@ -16,10 +16,9 @@ Klipper's parametrisation, so a printer.cfg maps onto it one to one:
 Closing each loop tower -> carriage -> X gives one equation per arm.
 """
 
+from pmcalib.derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
+from pmcalib.derive.vectors import Loop, norm2, sphere_intersection, unit
 from sympy import Matrix, sqrt
-
-from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
-from derive.vectors import Loop, norm2, sphere_intersection, unit
 
 TOWERS = ("a", "b", "c")
 #: Klipper's example delta (config/example-delta.cfg): the reference values of the
@@ -138,6 +137,7 @@ MECHANISM = Mechanism(
             "hangs below the carriages, σ = −1 for towers a, b, c counter-clockwise seen "
             "from above. Where the spheres do not meet (h imaginary) the row is NaN."
         ),
+        prove=False,  # the trilateration's nested roots: the 30-digit check alone
     ),
     drawing=Drawing(
         points={

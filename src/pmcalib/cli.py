@@ -36,7 +36,8 @@ from pmcalib.values import MAX_DESIGN_POSES, MAX_ITERATIONS, MAX_POSES, shown
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
 COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study", "pmcalib.audit",
-                                    "pmcalib.worksheet")
+                                    "pmcalib.worksheet", "pmcalib.derivation",
+                                    "pmcalib.export")
 
 
 def _robot(arg: str | None) -> Robot:
