@@ -1,7 +1,7 @@
 """Generate ``generated/<mechanism>.py`` and ``generated/<mechanism>.md``.
 
-    python -m derive --out generated        # what `make generate` runs
-    python -m derive --check generated      # what `make check-generated` runs
+    python -m pmcalib.derive --out generated        # what `make generate` runs
+    python -m pmcalib.derive --check generated      # what `make check-generated` runs
 
 Every mechanism module in ``derive/mechanisms/`` is checked (declared symbols),
 differentiated, its closed forms verified, and rendered through the jinja2
@@ -22,12 +22,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-import jinja2
+try:
+    import jinja2
+except ImportError as exc:  # pragma: no cover - depends on the installation
+    raise ImportError('pmcalib.derive needs jinja2 to render code and documents; it comes '
+                      'with the derive extra: pip install "pmcalib[derive]"') from exc
 
-from derive import calculus, declarations, document, figure, module, verification
-from derive.model import GenerationError, Mechanism
-from derive.specs import Spec
 from pmcalib import contract
+
+from . import calculus, declarations, document, exported, figure, module, verification
+from .model import GenerationError, Mechanism
+from .specs import Provenance, Spec
 
 ROOT = Path(__file__).resolve().parent
 TEMPLATES = ROOT / "templates"
@@ -35,11 +40,11 @@ TEMPLATES = ROOT / "templates"
 
 def discover() -> list[Mechanism]:
     """Every ``MECHANISM`` defined in a module of ``derive.mechanisms``, by name."""
-    import derive.mechanisms as package
+    from . import mechanisms as package
 
     found = []
     for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda i: i.name):
-        source = importlib.import_module(f"derive.mechanisms.{info.name}")
+        source = importlib.import_module(f"{package.__name__}.{info.name}")
         mech = getattr(source, "MECHANISM", None)
         if isinstance(mech, Mechanism):
             if mech.name != info.name:
@@ -88,15 +93,83 @@ def _block(lines: list[str], width: int) -> str:
 
 
 def build(mech: Mechanism, *, cse: bool = True, verify: bool = True,
-          input_hash: str = "") -> Spec:
-    """Check, differentiate and verify ``mech``; the specs of its module and its document."""
+          input_hash: str = "", provenance: Provenance | None = None,
+          parallel: bool = False) -> Spec:
+    """Check, differentiate and verify ``mech``; the specs of its module and its document.
+
+    ``provenance`` is what the banners say (default: a mechanism of
+    pmcalib.derive.mechanisms, remade by ``make generate``).  With ``parallel`` (and
+    more than one core), the document's identifiability analysis runs in a forked
+    worker beside the verification; the output is the same.
+    """
     declarations.check_mechanism(mech)
-    verifications = verification.verify(mech) if verify else []
-    tex = document.Latex()
-    partials = _partials(mech)
-    code = module.spec(mech, partials, tex, cse=cse, input_hash=input_hash)
-    doc = document.spec(mech, tex, partials, verifications, input_hash=input_hash)
-    return Spec(code, doc)
+    with _Beside(mech, parallel) as identified:
+        verifications = verification.verify(mech) if verify else []
+        tex = document.Latex()
+        partials = _partials(mech)
+        code = module.spec(mech, partials, tex, cse=cse, input_hash=input_hash,
+                           provenance=provenance)
+        doc = document.spec(mech, tex, partials, verifications, input_hash=input_hash,
+                            provenance=provenance, identified=identified.result())
+    header, twin = (exported.spec(mech, partials, backend=b, cse=cse, input_hash=input_hash,
+                                  provenance=provenance) for b in exported.BACKENDS)
+    return Spec(code, doc, header, twin)
+
+
+_BESIDE: list[Mechanism] = []
+
+
+def _identified(index: int) -> list[dict]:
+    """document.identifiability of ``_BESIDE[index]`` (in a forked worker)."""
+    return document.identifiability(_BESIDE[index], document.Latex())
+
+
+class _Beside:
+    """The identifiability analysis of one mechanism in a forked worker, started on
+    entering; ``result()`` waits for it (None where it runs in the process instead:
+    one core, no fork, or not asked for).  Leaving ends the worker."""
+
+    def __init__(self, mech: Mechanism, parallel: bool) -> None:
+        self.pool = None
+        if parallel and (os.cpu_count() or 1) > 1 and \
+                "fork" in multiprocessing.get_all_start_methods():
+            _BESIDE[:] = [mech]
+            self.pool = multiprocessing.get_context("fork").Pool(1)
+
+    def __enter__(self) -> _Beside:
+        self.pending = None if self.pool is None else self.pool.apply_async(_identified, (0,))
+        return self
+
+    def result(self) -> list[dict] | None:
+        return None if self.pending is None else self.pending.get()
+
+    def __exit__(self, *exc) -> None:
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+
+
+def outputs(mech: Mechanism, *, cse: bool = True, input_hash: str = "",
+            provenance: Provenance | None = None) -> dict[str, bytes]:
+    """Every file of ``mech`` (name -> content), made in memory: the module, the
+    document and, where the mechanism says how to draw itself, the figure."""
+    spec = build(mech, cse=cse, input_hash=input_hash, provenance=provenance)
+    return files(mech, spec)
+
+
+def files(mech: Mechanism, spec: Spec) -> dict[str, bytes]:
+    """The files of ``spec`` (see :func:`outputs`)."""
+    env = environment()
+    made = {}
+    for template, suffix, context in (("mechanism.py.jinja", ".py", spec.module),
+                                      ("mechanism.md.jinja", ".md", spec.document),
+                                      ("mechanism.h.jinja", ".h", spec.header),
+                                      ("kinematics.py.jinja", "_kinematics.py", spec.twin)):
+        text = env.get_template(template).render(spec=context)
+        made[f"{mech.name}{suffix}"] = text.encode("utf-8")
+    if spec.document.figure is not None:
+        made[spec.document.figure] = figure.draw(mech, document.Latex())
+    return made
 
 
 _PARTIALS: dict[int, tuple[Mechanism, dict]] = {}
@@ -118,23 +191,17 @@ _PENDING: list[Mechanism] = []
 
 def _render_one(index: int, out: str, cse: bool, digest: str) -> list[str]:
     """Build and write the files of ``_PENDING[index]``; return their paths."""
-    mech = _PENDING[index]
-    env = environment()
-    spec = build(mech, cse=cse, input_hash=digest)
     written = []
-    for template, suffix, context in (("mechanism.py.jinja", ".py", spec.module),
-                                      ("mechanism.md.jinja", ".md", spec.document)):
-        text = env.get_template(template).render(spec=context)
-        path = Path(out) / f"{mech.name}{suffix}"
-        path.write_text(text, encoding="utf-8", newline="\n")
+    for name, content in outputs(_PENDING[index], cse=cse, input_hash=digest).items():
+        path = Path(out) / name
+        path.write_bytes(content)
         written.append(str(path))
-    if spec.document.figure is not None:
-        written.append(str(figure.write(mech, Path(out) / spec.document.figure)))
     return written
 
 
 def render_code(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> list[Path]:
-    """Write only ``<name>.py`` for each mechanism (no verification, document or figure).
+    """Write only the code, ``<name>.py``, ``<name>.h`` and ``<name>_kinematics.py``, for
+    each mechanism (no verification, document or figure).
 
     The code is what :func:`render` writes (the tests compare it under another hash
     seed, and against code without CSE).
@@ -143,11 +210,17 @@ def render_code(mechanisms: list[Mechanism], out: Path, *, cse: bool = True) -> 
     digest, env, written = input_hash(), environment(), []
     for mech in mechanisms:
         declarations.check_mechanism(mech)
-        code = module.spec(mech, _partials(mech), document.Latex(), cse=cse, input_hash=digest)
-        path = out / f"{mech.name}.py"
-        path.write_text(env.get_template("mechanism.py.jinja").render(spec=code),
-                        encoding="utf-8", newline="\n")
-        written.append(path)
+        partials = _partials(mech)
+        code = module.spec(mech, partials, document.Latex(), cse=cse, input_hash=digest)
+        header, twin = (exported.spec(mech, partials, backend=b, cse=cse, input_hash=digest)
+                        for b in exported.BACKENDS)
+        for template, suffix, context in (("mechanism.py.jinja", ".py", code),
+                                          ("mechanism.h.jinja", ".h", header),
+                                          ("kinematics.py.jinja", "_kinematics.py", twin)):
+            path = out / f"{mech.name}{suffix}"
+            path.write_text(env.get_template(template).render(spec=context),
+                            encoding="utf-8", newline="\n")
+            written.append(path)
     return written
 
 
@@ -178,7 +251,7 @@ def render(mechanisms: list[Mechanism], out: Path, *, cse: bool = True,
     return written
 
 
-GENERATED = (".py", ".md", ".png")
+GENERATED = (".py", ".md", ".png", ".h")
 
 
 def compare(fresh: Path, target: Path) -> tuple[int, str]:
@@ -220,7 +293,8 @@ def check(target: Path) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m derive", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m pmcalib.derive",
+                                     description=__doc__.split("\n")[0])
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--out", type=Path, help="write the generated files here")
     group.add_argument("--check", type=Path, help="fail if this folder is not up to date")

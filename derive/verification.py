@@ -13,15 +13,14 @@ import contextlib
 import itertools
 import random
 import signal
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import mpmath
 import sympy as sp
 
-from derive.calculus import expand_steps
-from derive.model import ClosedForm, GenerationError, Mechanism, Symbol
+from .calculus import expand_steps
+from .model import ClosedForm, GenerationError, Mechanism, Symbol, where
 
 
 @dataclass(frozen=True)
@@ -34,6 +33,7 @@ class Verification:
     configurations: int  # random configurations checked numerically
     round_trips: int  # of which IK/FK gave the configuration back
     tolerance: float
+    attempted: bool = True  # False: the form says prove=False (numeric check only)
 
 
 def _mode_values(modes: Sequence[Symbol]) -> list[dict[sp.Symbol, int]]:
@@ -149,48 +149,48 @@ def _is_zero_symbolically(expr: sp.Expr) -> bool:
     return sp.expand(remainder) == 0
 
 
+#: the time one closed form's symbolic proof may take before generation is refused:
+#: far above what the built-in forms need (under 1 s each), so that a busy machine
+#: never changes what a document says was proved
+PROOF_SECONDS = 60.0
+
+
 def verify_symbolically(
-    mech: Mechanism, form: ClosedForm, seconds: float = 2.0, budget: float = 2.0
+    mech: Mechanism, form: ClosedForm, label: str = "closed form",
+    seconds: float = PROOF_SECONDS,
 ) -> tuple[list[str], list[str]]:
     """Try to prove each constraint zero under each mode; returns (shown, left).
 
-    Each attempt may take ``seconds``; once the work on this closed form
-    (substituting it into the constraints and the attempts) has taken ``budget``
-    seconds in all, the rest is left to the numeric check.
+    ``left`` are the cases SymPy's reduction could not show (or all of them, for a
+    form with ``prove=False``).  The whole attempt on one form may take ``seconds``;
+    past that it raises GenerationError naming the form and the way out
+    (``prove=False``), rather than leave a time-dependent remainder to the document.
     """
-    shown, left, seen = [], [], set()
-    spent = 0.0
+    shown, left, labels = [], [], []
     dependence = _mode_dependence(mech, form)
     for modes in _mode_values(form.modes):
         todo = []
         for name, used in dependence.items():
             relevant = {k: v for k, v in modes.items() if k in used}
-            label = f"{name} with {_mode_label(relevant)}" if relevant else name
-            if label not in seen:
-                seen.add(label)
-                todo.append((name, label))
+            case = f"{name} with {_mode_label(relevant)}" if relevant else name
+            if case not in labels:
+                labels.append(case)
+                todo.append((name, case))
+        if not form.prove:
+            left += [case for _, case in todo]
+            continue
         if not todo:
             continue
-        exprs = None
-        if spent < budget:
-            start = time.monotonic()
-            try:
-                with _time_limit(budget - spent):
-                    exprs = {n: e for n, e, _ in _substituted(mech, form, modes)}
-            except TimeoutError:
-                exprs = None
-            spent += time.monotonic() - start
-        for name, label in todo:
-            ok = False
-            if exprs is not None and spent < budget:
-                start = time.monotonic()
-                try:
-                    with _time_limit(min(seconds, budget - spent)):
-                        ok = _is_zero_symbolically(exprs[name])
-                except TimeoutError:
-                    ok = False
-                spent += time.monotonic() - start
-            (shown if ok else left).append(label)
+        try:
+            with _time_limit(seconds):
+                exprs = {n: e for n, e, _ in _substituted(mech, form, modes)}
+                for name, case in todo:
+                    (shown if _is_zero_symbolically(exprs[name]) else left).append(case)
+        except TimeoutError:
+            raise GenerationError(
+                f"the symbolic proof of the {label} took over {seconds:g} s; give its "
+                "ClosedForm prove=False to leave it to the numeric check at 30 digits",
+                origin=form.origin) from None
     return shown, left
 
 
@@ -306,14 +306,17 @@ def verify_numerically(
     angular = [q.unit == "rad" for q in mech.joints]
 
     def assert_closed(label: str, p, q, x) -> None:
-        residual = max(abs(v) for v in num.f(*p, *q, *x))
+        values = [abs(v) for v in num.f(*p, *q, *x)]
+        residual = max(values)
         if residual > tolerance:
+            worst = mech.constraints[values.index(residual)].name
+            form = mech.forward_kinematics if label.startswith("forward") else \
+                mech.inverse_kinematics
             raise GenerationError(
-                f"{mech.name}: {label} does not satisfy the constraints: |f| = "
-                f"{mpmath.nstr(residual, 3)} > {tolerance:g} at params="
-                f"{[float(v) for v in p]}, joints={[float(v) for v in q]}, "
-                f"pose={[float(v) for v in x]}"
-            )
+                f"{where(form.origin)}{mech.name}: the {label} does not satisfy the "
+                f"constraints: |{worst}| = {mpmath.nstr(residual, 3)} > {tolerance:g} "
+                f"(30 significant digits) at the pose {named(mech.pose, x)}",
+                origin=form.origin, detail=configuration(mech, p, q, x))
 
     sampled = mech.joints if num.fk else mech.pose
     unranged = [s.name for s in sampled if s.sample_range is None]
@@ -355,11 +358,13 @@ def verify_numerically(
                 trip = trip or same
             if ik_modes:
                 if not trip:
+                    origin = mech.inverse_kinematics.origin
                     raise GenerationError(
-                        f"{mech.name}: no working mode of the inverse kinematics gives the "
-                        f"joints {[float(v) for v in q]} back from the pose "
-                        f"{[float(v) for v in x]}"
-                    )
+                        f"{where(origin)}{mech.name}: no working mode of the inverse "
+                        "kinematics gives the joints back from the pose the forward "
+                        f"kinematics ({_mode_label(fk_mode)}) gives at the joints "
+                        f"{named(mech.joints, q)}", origin=origin,
+                        detail=configuration(mech, p, q, x))
                 trips["inverse kinematics"] += 1
                 trips["forward kinematics"] += 1
     for label, n in checked.items():
@@ -382,9 +387,21 @@ def verify(mech: Mechanism, tolerance: float = 1e-12) -> list[Verification]:
     ):
         if form is None:
             continue
-        shown, left = verify_symbolically(mech, form)
+        shown, left = verify_symbolically(mech, form, label)
         n, trips = numeric[label]
-        result.append(Verification(label, tuple(shown), tuple(left), n, trips, tolerance))
+        result.append(Verification(label, tuple(shown), tuple(left), n, trips, tolerance,
+                                   form.prove))
     return result
 
 
+def named(symbols: Sequence[Symbol], values: Sequence) -> str:
+    """``x = 12.5, y = -3.25``: values by name, 8 significant digits."""
+    return ", ".join(f"{s.name} = {mpmath.nstr(v, 8)}" for s, v in
+                     zip(symbols, values, strict=True))
+
+
+def configuration(mech: Mechanism, p: Sequence, q: Sequence, x: Sequence) -> str:
+    """``the configuration: parameters l21 = 80.3, …; joints d1 = 12.5, …; pose x = …``:
+    a configuration by name, to check by hand."""
+    return (f"the configuration: parameters {named(mech.params, p)}; joints "
+            f"{named(mech.joints, q)}; pose {named(mech.pose, x)}")

@@ -23,7 +23,7 @@ HEXAPOD = pmcalib.load_robot("hexapod")
 
 
 def test_roll_pitch_yaw_is_rz_ry_rx_and_a_rotation():
-    from derive.vectors import roll_pitch_yaw
+    from pmcalib.derive.vectors import roll_pitch_yaw
 
     r, p, y = sp.symbols("r p y", real=True)
     values = {r: 0.3, p: -0.2, y: 1.1}

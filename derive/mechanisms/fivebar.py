@@ -10,10 +10,9 @@ Two revolute legs carry the end effector X = (x, y):
 Closing the loop A1 -> C1 -> X <- C2 <- A2 gives one equation per distal link.
 """
 
+from pmcalib.derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
+from pmcalib.derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 from sympy import Matrix
-
-from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity, sign
-from derive.vectors import Loop, circle_intersection, norm2, two_link_angle, unit
 
 #: the view in which "left" and "right" of a line are meant
 PLANE = "looking at the plane with x to the right and y up"

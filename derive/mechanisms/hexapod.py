@@ -14,10 +14,9 @@ the classic 42-parameter model.
 
 import math
 
+from pmcalib.derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity
+from pmcalib.derive.vectors import Loop, norm2, platform_point, roll_pitch_yaw
 from sympy import Matrix, sqrt
-
-from derive.model import ClosedForm, Constraint, Drawing, Mechanism, quantity
-from derive.vectors import Loop, norm2, platform_point, roll_pitch_yaw
 
 LEGS = (1, 2, 3, 4, 5, 6)
 # Reference values of the generator's random checks: the built-in robot's joints, base

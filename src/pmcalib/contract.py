@@ -5,7 +5,7 @@ One table (:data:`ENTRIES`), read three ways:
 * ``derive/`` renders the comments and docstrings of each generated module from
   it (with the mechanism's numbers in the shapes);
 * the README's section on the contract is :func:`markdown` (a test compares;
-  ``python -m derive --contract README.md`` rewrites it);
+  ``python -m pmcalib.derive --contract README.md`` rewrites it);
 * :func:`problems` checks a module against it, which :mod:`pmcalib.mechanisms`
   does on load, naming what is missing or malformed.
 
@@ -263,8 +263,6 @@ def _check_value(e: Entry, v: Any, m: Any) -> str | None:
         }.get(e.name, (inputs, "PARAMS + JOINTS + POSE"))
         if tuple(v) != keys:
             return f"keys are not {which}, in order"
-        if not all(s.strip() for s in v.values()):
-            return "has an empty text: every name needs one"
         if e.name == "UNITS":
             bad = sorted({u for u in v.values()} - {LENGTH_UNIT, ANGLE_UNIT})
             if bad:

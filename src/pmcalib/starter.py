@@ -61,7 +61,7 @@ def robot_toml(robot: Robot, example: str, origin: str = "") -> str:
     """The commented robot file for a real robot: ``robot``'s values, no [true]."""
     mech = robot.mechanism
     raw = robot.raw
-    units, meaning, zeros = mech.units, mech.descriptions, mech.zeros
+    units, meaning = mech.units, mech.descriptions
 
     def unit(n: str) -> str:
         return "deg" if n in robot.degrees else units[n]
@@ -92,7 +92,7 @@ def robot_toml(robot: Robot, example: str, origin: str = "") -> str:
                            "within them.")
     out.append("[joint_limits]")
     for n in mech.joints:
-        out += _comment(f"{n}, {unit(n)}: {meaning[n]}; {n} = {zeros[n]}")
+        out += _comment(f"{n}, {unit(n)}: {meaning[n]}; {n} = {mech.zero(n)}")
         out.append(f"{n} = {_toml_value(raw['joint_limits'][n])}")
 
     out += [""] + _modes_comment(mech) + ["[modes]"]
@@ -112,7 +112,7 @@ def robot_toml(robot: Robot, example: str, origin: str = "") -> str:
                            "and the modes allow, away from singularities).")
     out.append("[workspace]")
     for n in mech.pose:
-        out += _comment(f"{n}, {unit(n)}: {meaning[n]}; zero: {zeros[n]}")
+        out += _comment(f"{n}, {unit(n)}: {meaning[n]}; zero: {mech.zero(n)}")
         out.append(f"{n} = {_toml_value(raw['workspace'][n])}")
     if "round" in raw["workspace"]:
         out += _keyed("round", raw["workspace"]["round"],

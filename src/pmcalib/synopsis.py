@@ -14,7 +14,8 @@ import functools
 import sys
 from pathlib import Path
 
-BEGIN = "<!-- synopsis: begin (rendered from the argparse definitions: python -m pmcalib.synopsis README.md) -->"
+BEGIN = ("<!-- synopsis: begin (rendered from the argparse definitions: "
+         "python -m pmcalib.synopsis README.md) -->")
 END = "<!-- synopsis: end -->"
 #: The width the usage lines are wrapped at (argparse would take the terminal's).
 WIDTH = 92
