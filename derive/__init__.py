@@ -20,7 +20,7 @@ differentiates, verifies and renders it.  The public names, by what they are for
 * drawings: :class:`Drawing`;
 * the whole: :class:`Mechanism`; what is refused raises :class:`GenerationError`.
 
-The README's section *Your own mechanism* walks through a complete file.
+docs/derive.md (*Your own mechanism*) walks through a complete file.
 """
 
 try:

@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--out", type=Path, help="write the generated files here")
     group.add_argument("--check", type=Path, help="fail if this folder is not up to date")
-    group.add_argument("--contract", type=Path, metavar="README",
+    group.add_argument("--contract", type=Path, metavar="MARKDOWN",
                        help="rewrite the section on the generated contract in this Markdown file")
     parser.add_argument("--jobs", type=int, default=None, metavar="N",
                         help="worker processes (default: one per core, at most one per "

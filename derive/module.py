@@ -249,7 +249,7 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
          "closed-form kinematics.", "",
          "Vectorised over N poses; NumPy only.  The derivation of every formula is in",
          f"{mech.name}.md beside this file.  The constants and functions are pmcalib's",
-         "generated-module contract (pmcalib.contract, listed in the README)."),
+         "generated-module contract (pmcalib.contract, listed in docs/internals.md)."),
         tuple(b.printer.used()), constants, tuple(b.functions),
         provenance or Provenance.of_built_in(mech.name))
 

@@ -225,14 +225,14 @@ def test_the_name_check_catches_a_parameter_in_code_but_not_in_prose():
 ROOT = SRC.parents[1]
 
 
-def test_readme_section_is_the_contract_table():
+def test_docs_section_is_the_contract_table():
     from pmcalib import contract
 
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    text = (ROOT / "docs" / "internals.md").read_text(encoding="utf-8")
     start, stop = text.index(contract.BEGIN), text.index(contract.END) + len(contract.END)
     assert text[start:stop] == contract.markdown(), (
-        "README.md's contract section is stale: run "
-        "`python -m pmcalib.derive --contract README.md`")
+        "docs/internals.md's contract section is stale: run "
+        "`python -m pmcalib.derive --contract docs/internals.md`")
 
 
 def test_mechanism_holds_every_contract_entry_under_its_attribute():

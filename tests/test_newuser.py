@@ -191,3 +191,21 @@ def test_the_noise_floor_is_an_expectation_whose_spread_is_what_noise_alone_give
     text = validation.noise_floor_text(robot, floor, n)
     assert f"{floor[0]:.4f} ± {spread:.4f} mm at these {n} poses" in text
     assert "not a bound" in text and "cannot fall below" not in text
+
+
+def test_the_design_figures_say_which_grid():
+    """docs/design.md: the seed's 250-pose grid's worst predicted position standard error
+    over the usable workspace is 0.0902 mm on select's 1 mm grid (10 140 poses) and
+    0.106 mm on the tables' 0.5 mm grid (40 598 poses); the README's drift item."""
+    from pmcalib import design
+
+    robot = pmcalib.default_robot()
+    uniform = select_uniform(robot, budget=250)
+    text = (ROOT / "docs" / "design.md").read_text(encoding="utf-8")
+    for step, poses, worst in ((None, "10 140", "0.0902"), (0.5, "40 598", "0.106")):
+        usable = design.workspace(robot, step=step)
+        report = design.compare(robot, {"u": (uniform.joints, uniform.poses)}, {"w": usable},
+                                pose_std=0.05)["w"]["u"]
+        assert f"{len(usable):,}".replace(",", " ") == poses
+        assert f"{report.worst_position_std:.3g}" == worst
+        assert f"{poses} usable poses" in text and f"reads **{worst} mm**" in text

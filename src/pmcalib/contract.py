@@ -4,8 +4,8 @@ One table (:data:`ENTRIES`), read three ways:
 
 * ``derive/`` renders the comments and docstrings of each generated module from
   it (with the mechanism's numbers in the shapes);
-* the README's section on the contract is :func:`markdown` (a test compares;
-  ``python -m pmcalib.derive --contract README.md`` rewrites it);
+* the section on the contract in docs/internals.md is :func:`markdown` (a test
+  compares; ``python -m pmcalib.derive --contract docs/internals.md`` rewrites it);
 * :func:`problems` checks a module against it, which :mod:`pmcalib.mechanisms`
   does on load, naming what is missing or malformed.
 
@@ -323,14 +323,14 @@ def problems(module: ModuleType | Any) -> list[str]:
     return found
 
 
-# --- The README section ---------------------------------------------------------------
+# --- The documentation's section (docs/internals.md) ---------------------------------
 
 BEGIN = "<!-- contract: begin (rendered from src/pmcalib/contract.py) -->"
 END = "<!-- contract: end -->"
 
 
 def markdown() -> str:
-    """The README's section on the contract, between :data:`BEGIN` and :data:`END`."""
+    """The documentation's section on the contract, between :data:`BEGIN` and :data:`END`."""
     lines = [BEGIN, "",
              "| name | `Mechanism.` | kind | shape | type | meaning |",
              "|---|---|---|---|---|---|"]

@@ -1,6 +1,6 @@
 """``pmcalib derive FILE [--out DIR]``: a user's own mechanism through the whole pipeline.
 
-FILE is a mechanism file written against :mod:`pmcalib.derive` (the README's *Your
+FILE is a mechanism file written against :mod:`pmcalib.derive` (docs/derive.md, *Your
 own mechanism*; ``examples/3rrr/mechanism.py`` is one).  The command does what
 ``make generate`` does for the built-in mechanisms: the declaration checks, the
 chain-rule partials, the proofs and 30-digit checks of the closed forms, the NumPy

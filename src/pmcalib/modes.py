@@ -21,8 +21,11 @@ import numpy.typing as npt
 
 from pmcalib.robot import Robot
 
-#: A sign is decided when at least this share of the poses that tell it agree.
+#: A sign is decided when at least this share of the poses that tell it agree ...
 MAJORITY = 0.8
+#: ... and at least this share of all the poses tell it (nominal values far from the
+#: robot's make most poses fit no branch well: then the measurements do not decide).
+TOLD = 0.5
 #: A pose tells a sign when the best fit with the other sign is at least this many times
 #: worse (in squared scaled error) than the best with this one.
 CLEAR = 4.0
@@ -40,9 +43,10 @@ class SignVote:
 
     @property
     def value(self) -> int | None:
-        """The sign the poses show (None: too few tell it, or they disagree)."""
+        """The sign the poses show (None: fewer than TOLD of them tell it, or fewer than
+        MAJORITY of those agree)."""
         told = self.plus + self.minus
-        if told == 0:
+        if told == 0 or told < TOLD * self.poses:
             return None
         if self.plus >= MAJORITY * told:
             return 1
@@ -215,14 +219,15 @@ def explain(robot: Robot, finding: Finding) -> tuple[list[str], list[str]]:
         warnings.append(f"{robot.source} contradicts its measurements: {'; '.join(found)}; "
                         f"calibrating with {modes_text(working, assembly)} (correct [modes] "
                         "in the robot file)")
-    else:
+    elif decided:
         lines.append(f"modes: the measurements show {modes_text(working, assembly)} at the "
-                     f"nominal parameters, as {robot.source} gives them"
-                     + (f" (each sign shown by at least {least} of the {poses} poses)"
-                        if decided else ""))
+                     f"nominal parameters, as {robot.source} gives them (each sign shown "
+                     f"by at least {least} of the {poses} poses)")
     for v in undecided:
         kept = dict(zip(robot.mechanism.working_modes + robot.mechanism.assembly_modes,
                         robot.working + robot.assembly, strict=False)).get(v.name)
-        lines.append(f"modes: the measurements do not tell {v.text()}; kept the robot file's "
-                     f"{v.name} = {kept:+d}" if kept is not None else v.text())
+        counts = v.text().split(" undecided ", 1)[1]
+        lines.append(f"modes: at the nominal values the measurements do not decide {v.name} "
+                     f"{counts}" + (f"; kept the robot file's {v.name} = {kept:+d}"
+                                    if kept is not None else ""))
     return lines, warnings
