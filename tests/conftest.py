@@ -57,7 +57,7 @@ _REGENERATION: list[_Regeneration] = []
 
 
 class _Tutorial:
-    """The README's tutorial begun in a folder outside the repository: a user's copy of
+    """docs/derive.md's tutorial begun in a folder outside the repository: a user's copy of
     examples/3rrr/ (mechanism.py, robot.toml) and `pmcalib derive mechanism.py` in it,
     in a subprocess started with the session (it takes seconds), as _Regeneration."""
 

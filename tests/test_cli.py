@@ -48,9 +48,10 @@ def test_run_writes_report_figures_and_files(full_run):
     assert "![convergence](fig2_convergence.png)" in report
 
 
-def test_run_report_says_why_its_pose_counts_differ_and_what_r_is_measured_in(full_run):
-    """Issue 17: 250 selected, 244 measured, 247 validation poses, each said in words;
-    ‖r‖ in mm, with σ read back from it."""
+def test_run_figures_are_the_readmes(full_run):
+    """Issue 17: the README's quick start quotes `make run`'s figures (250 selected, 6
+    dropped, 244 measured, 247 validation poses, 3 iterations, 2.3 -> 0.010 mm); its
+    report says each count in words, and ‖r‖ in mm with σ read back from it."""
     _, out = full_run
     md = (out / "report.md").read_text()
     doc = json.loads((out / "result.json").read_text())
@@ -65,6 +66,14 @@ def test_run_report_says_why_its_pose_counts_differ_and_what_r_is_measured_in(fu
     assert f"√({rows} − 9) = σ = {doc['sigma']:.3g} mm" in md
     assert doc["residual_norm"] / np.sqrt(rows - 9) == pytest.approx(doc["sigma"], rel=1e-4)
     assert "mm-equivalent" not in md and "mixed units" not in md
+    readme = " ".join((Path(__file__).parents[1] / "README.md").read_text().split())
+    before, after = doc["validation"]["before"]["rms"], doc["validation"]["after"]["rms"]
+    for quoted in (f"{selected} poses selected, {dropped} of them dropped because the true "
+                   "robot cannot reach them", f"{doc['n_poses']} measured and calibrated from",
+                   f"the validation uses {doc['validation']['after']['n']} other poses",
+                   f"converged after {len(doc['iterations'])} Gauss-Newton iterations",
+                   f"falls from {before:.1f} mm (nominal) to {after:.3f} mm (calibrated)"):
+        assert quoted in readme, quoted
 
 
 def test_run_result_meets_the_issue_targets(full_run):

@@ -315,7 +315,7 @@ def test_g_optimal_poses_beat_d_optimal_over_the_usable_workspace(robot, coarse)
 
 @pytest.fixture(scope="module")
 def fine(robot):
-    """The guarded candidates of the default 0.5 mm grid: the README's guarded region."""
+    """The guarded candidates of the default 0.5 mm grid: docs/design.md's guarded region."""
     cand = design.candidates(robot)
     return cand, design.information_blocks(robot, cand.joints, cand.poses)
 
@@ -326,7 +326,7 @@ def guarded20(robot, fine):
 
 
 def test_three_fold_against_the_seed_grid_at_20_poses_is_out_of_reach(robot, coarse):
-    """Why the 3x target fails at 20 poses against the seed's grid (README): inside a
+    """Why the 3x target fails at 20 poses against the seed's grid (docs/design.md): inside a
     region that holds the design no design beats σ √(P/K) (Kiefer–Wolfowitz), and
     the seed's grid is within 3x of it over the guarded region; over the usable
     workspace, the minimax bound of designs from the guarded candidates is within
@@ -366,7 +366,7 @@ def test_select_g_optimal(robot, tmp_path):
 
 @pytest.mark.parametrize("budget", [20, 250])
 def test_three_fold_over_the_guarded_region(robot, fine, budget):
-    """The README's 3x: over the guarded region, d-optimal poses against the same grid
+    """docs/design.md's 3x: over the guarded region, d-optimal poses against the same grid
     rule on that region at the same budget (3.55x at 20, 3.20x at 250), while the
     seed's grid, which also uses unguarded poses, stays within 3x of the
     Kiefer–Wolfowitz limit σ √(P/K)."""

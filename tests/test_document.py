@@ -236,7 +236,7 @@ def test_the_documented_procedure_reproduces_calibrate():
     """Section "Calibration" implemented literally from prrr.md's own formulas (f, ∂f/∂d,
     ∂f/∂x of section 3; C = A Aᵀ, r = L⁻¹f, J = L⁻¹K; the scaled normal equations by one
     eigendecomposition; the stopping rule) gives pmcalib.calibrate's default result on
-    the README's example data."""
+    the example data of docs/api.md."""
     import pmcalib
     from pmcalib.selection import grid, reachable
 

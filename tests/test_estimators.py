@@ -42,7 +42,7 @@ def test_default_formulation_is_weighted():
 
 
 def test_weighted_is_efficient_and_implicit_is_not(robot, poses):
-    """Few trials, loose bounds: the 500-trial figures are in the README."""
+    """Few trials, loose bounds: the 500-trial figures are in docs/statistics.md."""
     w = run_study(robot, trials=40, formulation="weighted", joints=poses, seed=2)
     i = run_study(robot, trials=40, formulation="implicit", joints=poses, seed=2)
     assert w.failed == 0 and i.failed == 0

@@ -5,6 +5,8 @@ and a README that follows the command line."""
 from __future__ import annotations
 
 import json
+import re
+import shlex
 import tomllib
 from pathlib import Path
 
@@ -209,3 +211,81 @@ def test_the_design_figures_say_which_grid():
         assert f"{len(usable):,}".replace(",", " ") == poses
         assert f"{report.worst_position_std:.3g}" == worst
         assert f"{poses} usable poses" in text and f"reads **{worst} mm**" in text
+
+
+# --- the README -------------------------------------------------------------------------
+
+README = ROOT / "README.md"
+
+
+def _walkthrough() -> list[list[str]]:
+    text = README.read_text(encoding="utf-8")
+    start = text.index("<!-- walkthrough: begin")
+    block = text[start:text.index("<!-- walkthrough: end -->")]
+    return [shlex.split(line.split("#")[0])[1:] for line in block.splitlines()
+            if line.startswith("pmcalib ")]
+
+
+def test_the_readme_walkthrough_runs(tmp_path, monkeypatch, capsys):
+    """From an empty folder, every pmcalib line of "Calibrate your own robot" exits 0,
+    and prints what the README quotes of it."""
+    monkeypatch.chdir(tmp_path)
+    commands = _walkthrough()
+    assert [c[0] for c in commands] == ["mechanisms", "init", "select", "simulate", "select",
+                                        "simulate", "calibrate", "validate", "export"]
+    said = {}
+    for argv in commands:
+        assert main(argv) == 0, argv
+        out = capsys.readouterr()
+        said.setdefault(argv[0], []).append(out.out + out.err)
+    text = README.read_text(encoding="utf-8")
+    assert "theta1,theta2,x,y" in said["mechanisms"][0] and "`theta1,theta2,x,y`" in text
+    quoted = [("select", 0, "250\n   calibration poses at grid step 9.55 mm"),
+              ("simulate", 0, "drops the 4 poses it cannot reach and measures 246"),
+              ("calibrate", 0, "working =\n   [1, -1], assembly = 1 … as my.toml gives them"),
+              ("validate", 0, "RMS 2.8995 mm (nominal) -> 0.0658\n   mm (calibrated)"),
+              ("validate", 0, "0.0718 ± 0.0036 mm")]
+    printed = {"select": "250 calibration poses at grid step 9.55 mm",
+               "simulate": "dropped 4 pose(s)",
+               "calibrate": "working = [1, -1], assembly = 1 at the nominal parameters, as "
+                            "my.toml gives them",
+               "validate": "RMS 2.8995 mm (nominal) -> 0.0658 mm (calibrated)"}
+    for name, i, in_readme in quoted:
+        assert in_readme in text, in_readme
+        assert printed[name] in said[name][i], (name, said[name][i])
+    assert "246 measured poses" in said["simulate"][0]
+    assert "0.0718 ± 0.0036 mm" in said["validate"][0]
+    robot = load_robot(tmp_path / "calibrated.toml")
+    assert robot.true is None and (tmp_path / "report" / "report.md").is_file()
+
+
+def test_the_readme_synopsis_is_the_help():
+    """The README's synopsis is every subcommand's `--help` usage, the commands of the
+    other branches included (derive, export)."""
+    from pmcalib import synopsis
+
+    text = README.read_text(encoding="utf-8")
+    start = text.index(synopsis.BEGIN)
+    stop = text.index(synopsis.END) + len(synopsis.END)
+    assert text[start:stop] == synopsis.markdown(), (
+        "README.md's synopsis is stale: run `python -m pmcalib.synopsis README.md`")
+    for name, _, usage in synopsis.commands():
+        assert f"**`{name}`**" in text and usage in text
+    assert {"init", "mechanisms", "derive", "export", "calibrate"} <= {
+        c[0] for c in synopsis.commands()}
+
+
+def test_the_readme_and_docs_link_only_inside_the_repository():
+    """Every relative link of README.md and docs/*.md names a file of the repository, and
+    nothing points to a file outside it (DESIGN.md, the seed's folder)."""
+    pages = [README, *sorted((ROOT / "docs").glob("*.md"))]
+    for page in pages:
+        text = page.read_text(encoding="utf-8")
+        assert "DESIGN.md" not in text and "seed/" not in text, page
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"https?:|mailto:|#", target):
+                continue
+            path = (page.parent / target.split("#")[0]).resolve()
+            assert path.exists() and ROOT in path.parents, (page.name, target)
+    for path in (ROOT / "src/pmcalib/robots").glob("*.toml"):
+        assert "DESIGN.md" not in path.read_text(encoding="utf-8"), path

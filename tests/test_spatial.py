@@ -2,7 +2,7 @@
 hexapod's kinematics against their definitions, robot files in degrees and round
 workspaces, the quasi-random selection, identifiability at one orientation, a hexapod
 measurement file on the command line and a small Monte Carlo study (the 300-trial
-figures are the README's; `pmcalib run` on both machines: tests/test_cli.py)."""
+figures are docs/spatial.md's; `pmcalib run` on both machines: tests/test_cli.py)."""
 
 from __future__ import annotations
 
@@ -202,7 +202,7 @@ def test_calibrate_a_hexapod_measurement_file(tmp_path, capsys):
 
 
 def test_a_small_study_sits_near_the_cramer_rao_bound():
-    """20 trials (the 300-trial figures: README, `pmcalib study --robot hexapod`)."""
+    """20 trials (the 300-trial figures: docs/spatial.md, `pmcalib study --robot hexapod`)."""
     from pmcalib.study import run_study
 
     res = run_study(HEXAPOD, trials=20, seed=1)

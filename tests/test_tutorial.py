@@ -1,4 +1,4 @@
-"""The README's tutorial, as a user follows it, in a folder outside the repository: a
+"""docs/derive.md's tutorial, as a user follows it, in a folder outside the repository: a
 copy of examples/3rrr/mechanism.py through `pmcalib derive`, `pmcalib run --robot
 robot.toml` and `pmcalib export --lang c`; the exported header compiles and agrees
 with the NumPy module; every command takes the mechanism by path."""

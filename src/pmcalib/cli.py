@@ -214,7 +214,7 @@ def _select_optimal(robot: Robot, args: argparse.Namespace, outputs: Outputs, ta
                            distinct=not args.replicates, margin=args.margin, tolerance=tol,
                            targets=usable, pool=cand)
     # predicted accuracy against the seed's grid at the same budget, and against the
-    # same grid rule on the guarded region (README: the workspace of the comparison)
+    # same grid rule on the guarded region (docs/design.md: which workspace)
     sigma = robot.noise_std if robot.noise_std > 0 else 1.0
     uni = select_uniform(robot, budget=budget, min_margin=args.margin)
     ug = design.uniform_guarded(robot, budget, margin=args.margin, tolerance=tol, pool=cand)
