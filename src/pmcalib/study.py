@@ -264,29 +264,32 @@ def register(subparsers) -> None:
         description="Repeat simulate → calibrate on a virtual robot with fresh noise; report "
                     "per parameter bias, RMSE, the Cramér–Rao std, their ratio and the 95% "
                     "interval coverage.")
-    p.add_argument("--robot", help="robot TOML file, or a built-in robot by name (default: "
-                                   f"the built-in robot {default_robot_name()})")
-    p.add_argument("--trials", type=count_type(2, MAX_TRIALS, "each trial is a calibration"),
+    p.add_argument("--robot", metavar="FILE",
+                   help="robot TOML file, or a built-in robot by name (default: the built-in "
+                        f"robot {default_robot_name()})")
+    p.add_argument("--trials", metavar="N",
+                   type=count_type(2, MAX_TRIALS, "each trial is a calibration"),
                    default=100, help="number of trials (default 100)")
-    p.add_argument("--formulation", default=DEFAULT_FORMULATION,
+    p.add_argument("--formulation", metavar="F[,F]", default=DEFAULT_FORMULATION,
                    help=f"one or more of {', '.join(FORMULATIONS)}, comma separated "
                         f"(default {DEFAULT_FORMULATION})")
     p.add_argument("--loss", default="linear", choices=LOSSES)
-    p.add_argument("--step", type=number_type(positive=True),
+    p.add_argument("--step", metavar="H", type=number_type(positive=True),
                    help=f"grid step in mm (default: the finest grid with at most "
                         f"{DEFAULT_BUDGET} usable poses, as pmcalib run selects)")
     p.add_argument("--points", metavar="FILE",
                    help="calibration poses from a points CSV (e.g. pmcalib select --strategy "
                         "d-optimal); default: the seed's grid")
-    p.add_argument("--noise-std", type=number_type(positive=True),
+    p.add_argument("--noise-std", metavar="SIGMA", type=number_type(positive=True),
                    help="pose noise in mm (default: the robot's)")
     p.add_argument("--joint-noise", metavar="NAME=STD[,NAME=STD]",
                    help="joint noise, NAME=STD per joint in its unit (default: the "
                         "robot's)")
     p.add_argument("--estimate-noise", action="store_true",
                    help="do not tell the calibration the noise; estimate σ from residuals")
-    p.add_argument("--seed", type=count_type(0, 2**63 - 1), default=0)
-    p.add_argument("--out", help="folder for study.json and study.png, written whole")
+    p.add_argument("--seed", metavar="S", type=count_type(0, 2**63 - 1), default=0)
+    p.add_argument("--out", metavar="DIR",
+                   help="folder for study.json and study.png, written whole")
     p.add_argument("--force", action="store_true",
                    help="replace the --out folder even if it holds files pmcalib did not "
                         "write (they are removed with it)")
