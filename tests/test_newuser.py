@@ -289,3 +289,17 @@ def test_the_readme_and_docs_link_only_inside_the_repository():
             assert path.exists() and ROOT in path.parents, (page.name, target)
     for path in (ROOT / "src/pmcalib/robots").glob("*.toml"):
         assert "DESIGN.md" not in path.read_text(encoding="utf-8"), path
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/api.md"])
+def test_the_python_examples_run_as_written(page):
+    """The README's and docs/api.md's Python blocks, run in order in one namespace (but the
+    one that derives the tutorial's mechanism.py: tests/test_tutorial.py runs that)."""
+    text = (ROOT / page).read_text(encoding="utf-8")
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S)
+              if "source.outputs(" not in b]
+    assert blocks
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, page, "exec"), namespace)  # noqa: S102 - our own documentation
+    assert namespace["result"].converged
