@@ -303,3 +303,16 @@ def test_the_python_examples_run_as_written(page):
     for block in blocks:
         exec(compile(block, page, "exec"), namespace)  # noqa: S102 - our own documentation
     assert namespace["result"].converged
+
+
+def test_a_report_with_the_noise_given_per_coordinate_says_sigma_per_coordinate():
+    """report.md's uncertainty section (calibrate --report passes it the --pose-std it was
+    given): σ per coordinate, not "σ = 1"."""
+    from pmcalib.report import uncertainty_markdown
+
+    robot, meas = _measured("prrr", 60)
+    given = {"x": 0.05, "y": 0.04}
+    result = pmcalib.calibrate(robot, robot.nominal, meas.joints, meas.poses,
+                               noise=pmcalib.Noise(pose_std=given))
+    md = uncertainty_markdown(robot, result, given)
+    assert "the given pose noise (σ_x = 0.05 mm, σ_y = 0.04 mm)" in md and "σ = 1" not in md

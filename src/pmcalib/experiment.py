@@ -72,7 +72,7 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
     md = report.report_markdown(
         robot, result, std_errors=std, selection=selection, measurement={"text": text},
         validation=validation, figures={k: figures.REPORT_FIGURES[k] for k in pngs},
-        uncertainty=report.uncertainty_markdown(robot, result),
+        uncertainty=report.uncertainty_markdown(robot, result, pose_std),
         validation_where=f"held-out measured poses (`{held_out}`)", validation_note=note,
         files=tuple(files))
     out: dict[str, str | bytes] = {"report.md": md}

@@ -159,12 +159,16 @@ def residual_text(result: CalibrationResult) -> str:
             "raised the cost.")
 
 
-def uncertainty_markdown(robot: Robot, result: CalibrationResult) -> str:
-    """The report's section on how far to trust the numbers."""
+def uncertainty_markdown(robot: Robot, result: CalibrationResult,
+                         pose_std: dict[str, float] | None = None) -> str:
+    """The report's section on how far to trust the numbers (``pose_std``: the pose noise
+    the calibration was given, per coordinate, said as such)."""
     mech = robot.mechanism
     lines = ["## Uncertainty and identifiability", ""]
-    noise = (f"the given pose noise (variance factor {result.variance_factor:.3g}, "
-             "≈ 1 when the noise given is right)" if result.sigma_given else
+    given = ", ".join(f"σ_{n} = {v:g} {mech.units[n]}" for n, v in (pose_std or {}).items())
+    noise = (f"the given pose noise{f' ({given})' if given else ''} (variance factor "
+             f"{result.variance_factor:.3g}, ≈ 1 when the noise given is right)"
+             if result.sigma_given else
              f"σ = {result.sigma:.3g} estimated from the residuals")
     lines.append(f"Formulation **{result.formulation}**, loss **{result.loss}**; the "
                  f"covariance of the estimate uses {noise}."
