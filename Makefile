@@ -7,10 +7,12 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install generate check-generated test run bench lint clean
 
+# PYTHONWARNINGS: setuptools' notice on every editable install of a layout beyond src/
+# (generated/ and derive/ are mapped into the package) is information, not a problem.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[derive,dev]"
+	PYTHONWARNINGS="ignore:Editable installation" $(PY) -m pip install --quiet -e ".[derive,dev]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -316,3 +316,4 @@ def test_a_report_with_the_noise_given_per_coordinate_says_sigma_per_coordinate(
                                noise=pmcalib.Noise(pose_std=given))
     md = uncertainty_markdown(robot, result, given)
     assert "the given pose noise (σ_x = 0.05 mm, σ_y = 0.04 mm)" in md and "σ = 1" not in md
+
