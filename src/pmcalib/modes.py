@@ -207,7 +207,11 @@ def explain(robot: Robot, finding: Finding) -> tuple[list[str], list[str]]:
     """(lines for the terminal, warnings): the modes the measurements show and how they
     stand to the robot file's."""
     if not finding.votes:
-        return [], []
+        if robot.reference_pose is None and robot.reference_joints is None:
+            return [], []
+        return [f"modes: {robot.mechanism.name} has no branch signs to read from the "
+                "measurements; its branch is that of the robot file's [modes] reference "
+                "configuration"], []
     working, assembly = finding.modes(robot)
     decided = [v for v in finding.votes if v.value is not None]
     least = min((max(v.plus, v.minus) for v in decided), default=0)
