@@ -248,3 +248,39 @@ def test_calibrate_trace_records_every_iteration(tmp_path, capsys):
     assert len(rows) == len(result.history) + 1
     doc = result.as_dict()["iterations"][0]
     assert {"parameters", "step", "cost", "condition"} <= set(doc)
+
+
+@pytest.mark.parametrize("name", ["prrr", "hexapod"])
+def test_the_cost_figure_slice_has_its_minimum_at_the_result(name):
+    """fig5's grid: the whitened cost with the result's weights, lowest at the result
+    (the weighted formulation's last step minimised it), the engine's own number there,
+    and a valley that leans as the reported correlation says (the others re-fitted: on
+    the hexapod a slice with them held leans the other way)."""
+    import pmcalib
+    from pmcalib.options import Noise, resolve_noise
+    from pmcalib.residuals import Residuals, whiten
+    from pmcalib.selection import usable_sequence
+    from pmcalib.teaching import cost_grid, most_correlated
+
+    robot = pmcalib.load_robot(name)
+    _, q, _, _ = usable_sequence(robot, 0, 60)
+    meas = pmcalib.simulate(robot, q, seed=1)
+    noise = Noise(expected_std=robot.pose_noise_std())
+    result = pmcalib.calibrate(robot, robot.nominal, meas.joints, meas.poses, noise=noise)
+    i, j, _ = most_correlated(result)
+    a = result.values[i] + result.std_errors[i] * np.linspace(-2, 2, 5)
+    b = result.values[j] + result.std_errors[j] * np.linspace(-2, 2, 5)
+    s = cost_grid(result, meas.joints, meas.poses, i, j, a, b, noise)
+    assert np.unravel_index(np.argmin(s), s.shape) == (2, 2)
+    # the quadratic through the grid: S = c + g·u + uᵀ H u in units of the std. errors
+    u, v = np.meshgrid(np.linspace(-2, 2, 5), np.linspace(-2, 2, 5))
+    basis = np.column_stack([np.ones(25), u.ravel(), v.ravel(), u.ravel() ** 2,
+                             u.ravel() * v.ravel(), v.ravel() ** 2])
+    c = np.linalg.lstsq(basis, s.ravel(), rcond=None)[0]
+    inv = np.linalg.inv([[c[3], c[4] / 2], [c[4] / 2, c[5]]])
+    got = inv[0, 1] / np.sqrt(inv[0, 0] * inv[1, 1])
+    assert abs(got - result.correlation[i, j]) < 0.05, (got, result.correlation[i, j])
+    model = Residuals(robot.mechanism, "weighted", meas.joints, meas.poses,
+                      resolve_noise(robot.mechanism, noise))
+    f, _, cov = model.evaluate(result.values, slice(None))
+    np.testing.assert_allclose(s[2, 2], np.nansum(whiten(cov, f)[0] ** 2), rtol=1e-10)

@@ -333,9 +333,11 @@ def report_markdown(robot: Robot, result: CalibrationResult, *, std_errors: dict
 
         lines += ["", trace_markdown(result)]
     if "cost" in figures:
-        lines += ["", "The cost over the two most correlated parameters, the others at their "
-                  "calibrated values, with the iterates d_k on it (a long narrow valley is "
-                  "what a strong correlation looks like):", "",
+        lines += ["", "The cost over the two most correlated parameters, the others re-fitted "
+                  "to first order at every point (so the valley is the pair's joint "
+                  "confidence region and leans as their correlation says; a long narrow "
+                  "valley is what a strong correlation looks like), with the iterates d_k "
+                  "on it:", "",
                   f"![cost over the most correlated pair]({figures['cost']})"]
     if validation is not None:
         lines += ["", "## Validation", ""]

@@ -2,8 +2,9 @@
 
 * :func:`trace_rows` / :func:`trace_markdown`: d_k, Δd_k, the cost and cond(J) of every
   iteration (``pmcalib calibrate --trace`` prints them; the report shows them);
-* :func:`cost_figure`: the cost S over the two most correlated parameters (the others at
-  their calibrated values), with the Gauss-Newton iterates drawn on it.
+* :func:`cost_figure`: the cost S over the two most correlated parameters (the others
+  re-fitted to first order: the profile, whose valley leans as the correlation says),
+  with the Gauss-Newton iterates drawn on it.
 """
 
 from __future__ import annotations
@@ -67,21 +68,44 @@ def most_correlated(result: CalibrationResult) -> tuple[int, int, float] | None:
 
 
 def cost_grid(result: CalibrationResult, joints: Array, poses: Array, i: int, j: int,
-              a: Array, b: Array) -> Array:
-    """The cost at d = result.values with parameters i, j set to every (a, b)."""
+              a: Array, b: Array, noise: Noise | None = None) -> Array:
+    """The cost with parameters i, j set to every (a, b) and the other free parameters
+    following: the profile of the cost over the pair, to first order.
+
+    At d = result.values + Δ the others move by −K Δ_ij, K = J_o⁺ J_ij (the
+    Gauss–Newton answer for them, linearised at the result), and the cost is
+    evaluated there, nonlinear, with the result's weights held (as each step
+    holds those of d_k): the cost the last step minimised.  Its valley is the
+    pair's joint confidence region, so it leans as their correlation says; a
+    slice with the others held would show their conditional correlation, which
+    with many parameters can differ even in sign.
+    """
     mech = result.mechanism
     formulation = "weighted" if result.formulation == "explicit" else result.formulation
-    model = Residuals(mech, formulation, joints, poses, resolve_noise(mech, Noise()))
+    model = Residuals(mech, formulation, joints, poses,
+                      resolve_noise(mech, noise if noise is not None else Noise()))
+    f, jac, cov = model.evaluate(result.values, slice(None), with_cov=True)
+    inverse = None
+    if model.whitened:  # with the weights fixed a point needs only f and L⁻¹
+        k = cov.shape[1]
+        inverse = whiten(cov, np.zeros(cov.shape[:2]),
+                         np.broadcast_to(np.eye(k), cov.shape).copy())[1]
+        jac = np.einsum("nij,njp->nip", inverse, jac)
+    free = [mech.params.index(n) for n in free_names(result)]
+    others = [p for p in free if p not in (i, j)]
+    rows = jac.reshape(-1, jac.shape[2])
+    rows = rows[np.isfinite(rows).all(axis=1)]
+    follow = (np.linalg.lstsq(rows[:, others], rows[:, [i, j]], rcond=None)[0]
+              if others else np.zeros((0, 2)))
     out = np.empty((len(b), len(a)))
-    # the weights of the result held (as each step holds those of d_k): the cost the last
-    # step minimised, whose minimum in the slice is the result
-    cov = model.evaluate(result.values, slice(None), with_cov=True)[2]
     for r, bv in enumerate(b):
         for c, av in enumerate(a):
             d = result.values.copy()
+            move = np.array([av - d[i], bv - d[j]])
             d[i], d[j] = av, bv
-            f = model.evaluate(d, slice(None), with_cov=False)[0]
-            res = whiten(cov, f)[0] if model.whitened else f
+            d[others] -= follow @ move
+            f = mech.constraints(d, joints, poses)
+            res = np.einsum("nij,nj->ni", inverse, f) if inverse is not None else f
             out[r, c] = float(np.nansum(res**2))
     return out
 
@@ -95,6 +119,7 @@ def cost_figure(robot: Robot, result: CalibrationResult, joints: Array, poses: A
     if pair is None or not result.history or not result.history[0].values:
         return None
     i, j, corr = pair
+    noise = Noise(expected_std=robot.pose_noise_std())  # mm against rad as the robot's
     names = free_names(result)
     mech = result.mechanism
     ni, nj = mech.params[i], mech.params[j]
@@ -107,16 +132,16 @@ def cost_figure(robot: Robot, result: CalibrationResult, joints: Array, poses: A
     a = np.linspace(ca - half_a, ca + half_a, size)
     b = np.linspace(cb - half_b, cb + half_b, size)
     with np.errstate(all="ignore"):
-        s = cost_grid(result, joints, poses, i, j, a, b)
+        s = cost_grid(result, joints, poses, i, j, a, b, noise)
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 5.0))
     # the result's own cost is the floor; the levels above it spaced geometrically, so the
     # narrow valley of a strong correlation shows however finely the grid resolves it
     low = float(cost_grid(result, joints, poses, i, j, np.array([result.values[i]]),
-                          np.array([result.values[j]]))[0, 0])
+                          np.array([result.values[j]]), noise)[0, 0])
     levels = low + (np.nanmax(s) - low) * np.geomspace(1e-3, 1.0, 16)
     cs = ax.contour(a, b, s, levels=levels, cmap="viridis", linewidths=0.8)
-    fig.colorbar(cs, ax=ax, label="cost S (others and the weights at the result)")
+    fig.colorbar(cs, ax=ax, label="cost S (the others re-fitted, the weights at the result)")
     ax.plot(path_a, path_b, "o-", color="tab:red", ms=4, lw=1.2, label="iterates d_k")
     ax.plot([result.values[i]], [result.values[j]], "*", color="k", ms=10, label="result")
     for k, (pa, pb) in enumerate(zip(path_a, path_b, strict=True)):
