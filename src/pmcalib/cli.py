@@ -12,6 +12,7 @@ import contextlib
 import importlib
 import os
 import sys
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -86,6 +87,8 @@ def _print_calibration(robot: Robot, result, std_errors) -> None:
                             report.parameter_rows(robot, result, std_errors)))
     print()
     print(report.text_table(report.CONVERGENCE_HEADER, report.convergence_rows(result)))
+    print(textwrap.fill(report.residual_text(result, terminal=True), 88,
+                        break_on_hyphens=False))
     if result.converged:
         print(f"\nconverged after {result.iterations} iterations: {result.stop_reason}")
     else:

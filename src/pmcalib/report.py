@@ -122,9 +122,10 @@ def comparison_table(robot: Robot, reports: dict[str, dict]) -> tuple[list[str],
 CONVERGENCE_HEADER = ["iteration k", "‖r(d_k)‖", "‖Δd_k‖", "step"]
 
 
-def residual_text(result: CalibrationResult) -> str:
+def residual_text(result: CalibrationResult, terminal: bool = False) -> str:
     """What ‖r‖ and ‖Δd‖ in the convergence table are measured in, for the result's
-    formulation and noise (and, where it holds, how ‖r‖ gives σ)."""
+    formulation and noise (and, where it holds, how ‖r‖ gives σ); ``terminal``: the
+    same in fewer words, for the table the commands print."""
     formulation = getattr(result, "formulation", "implicit")
     mech = result.mechanism
     m, n = len(mech.constraint_names), result.n_poses
@@ -152,6 +153,9 @@ def residual_text(result: CalibrationResult) -> str:
         elif result.sigma == result.sigma:  # not NaN
             check = (f" The final ‖r‖/√({rows} − {free}) = σ = {result.sigma:.3g} mm, the "
                      f"noise the fit found ({rows} residuals less {free} free parameters).")
+    if terminal:
+        return (f"‖r‖: the norm of {what}.{check} ‖Δd‖: the parameter step, mm and rad "
+                "added as plain numbers.")
     return (f"‖r‖ is the Euclidean norm of {what}.{check} ‖Δd‖ is the norm of the parameter "
             "step, its mm and rad added as plain numbers (0.01 rad counts as 0.01 mm): it "
             "shows the steps shrinking, not a distance in one unit. *step* is GN for a "
