@@ -256,7 +256,10 @@ def test_the_readme_walkthrough_runs(tmp_path, monkeypatch, capsys):
     assert "246 measured poses" in said["simulate"][0]
     assert "0.0718 ± 0.0036 mm" in said["validate"][0]
     robot = load_robot(tmp_path / "calibrated.toml")
-    assert robot.true is None and (tmp_path / "report" / "report.md").is_file()
+    assert robot.true is None and robot.working == (1, -1)
+    md = (tmp_path / "report" / "report.md").read_text(encoding="utf-8")
+    assert "The measurements show working = [1, -1], assembly = 1 at the nominal" in md
+    assert "expected to give an RMS of 0.0718 ± 0.0036 mm" in md
 
 
 def test_the_readme_synopsis_is_the_help():

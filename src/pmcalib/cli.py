@@ -324,7 +324,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             args.write_robot, "--write-robot")
         table = read_measurements(robot, args.measurements)
         q, x = table.stack(mech.joints), table.stack(mech.pose)
-        robot, finding = modes_from_measurements(robot, q, x)
+        robot, finding, modes_said = modes_from_measurements(robot, q, x)
         held = read_measurements(robot, args.held_out) if args.held_out else None
         estimator, noise = estimator_options(args, robot)
         try:
@@ -358,7 +358,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             report_folder.set_files(calibration_report(
                 robot, result, std, q, x, measurements=str(args.measurements),
                 result_file=str(args.out), validation=validation, held_out=args.held_out,
-                floor=floor, outlier_lines=outlier_lines, pose_std=pose_std))
+                floor=floor, outlier_lines=outlier_lines, pose_std=pose_std,
+                modes="; ".join(line.removeprefix("modes: ") for line in modes_said)))
         if robot_file is not None and result.converged:
             robot_file.set(calibrated_robot_toml(robot, result))
         outputs.commit()
@@ -389,7 +390,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def modes_from_measurements(robot: Robot, q, x):
     """The working and assembly modes the measurements show at the nominal parameters
     (pmcalib.modes), said on the terminal; where they contradict the robot file, a
-    warning naming the sign, and the robot in the measured modes."""
+    warning naming the sign, and the robot in the measured modes.  Returns (the robot,
+    the finding, what was said)."""
     from pmcalib import modes
 
     finding = modes.infer(robot, robot.nominal, q, x)
@@ -400,7 +402,7 @@ def modes_from_measurements(robot: Robot, q, x):
         print(f"pmcalib: warning: {warning}", file=sys.stderr)
     if warns:
         robot = modes.with_modes(robot, *finding.modes(robot))
-    return robot, finding
+    return robot, finding, lines + warns
 
 
 def estimator_options(args: argparse.Namespace, robot: Robot) -> tuple[Estimator, Noise]:

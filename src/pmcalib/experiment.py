@@ -37,16 +37,19 @@ def calibration_report(robot: Robot, result: CalibrationResult, std: dict[str, f
                        validation: Validation | None = None, held_out: str | None = None,
                        floor: tuple[float, str] | None = None,
                        outlier_lines: list[int] | None = None,
-                       pose_std: dict[str, float] | None = None) -> dict[str, str | bytes]:
+                       pose_std: dict[str, float] | None = None,
+                       modes: str = "") -> dict[str, str | bytes]:
     """report.md and its figures for ``pmcalib calibrate --report``: a calibration from
     measurements (a real robot's, or any), validated on held-out ones if given
-    (``pose_std``: the pose noise the calibration was given, per coordinate)."""
+    (``pose_std``: the pose noise the calibration was given, per coordinate; ``modes``: what
+    the measurements say of the robot's modes, pmcalib.modes.explain)."""
     # the usable workspace drawn faintly behind the points: a grid of at most 2e4 poses
     region = usable_region(robot, None, DEFAULT_MARGIN)
     pngs = figures.report_figures(robot, result, joints, poses, poses, None, region,
                                   validation)
     selection = {"text": f"The calibration used the {len(joints)} measured poses of "
-                         f"`{measurements}` (the joints as read, the poses as measured)."}
+                         f"`{measurements}` (the joints as read, the poses as measured)."
+                         + (f" {modes[0].upper()}{modes[1:]}." if modes else "")}
     units = robot.mechanism.units
     if result.sigma_given:
         given = ", ".join(f"{n} {v:g} {units[n]}" for n, v in (pose_std or {}).items())
