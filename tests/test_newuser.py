@@ -122,6 +122,11 @@ def test_calibrate_says_the_modes_and_uses_the_measured_ones_over_a_wrong_file(t
                  str(out)]) == 0
     assert "modes: the measurements show working = [1, -1], assembly = -1" in \
         capsys.readouterr().out
+    flipped = tmp_path / "flipped.toml"  # validate reads the modes at the calibrated values
+    flipped.write_text(text.replace("assembly = -1", "assembly = 1"), encoding="utf-8")
+    main(["validate", "--robot", str(flipped), "--result", str(out), "--measurements", str(m)])
+    err = capsys.readouterr().err
+    assert "at the calibrated parameters" in err and "assembly gives sigma = +1" in err
 
 
 def test_init_from_measurements_writes_their_modes_or_a_measured_reference(tmp_path, capsys):

@@ -335,6 +335,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             raise InputError(f"{args.measurements}: line(s) {lines}"
                              f"{' …' if len(exc.rows) > 10 else ''}: {exc.detail}") from None
         std = final_std_errors(result)
+        if result.converged:  # from values near the robot's the vote decides every sign
+            from pmcalib.modes import check_calibrated
+
+            for warning in check_calibrated(robot, result.values, q, x):
+                print(f"pmcalib: warning: {warning}", file=sys.stderr)
         pose_std = None
         if noise.pose_std is not None:  # the noise it was told, per coordinate (validate uses it)
             given = noise.pose_std
@@ -532,9 +537,13 @@ def cmd_validate(args: argparse.Namespace) -> int:
         doc = io.read_json(args.result)
         params, converged, noise = result_fields(robot, doc, args.result)
         if args.measurements:
+            from pmcalib.modes import check_calibrated
+
             table = read_measurements(robot, args.measurements)
-            v = validate_measured(robot, params, table.stack(mech.joints),
-                                  table.stack(mech.pose))
+            q, x = table.stack(mech.joints), table.stack(mech.pose)
+            for warning in check_calibrated(robot, params, q, x):
+                print(f"pmcalib: warning: {warning}", file=sys.stderr)
+            v = validate_measured(robot, params, q, x)
         else:
             if robot.true is None:
                 raise InputError(f"{args.robot}: a real robot (no [true] section) is validated "

@@ -235,3 +235,12 @@ def explain(robot: Robot, finding: Finding) -> tuple[list[str], list[str]]:
                      f"{counts}" + (f"; kept the robot file's {v.name} = {kept:+d}"
                                     if kept is not None else ""))
     return lines, warnings
+
+
+def check_calibrated(robot: Robot, params, joints, poses) -> list[str]:
+    """Where the measurements, at the calibrated parameters ``params``, contradict the
+    robot's modes: one warning each (the same vote as :func:`infer`, now from values close
+    to the robot's, so it decides where the nominal values could not)."""
+    found = contradictions(robot, infer(robot, params, joints, poses))
+    return [f"at the calibrated parameters, {robot.source}: {f}; correct [modes] in the "
+            "robot file" for f in found]
