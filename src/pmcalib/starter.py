@@ -222,8 +222,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "robot's (a [true] section is left out)")
     p.add_argument("--from", dest="measurements", metavar="CSV",
                    help="measurements of the robot: write the modes they show at the "
-                        "nominal values (or, without closed forms, a measured "
-                        "configuration as the reference)")
+                        "nominal values (--robot's: give your edited file, the example's "
+                        "are another robot's), or, without closed forms, a measured "
+                        "configuration as the reference")
     p.add_argument("--out", default="robot.toml", metavar="FILE",
                    help="the robot file to write (default: robot.toml)")
     p.add_argument("--force", action="store_true", help="replace --out if it exists")
