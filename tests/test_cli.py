@@ -154,9 +154,13 @@ def _lines(tmp_path):
 
 
 def test_missing_column(tmp_path, capsys):
+    """A pose coordinate may be left out (partial measurements), a joint may not, and
+    joints alone say nothing."""
     lines = _lines(tmp_path)
-    text = "\n".join([",".join(c for c in line.split(",")[:3]) for line in lines[1:]])
-    _calibrate_fails(tmp_path, capsys, text, "missing column 'y'")
+    text = "\n".join([",".join(line.split(",")[1:]) for line in lines[1:]])
+    _calibrate_fails(tmp_path, capsys, text, "missing column 'd1'")
+    text = "\n".join([",".join(line.split(",")[:2]) for line in lines[1:]])
+    _calibrate_fails(tmp_path, capsys, text, "names no pose coordinate")
 
 
 def test_unknown_column(tmp_path, capsys):

@@ -39,6 +39,7 @@ from pmcalib.options import (
     Stopping,
     resolve_noise,
 )
+from pmcalib.partial import Observations, PartialResiduals
 from pmcalib.providers import CHUNK, GeneralProvider
 from pmcalib.residuals import SINGULAR_RCOND, Residuals, pose_condition
 from pmcalib.result import CONSTRAINT, CONVERGED, MAX_ITERATIONS, POOR_FIT, CalibrationResult
@@ -48,6 +49,7 @@ from pmcalib.uncertainty import sigma_hat, uncertainty
 from pmcalib.verdict import HIGH, LOW, POOR, SUSPECT, FitQuality, judge, pose_spread
 
 __all__ = ["DEFAULT_FORMULATION", "FORMULATIONS", "CalibrationResult", "calibrate",
+           "calibrate_partial",
            "check_rows", "parameter_vector"]
 
 Array = npt.NDArray[np.float64]
@@ -110,8 +112,10 @@ class Problem:
 
     def __init__(self, mech: Mechanism, q: Array, x: Array, estimator: Estimator,
                  noise: Noise, stopping: Stopping, assembly: object = None,
-                 chunk: int = CHUNK) -> None:
+                 chunk: int = CHUNK, observations: Observations | None = None,
+                 start: Array | None = None) -> None:
         self.mech, self.q, self.x = mech, q, x
+        self.observations, self.start = observations, start
         self.estimator, self.stopping, self.assembly, self.chunk = (
             estimator, stopping, assembly, chunk)
         self.free, self.names, self.fixed = _free(mech, estimator)
@@ -121,18 +125,51 @@ class Problem:
         self.k = len(mech.pose) if self.formulation == "explicit" else \
             len(mech.constraint_names)
         self.n_poses = len(q)
-        self.dof = max(self.n_poses * self.k - len(self.names), 1)
+        self.n_residuals = self.n_poses * self.k
         self._providers: dict = {}
+        if observations is not None:  # partial data: rows of their own sizes
+            model = self._partial(self.formulation, np.arange(observations.n_rows))
+            self.k, self.n_poses, self.n_residuals = model.k, observations.n_rows, \
+                model.n_residuals
+        self.dof = max(self.n_residuals - len(self.names), 1)
         self._spread: float | None = None
         self.initial: Array | None = None  # fit()'s start: angles are wrapped about it
 
+    def _rows(self, subset: bool) -> npt.NDArray[np.intp]:
+        return np.unique(np.linspace(0, self.n_poses - 1, min(self.n_poses, SWEEP_POSES))
+                         .astype(np.intp)) if subset else np.arange(self.n_poses)
+
     def data(self, subset: bool = False) -> tuple[Array, Array]:
-        """The poses, or at most SWEEP_POSES of them evenly spread (the search's)."""
+        """The poses, or at most SWEEP_POSES of them evenly spread (the search's); for
+        partial data the pose rows with their unknown coordinates as last solved."""
+        if self.observations is not None:
+            model = self._partial(self.formulation, self._rows(False))
+            n = len(self.q)
+            x = np.where(model.measured, self.observations.x, model.fill)
+            rows = self._rows(subset)
+            rows = rows[rows < n] if len(rows[rows < n]) else np.arange(n)
+            return self.q[rows], x[rows]
         if not subset:
             return self.q, self.x
-        rows = np.unique(np.linspace(0, self.n_poses - 1, min(self.n_poses, SWEEP_POSES))
-                         .astype(np.intp))
+        rows = self._rows(True)
         return self.q[rows], self.x[rows]
+
+    def _partial(self, formulation: str, rows: npt.NDArray[np.intp]) -> PartialResiduals:
+        """The partial-data residual model of ``formulation`` on ``rows`` (one per pair)."""
+        key = ("partial", formulation, len(rows))
+        if key not in self._providers:
+            obs = self.observations
+            assert obs is not None and self.start is not None
+            sub = obs if len(rows) == obs.n_rows else obs.subset(rows)
+            n = len(obs.q)
+            pose_rows = rows[rows < n]
+            model = PartialResiduals(self.mech, formulation, sub, self.noise,
+                                     self.start[0][pose_rows], self.assembly)
+            if sub.distances is not None:
+                dist = rows[rows >= n] - n
+                model.set_start(self.start[1][dist], self.start[2][dist])
+            self._providers[key] = model
+        return self._providers[key]
 
     def provider(self, formulation: str, subset: bool = False):
         """The normal equations of ``formulation``: the sparse kernels for least squares
@@ -140,6 +177,10 @@ class Problem:
         continuation is always least squares), the dense model otherwise."""
         loss = self.loss if formulation == self.formulation else "linear"
         key = (formulation, subset, loss)
+        if key not in self._providers and self.observations is not None:
+            model = self._partial(formulation, self._rows(subset))
+            self._providers[key] = GeneralProvider(model, self.free, loss,
+                                                   self.estimator.loss_scale, self.chunk)
         if key not in self._providers:
             q, x = self.data(subset)
             if loss == "linear" and formulation in ("implicit", "weighted"):
@@ -168,7 +209,7 @@ class Problem:
         s = sigma_hat(fit, norms, self.loss, self.k, self.dof)
         if self._spread is None:  # the scale of the poses, once
             self._spread = math.nan if self.noise.reference is not None else \
-                pose_spread(self.mech, self.x)
+                pose_spread(self.mech, self.data()[1])
         return judge(s, self.dof, self.noise.reference, _length_unit(self.mech),
                      self._spread, self.noise.given)
 
@@ -184,7 +225,7 @@ class Problem:
     def singular(self, d: Array, rows: npt.NDArray[np.intp]) -> None:
         """SingularPoseError if some of ``rows`` are at a singularity at ``d`` (the
         weighted and explicit formulations divide by ∂f/∂pose there)."""
-        if self.formulation == "implicit" or len(rows) == 0:
+        if self.formulation == "implicit" or len(rows) == 0 or self.observations is not None:
             return
         rcond = np.concatenate([pose_condition(self.mech, d, self.q[rows[a:a + self.chunk]],
                                                self.x[rows[a:a + self.chunk]])
@@ -211,7 +252,7 @@ def _free(mech: Mechanism, estimator: Estimator,
           ) -> tuple[npt.NDArray[np.bool_], tuple[str, ...], tuple[str, ...]]:
     """(mask, names, fixed names) of the calibrated parameters (the options checked once
     per set of them)."""
-    key = (mech.name, estimator)
+    key = (mech.name, mech.params, estimator)
     if key not in _FREE:
         free = estimator.free_mask(mech)
         _FREE[key] = (free, tuple(n for n, f in zip(mech.params, free, strict=True) if f),
@@ -286,6 +327,42 @@ def calibrate(
     return Problem(mech, q, x, est, nz, stop, assembly).fit(d0, srch, statistics=statistics)
 
 
+def calibrate_partial(
+    target,
+    initial: Mapping[str, float] | npt.ArrayLike,
+    observations: Observations,
+    start: tuple[Array, Array, Array],
+    *,
+    estimator: Estimator | None = None,
+    noise: Noise | None = None,
+    stopping: Stopping | None = None,
+    search: Search | None = None,
+    statistics: bool = True,
+) -> CalibrationResult:
+    """:func:`calibrate` from partial observations (pmcalib.partial): pose rows that
+    measure some of the pose coordinates (NaN where not), distance rows, points on an
+    unknown plane.  ``target`` is a Robot or a mechanism (with the plane's parameters
+    when ``observations.plane``: pmcalib.partial.with_plane); ``start`` the poses
+    the unknown coordinates are first solved from: (pose rows, first and second pose of
+    each distance row), e.g. the forward kinematics at ``initial``.  The rest as for
+    calibrate()."""
+    mech, assembly, robot_noise = _resolve(target)
+    est, nz, stop, srch = (o if o is not None else default for o, default in
+                           zip((estimator, noise, stopping, search), _DEFAULTS, strict=True))
+    if noise is None:
+        nz = robot_noise
+    elif nz.pose_std is None and nz.expected_std is None and robot_noise.expected_std is not None:
+        nz = Noise(nz.pose_std, nz.joint_std, robot_noise.expected_std)
+    d0 = parameter_vector(mech, initial)
+    obs = observations
+    if obs.n_rows * len(mech.constraint_names) < len(mech.params):
+        raise InputError(f"{obs.n_rows} rows are too few to calibrate {len(mech.params)} "
+                         f"parameters of {mech.name}")
+    problem = Problem(mech, obs.q, obs.x, est, nz, stop, assembly, observations=obs,
+                      start=start)
+    return problem.fit(d0, srch, statistics=statistics)
+
+
 def _raise(problem: Problem, attempt: Attempt, notes: list[str]) -> None:
     exc = attempt.error
     tail = ("; " + "; ".join(notes[1:])) if len(notes) > 1 else ""
@@ -357,7 +434,8 @@ def _result(problem: Problem, d0: Array, attempt: Attempt, notes: list[str],
     try:
         unc = uncertainty(fit, norms, meat, loss=problem.loss,
                           loss_scale=problem.estimator.loss_scale,
-                          sigma_given=problem.noise.given, k=problem.k, names=problem.names)
+                          sigma_given=problem.noise.given, k=problem.k, names=problem.names,
+                          residuals=problem.n_residuals)
     except RankDeficientError as exc:
         raise _with_fix_hint(exc) from None
     except CalibrationError:

@@ -9,13 +9,18 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import importlib
+import math
 import os
 import sys
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 from pmcalib import io, report, values
+from pmcalib import observations as observing
 from pmcalib.calibration import calibrate
 from pmcalib.errors import InputError, PmcalibError, SingularPoseError
 from pmcalib.losses import LOSSES
@@ -36,7 +41,7 @@ from pmcalib.values import MAX_DESIGN_POSES, MAX_ITERATIONS, MAX_POSES, shown
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
 COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study", "pmcalib.audit",
-                                    "pmcalib.worksheet")
+                                    "pmcalib.worksheet", "pmcalib.firmware")
 
 
 def _robot(arg: str | None) -> Robot:
@@ -314,7 +319,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             names=("report.md", *REPORT_FIGURES.values()))
         robot_file = None if args.write_robot is None else outputs.file(
             args.write_robot, "--write-robot")
-        table = read_measurements(robot, args.measurements)
+        table = observing.read_table(robot, args.measurements)
+        if args.distances or args.plane or observing.is_partial(robot, table):
+            return _calibrate_partial(args, robot, table, outputs, result_file, report_folder,
+                                      robot_file)
+        if len(table) < mech.min_poses:
+            read_measurements(robot, args.measurements)  # says it, as for any file
         q, x = table.stack(mech.joints), table.stack(mech.pose)
         held = read_measurements(robot, args.held_out) if args.held_out else None
         estimator, noise = estimator_options(args, robot)
@@ -373,6 +383,146 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             print(f"pmcalib: {args.write_robot} not written: the fit is not believed",
                   file=sys.stderr)
     return 0 if result.converged else 1
+
+
+def _calibrate_partial(args: argparse.Namespace, robot: Robot, table: io.Table,
+                       outputs: Outputs, result_file, report_folder, robot_file) -> int:
+    """calibrate from partial measurements (pmcalib.partial): some pose coordinates,
+    distances (--distances), points on an unknown plane (--plane)."""
+    from pmcalib.calibration import calibrate_partial
+    from pmcalib.errors import RankDeficientError
+    from pmcalib.experiment import final_std_errors
+    from pmcalib.robot import calibrated_robot_toml
+    from pmcalib.validation import noise_floor, validate_measured
+
+    mech = robot.mechanism
+    if report_folder is not None:
+        raise InputError("--report draws the measured poses, which partial measurements "
+                         "do not give; the result file and the terminal have the rest")
+    dist = observing.read_distances(robot, args.distances) if args.distances else None
+    obs = observing.to_observations(robot, table, dist, args.plane)
+    ext = observing.extended_robot(robot, args.plane)
+    held = read_measurements(robot, args.held_out) if args.held_out else None
+    estimator, noise = estimator_options(args, ext)
+    start = observing.start_poses(ext, ext.nominal, obs)
+    try:
+        result = calibrate_partial(ext, ext.nominal, obs, start, estimator=estimator,
+                                   noise=noise, stopping=Stopping(args.max_iterations))
+    except RankDeficientError as exc:
+        raise _partial_rank_error(exc, ext, obs, start[0]) from None
+    std = final_std_errors(result)
+    weak = observing.weak_parameters(ext, result, obs)
+    n = len(obs.q)
+    outlier_lines = [int(table.lines[i]) for i in result.outliers if i < n]
+    validation = floor = None
+    if held is not None:
+        validation = validate_measured(robot, result.values[:len(mech.params)],
+                                       held.stack(mech.joints), held.stack(mech.pose))
+        floor = noise_floor(robot, {"sigma": result.sigma, "sigma_given": result.sigma_given})
+    doc = report.result_document(ext, result, std_errors=std,
+                                 measurements=str(args.measurements),
+                                 outlier_lines=outlier_lines, validation=validation,
+                                 held_out=args.held_out,
+                                 noise_floor=None if floor is None else floor[0])
+    doc["mechanism"] = mech.name
+    doc["measured"] = {"rows": n, "coordinates": {
+        c: int(np.isfinite(obs.x[:, i]).sum()) for i, c in enumerate(mech.pose)},
+        "distances": 0 if dist is None else len(dist), "distances_file": args.distances,
+        "plane": bool(args.plane), "residuals": int(result.identifiability.rows)
+        if result.identifiability is not None else None}
+    doc["weakly_determined"] = weak
+    if dist is not None:
+        doc["outlier_distance_lines"] = [int(dist.lines[i - n]) for i in result.outliers
+                                         if i >= n]
+    result_file.set(io.format_json(doc))
+    if robot_file is not None and result.converged:
+        robot_file.set(calibrated_robot_toml(robot, dataclasses.replace(
+            result, mechanism=mech, values=result.values[:len(mech.params)],
+            initial=result.initial[:len(mech.params)],
+            covariance=None if result.covariance is None else
+            result.covariance[:len(mech.params), :len(mech.params)])))
+    outputs.commit()
+    _print_calibration(ext, result, std)
+    _print_trace(args, result)
+    _print_uncertainty(result, table)
+    measured = ", ".join(f"{c} at {k}" for c, k in doc["measured"]["coordinates"].items() if k)
+    print(f"\npartial measurements: {n} rows ({measured})"
+          + (f", {len(dist)} distances" if dist is not None else "")
+          + (", on an unknown plane" if args.plane else "")
+          + f"; {doc['measured']['residuals']} residuals after the unknown coordinates are "
+            "solved per row")
+    unmeasured = [c for c, k in doc["measured"]["coordinates"].items() if k < n]
+    _print_weak(ext, result, weak, unmeasured, dist is not None)
+    if validation is not None:
+        print(f"\nheld-out measurements ({args.held_out}, {validation.before_stats.n} poses): "
+              f"RMS {validation.before_stats.rms:.4f} mm (nominal) -> "
+              f"{validation.after_stats.rms:.4f} mm (calibrated)")
+    print(f"\nresult -> {args.out}")
+    if robot_file is not None:
+        if result.converged:
+            print(f"calibrated robot file -> {args.write_robot}")
+        else:
+            print(f"pmcalib: {args.write_robot} not written: the fit is not believed",
+                  file=sys.stderr)
+    return 0 if result.converged else 1
+
+
+def _partial_rank_error(exc, robot: Robot, obs, start):
+    """A rank deficiency of partial data, said shortly: what cannot be told apart, which
+    parameter to hold, and which measurement would separate them (observing.separating)."""
+    from pmcalib.errors import RankDeficientError
+    from pmcalib.linalg import _terms
+
+    combos = exc.combinations or ([exc.combination] if exc.combination else [])
+    if not combos:
+        return exc
+    what = "; ".join(_terms(c) for c in combos[:4]) + (" …" if len(combos) > 4 else "")
+    firsts = list(dict.fromkeys(next(iter(c)) for c in combos))
+    helps: list[str] = []
+    for c in combos:
+        helps += [h for h in observing.separating(robot, robot.nominal, obs, start, c)
+                  if h not in helps]
+    measure = [f"measure {', '.join(h for h in helps if '(' not in h)} at some rows"] \
+        if any("(" not in h for h in helps) else []
+    measure += [h for h in helps if "(" in h]
+    return RankDeficientError(
+        f"rank deficient: these data cannot determine {len(combos)} combination(s) of the "
+        f"parameters: changing them along ({what}) leaves every residual the same; hold "
+        f"{'one of each' if len(firsts) > 1 else 'one of them'} at its nominal value (e.g. "
+        f"--fix {','.join(firsts)})" + (f", or {', or add '.join(measure)}" if measure else
+                                        "; no further measurement of these kinds would "
+                                        "separate them"),
+        exc.combination, exc.combinations)
+
+
+def _print_weak(robot: Robot, result, weak: list[dict], unmeasured: list[str],
+                distances: bool) -> None:
+    """The weakly determined parameters (observations.weak_parameters): their standard
+    errors and correlations, and one warning with what would pin them down."""
+    if not weak:
+        return
+    names = [w["name"] for w in weak]
+    print(f"\nweakly determined (std. error over {observing.WEAK_LENGTH:g} mm or "
+          f"{math.degrees(observing.WEAK_ANGLE):g} deg, or |r| >= "
+          f"{observing.WEAK_CORRELATION:g}): " + ", ".join(
+              f"{n} ± {report.fmt_spread(robot, n, w['std_error'], 3)} "
+              f"{robot.display_unit(n)}" for n, w in zip(names, weak, strict=True)))
+    idx = [robot.mechanism.params.index(n) for n in names]
+    corr = result.correlation
+    pairs = sorted(((corr[idx[a], idx[b]], names[a], names[b]) for a in range(len(idx))
+                    for b in range(a + 1, len(idx))), key=lambda t: -abs(t[0]))
+    strong = [f"{a}–{b} {r:+.3f}" for r, a, b in pairs if abs(r) >= 0.5][:10]
+    if strong:
+        print("correlations among them: " + ", ".join(strong))
+    fixes = ["hold the ones you know with --fix"]
+    if unmeasured:
+        fixes.append(f"measure {', '.join(unmeasured)} as well at some rows")
+    fixes.append("add more distances (--distances)" if distances else
+                 "add distances between poses (--distances: a ballbar, calipers on a "
+                 "printed object)")
+    print(f"pmcalib: warning: {len(weak)} parameter(s) weakly determined by these data "
+          f"({', '.join(names[:6])}{' …' if len(names) > 6 else ''}; why: result.json "
+          f"weakly_determined); to pin them down: {', or '.join(fixes)}", file=sys.stderr)
 
 
 def estimator_options(args: argparse.Namespace, robot: Robot) -> tuple[Estimator, Noise]:
@@ -660,6 +810,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="print d_k, Δd_k, the cost and cond(J) of every iteration (always "
                           "in result.json's iterations and the report)")
     estimator_args(cal, full=True)
+    cal.add_argument("--distances", metavar="FILE",
+                     help="also distances between two poses: CSV with the joints of the first "
+                          "(NAME_1) and second (NAME_2) pose, the distance between their "
+                          "positions, and optionally its sigma")
+    cal.add_argument("--plane", action="store_true",
+                     help="the measured points lie on a plane of unknown height and slopes "
+                          "(a tilted bed), estimated with the parameters; the pose's third "
+                          "length coordinate is measured as the height above it")
     cal.add_argument("--held-out", metavar="FILE",
                      help="measurements not used to calibrate: the position error before "
                           "and after at them goes into result.json and the report")

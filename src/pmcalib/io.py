@@ -94,12 +94,13 @@ def _lines(text: str):
 
 
 def read_table(path: str | Path, required: Sequence[str], optional: Sequence[str] = (),
-               *, what: str = "table", min_rows: int = 1) -> Table:
+               *, what: str = "table", min_rows: int = 1, blank: Sequence[str] = ()) -> Table:
     """Read a CSV with a header naming its columns; ``#`` starts a comment.
 
     Every column must be in ``required`` or ``optional`` and every required one
     present; every value a number as pmcalib.values reads one (ASCII decimal,
-    finite, within ±MAX_ABS).  At most MAX_ROWS rows of a file of at most
+    finite, within ±MAX_ABS), except an empty cell of a column in ``blank``, which
+    is NaN (not measured on that row).  At most MAX_ROWS rows of a file of at most
     MAX_TABLE_BYTES.  Errors name the file, the line and the column.
     """
     text = read_text(path, what, MAX_TABLE_BYTES)
@@ -127,6 +128,9 @@ def read_table(path: str | Path, required: Sequence[str], optional: Sequence[str
             raise InputError(f"{path}: more than {MAX_ROWS:,} rows, the limit for a {what} "
                              "file; split it")
         for name, cell in zip(header, cells, strict=True):
+            if not cell and name in blank:
+                values.append(math.nan)
+                continue
             value = decimal(cell)
             if value is None or not -MAX_ABS <= value <= MAX_ABS:  # NaN fails too
                 parse_decimal(cell, f"{path}: line {number}, column {name}")

@@ -89,14 +89,16 @@ def _outlier_cutoff(n_poses: int, k: int) -> float:
 
 def uncertainty(fit: LocalFit, norms: Array, meat: Array | None, *, loss: str,
                 loss_scale: float | None, sigma_given: bool, k: int,
-                names: tuple[str, ...]) -> Uncertainty:
-    """The covariance of the estimate, σ, outliers and identifiability at fit.lin."""
+                names: tuple[str, ...], residuals: int | None = None) -> Uncertainty:
+    """The covariance of the estimate, σ, outliers and identifiability at fit.lin
+    (``residuals``: how many there are, when not every pose has ``k``: partial data)."""
     lin, free = fit.lin, fit.free
     n_poses = len(norms)
     step = fit.step if fit.step is not None else \
         gauss_newton_step(fit.provider, lin, names)
-    ident = identifiability_of(step, n_poses * k, names)
-    dof = max(n_poses * k - len(names), 1)
+    count = n_poses * k if residuals is None else residuals
+    ident = identifiability_of(step, count, names)
+    dof = max(count - len(names), 1)
     s = lin.scale
     if loss == "linear":
         variance = float(norms @ norms) / dof
