@@ -162,6 +162,9 @@ class Mechanism:
     forward_kinematics: ClosedForm | None = None
     drawing: Drawing | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    #: how firmware configurations name the parameters and joints (FIRMWARE, generated as
+    #: data; pmcalib.firmware reads it): firmware → mapping of plain data
+    firmware: dict | None = None
 
     @property
     def inputs(self) -> tuple[Symbol, ...]:

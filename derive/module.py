@@ -50,6 +50,28 @@ def literal(value: object) -> str:
     raise TypeError(f"no literal for {value!r}")  # pragma: no cover
 
 
+def nested(value: object, indent: int = 0) -> str:
+    """The Python text of plain nested data (dicts, tuples, strings, numbers, None), one
+    item a line, keys in the order given: FIRMWARE."""
+    pad = "    " * (indent + 1)
+    if isinstance(value, dict):
+        if not value:
+            return "{}"
+        items = [f"{pad}{_str(k)}: {nested(v, indent + 1)}," for k, v in value.items()]
+        return "{\n" + "\n".join(items) + "\n" + "    " * indent + "}"
+    if isinstance(value, tuple | list):
+        inner = [nested(v, indent + 1) for v in value]
+        flat = "(" + ", ".join(inner) + ("," if len(inner) == 1 else "") + ")"
+        if len(flat) + 4 * indent < 80 and "\n" not in flat:
+            return flat
+        return "(\n" + "\n".join(f"{pad}{i}," for i in inner) + "\n" + "    " * indent + ")"
+    if isinstance(value, str):
+        return _str(value)
+    if value is None or isinstance(value, bool | int | float):
+        return repr(value)
+    raise TypeError(f"no literal for {value!r}")  # pragma: no cover
+
+
 def _comment(entry: contract.Entry) -> tuple[str, ...]:
     text = entry.meaning[0].upper() + entry.meaning[1:] + "."
     return tuple(textwrap.wrap(text, COMMENT_WIDTH - 3))
@@ -235,7 +257,10 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
         values["DRAWING_POINTS"] = tuple(mech.drawing.points)
         values["DRAWING_LINKS"] = tuple(mech.drawing.links)
         values["DRAWING_AXES"] = tuple(mech.drawing.axes)
-    constants = tuple(Constant(e.name, _comment(e), literal(values[e.name]))
+    if mech.firmware is not None:
+        values["FIRMWARE"] = mech.firmware
+    constants = tuple(Constant(e.name, _comment(e), nested(values[e.name])
+                               if e.name == "FIRMWARE" else literal(values[e.name]))
                       for e in contract.ENTRIES if e.name in values)
     return ModuleSpec(
         mech.name, mech.title, input_hash,

@@ -89,6 +89,47 @@ travel_ik = {t: endstop[t] + sqrt(arm[t]**2 - radius**2) - z
 fk = Loop(reuse=loop)
 X_fk = sphere_intersection(fk, C["a"], arm["a"], C["b"], arm["b"], C["c"], arm["c"], sigma)
 
+# --- What firmware calls these (pmcalib klipper import | export) ---------------
+# Klipper's printer.cfg (docs/Config_Reference.md, [printer] with kinematics: delta and
+# [stepper_a|b|c]): each parameter is (section, key, the unit the file writes it in, and
+# the value when the key is absent: a number, another parameter's name, or None for a
+# key that must be given).  A joint is its stepper's stable position (steps) times the
+# stepper's step distance.  The saved probe results of DELTA_CALIBRATE
+# ([delta_calibrate] heightN, heightN_pos; distanceN, distanceN_pos1, distanceN_pos2)
+# measure the nozzle's z at unknown x, y.  The workspace of the robot file: Klipper's
+# print_radius (default delta_radius) and its minimum_z_position up to position_endstop.
+KLIPPER = {
+    "kinematics": ("printer", "kinematics", "delta"),
+    "parameters": {
+        "radius": ("printer", "delta_radius", "mm", None),
+        **{f"angle_{t}": (f"stepper_{t}", "angle", "deg", a)
+           for t, a in zip(TOWERS, (210.0, 330.0, 90.0), strict=True)},
+        **{f"arm_{t}": (f"stepper_{t}", "arm_length", "mm", None if t == "a" else "arm_a")
+           for t in TOWERS},
+        **{f"endstop_{t}": (f"stepper_{t}", "position_endstop", "mm",
+                            None if t == "a" else "endstop_a") for t in TOWERS},
+    },
+    "joints": {f"travel_{t}": f"stepper_{t}" for t in TOWERS},
+    "extra": {
+        "print_radius": ("printer", "print_radius", "mm", "radius"),
+        "minimum_z": ("printer", "minimum_z_position", "mm", 0.0),
+    },
+    "measurements": {
+        "section": "delta_calibrate",
+        "height": ("height{i}", "height{i}_pos", "z"),
+        "distance": ("distance{i}", "distance{i}_pos1", "distance{i}_pos2"),
+    },
+    "robot": {
+        "working": (1, 1, 1),
+        "assembly": -1,
+        "joint_limits": {f"travel_{t}": (0.0, "arm_a+endstop_a") for t in TOWERS},
+        "workspace": {"x": ("-print_radius", "print_radius"),
+                      "y": ("-print_radius", "print_radius"),
+                      "z": ("minimum_z", "endstop_a")},
+        "round": (("x", "y"), "print_radius"),
+    },
+}
+
 MECHANISM = Mechanism(
     name="delta",
     title="Linear delta (three towers, Klipper's parametrisation)",
@@ -158,4 +199,5 @@ MECHANISM = Mechanism(
         "y and z. The radius and the arm lengths are the most correlated (a nozzle that "
         "stays near one height sees them mostly through sqrt(L_i² − r²)).",
     ),
+    firmware={"klipper": KLIPPER},
 )

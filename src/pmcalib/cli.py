@@ -476,6 +476,8 @@ def _partial_rank_error(exc, robot: Robot, obs, start):
     combos = exc.combinations or ([exc.combination] if exc.combination else [])
     if not combos:
         return exc
+    order = robot.mechanism.params
+    combos = [dict(sorted(c.items(), key=lambda t: order.index(t[0]))) for c in combos]
     what = "; ".join(_terms(c) for c in combos[:4]) + (" …" if len(combos) > 4 else "")
     firsts = list(dict.fromkeys(next(iter(c)) for c in combos))
     helps: list[str] = []

@@ -139,6 +139,10 @@ ENTRIES: tuple[Entry, ...] = (
               "the base-frame axes of the drawing points' coordinates: ('x', 'y') for a "
               "planar mechanism, ('x', 'y', 'z') for a spatial one", optional=True,
               group="drawing"),
+    _constant("FIRMWARE", "firmware", "dict[str, dict]", "firmware → mapping",
+              "how firmware configurations name the parameters and joints, and in which "
+              "units (pmcalib.firmware reads it: `pmcalib klipper import|export`)",
+              optional=True, group="firmware"),
     _function("constraints", _PQX, "(N, m)", "loop-closure residuals f at N poses"),
     _function("jacobian_params", _PQX, "(N, m, P)",
               "jacobian of f wrt the parameters, ∂f_i/∂p_j (zero outside PARAMS_SPARSITY)"),
@@ -280,6 +284,21 @@ def _check_value(e: Entry, v: Any, m: Any) -> str | None:
                 isinstance(link, tuple) and len(link) == 3 and link[0] in points
                 and link[1] in points and link[2] in LINK_STYLES for link in v)):
             return "not (from, to, style) triples of DRAWING_POINTS and " + "/".join(LINK_STYLES)
+        return None
+    if e.name == "FIRMWARE":
+        params = set(_names_of(m, "PARAMS"))
+        joints = set(_names_of(m, "JOINTS"))
+        if not (isinstance(v, dict) and all(isinstance(f, dict) for f in v.values())):
+            return "not a dict of firmware mappings"
+        for firmware, mapping in v.items():
+            mapped = mapping.get("parameters")
+            if not (isinstance(mapped, dict) and set(mapped) <= params and all(
+                    isinstance(t, tuple) and len(t) == 4 for t in mapped.values())):
+                return (f"{firmware}: 'parameters' is not PARAMS names → (section, key, unit, "
+                        "default)")
+            if not (isinstance(mapping.get("joints"), dict)
+                    and set(mapping["joints"]) == joints):
+                return f"{firmware}: 'joints' does not name every joint"
         return None
     if e.kind == "function":
         return None if callable(v) else "not callable"

@@ -62,6 +62,7 @@ class Mechanism:
     drawing_point_names: tuple[str, ...] | None
     drawing_links: tuple[tuple[str, str, str], ...] | None
     drawing_axes: tuple[str, ...] | None
+    firmware: dict | None
     constraints: Kernel
     jacobian_params: Kernel
     jacobian_pose: Kernel

@@ -252,7 +252,7 @@ class PartialResiduals:
 
     def _unknown_jacobian(self, d: Array, jx: Array, unknown: list[int]) -> Array:
         ju = jx[:, :, unknown]
-        if self.obs.plane:
+        if self.obs.plane and unknown:
             p1, p2, h = self.axes
             s = {p1: d[self.base + 1], p2: d[self.base + 2]}
             ju = ju + np.stack([jx[:, :, h] * s.get(i, 0.0) for i in unknown], axis=2)

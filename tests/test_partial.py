@@ -1,0 +1,219 @@
+"""Partial measurements (pmcalib.partial): some pose coordinates, distances, an unknown
+plane; what heights alone determine on a delta; a planar mechanism measured in x only."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pmcalib import io
+from pmcalib.calibration import calibrate_partial
+from pmcalib.cli import main
+from pmcalib.errors import RankDeficientError
+from pmcalib.observations import extended_robot, start_poses, weak_parameters
+from pmcalib.options import Estimator
+from pmcalib.partial import PLANE_PARAMS, Distances, Observations
+from pmcalib.robot import load_robot
+
+DELTA = load_robot("delta")
+MECH = DELTA.mechanism
+P = MECH.params
+
+
+def _bed(n: int, seed: int, radius: float = 120.0, z: float = 0.0):
+    """``n`` nozzle positions on the bed within ``radius``, and their joints on the true
+    delta."""
+    rng = np.random.default_rng(seed)
+    r, t = radius * np.sqrt(rng.uniform(0, 1, n)), rng.uniform(0, 2 * np.pi, n)
+    x = np.column_stack([r * np.cos(t), r * np.sin(t), np.full(n, z)])
+    q = MECH.inverse_kinematics(DELTA.true, x, np.array(DELTA.working, float))
+    return q, x
+
+
+def _heights(q, x, sigma=0.0, seed=0):
+    xm = x.copy()
+    xm[:, :2] = np.nan
+    xm[:, 2] += np.random.default_rng(seed).normal(0, sigma, len(x)) if sigma else 0.0
+    return Observations(q, xm)
+
+
+def _fit(obs, initial, fix=(), formulation="weighted", robot=DELTA):
+    return calibrate_partial(robot, initial, obs, start_poses(robot, initial, obs),
+                             estimator=Estimator(formulation, fix=fix))
+
+
+@pytest.mark.parametrize("formulation", ["weighted", "implicit", "explicit"])
+def test_heights_recover_the_parameters_with_the_rotation_held(formulation):
+    """Noise-free probe heights (x, y unknown) and angle_c held at its true value: the
+    other nine come back to the true ones, in every formulation."""
+    q, x = _bed(40, 1)
+    start = DELTA.nominal.copy()
+    start[P.index("angle_c")] = DELTA.true[P.index("angle_c")]
+    res = _fit(_heights(q, x), start, ("angle_c",), formulation)
+    assert res.converged
+    assert np.allclose(res.values, DELTA.true, atol=1e-6), res.values - DELTA.true
+    assert res.identifiability.rows == 40  # one residual per row: 3 constraints, 2 unknowns
+
+
+def test_heights_alone_cannot_see_a_rotation():
+    q, x = _bed(40, 1)
+    with pytest.raises(RankDeficientError) as err:
+        _fit(_heights(q, x, 0.01), DELTA.nominal)
+    assert set(err.value.combination) == {"angle_a", "angle_b", "angle_c"}
+    assert np.allclose(np.abs(list(err.value.combination.values())), 1.0)
+
+
+def test_unknown_coordinates_widen_the_standard_errors():
+    """The Schur complement of the unknowns: dropping x, y from full measurements can
+    only lose information, and the full-measurement errors match calibrate()'s."""
+    from pmcalib.calibration import calibrate
+
+    q, x = _bed(60, 2)
+    x = x + np.random.default_rng(3).normal(0, 0.02, x.shape)
+    full = calibrate(DELTA, DELTA.nominal, q, x)
+    part = _fit(Observations(q, x), DELTA.nominal)
+    assert np.allclose(part.std_errors, full.std_errors, rtol=1e-3)
+    xm = x.copy()
+    xm[::2, :2] = np.nan  # half the rows: the height only
+    half = _fit(Observations(q, xm), DELTA.nominal)
+    assert np.all(half.std_errors >= full.std_errors * (1 - 1e-9))
+
+
+def test_arms_from_heights_are_weak_and_distances_pin_them():
+    """With angle_c held, heights give the arms only weakly (correlated with the radius);
+    distances between poses bring their standard errors down."""
+    sigma = 0.02
+    q, x = _bed(60, 4)
+    start = DELTA.nominal.copy()
+    obs = _heights(q, x, sigma, 5)
+    res = _fit(obs, start, ("angle_c",))
+    arms = [P.index(f"arm_{t}") for t in "abc"]
+    weak = {w["name"]: w for w in weak_parameters(DELTA, res, obs)}
+    assert {"arm_a", "arm_b", "arm_c"} <= set(weak)
+    assert "weakly determined" in weak["arm_a"]["text"] and "--fix" in weak["arm_a"]["text"]
+    before = res.std_errors[arms]
+    # 30 distances between poses at two heights (a printed object measured with calipers)
+    qa, xa = _bed(30, 6, z=5.0)
+    qb, xb = _bed(30, 7, z=60.0)
+    dist = np.linalg.norm(xa - xb, axis=1) + np.random.default_rng(8).normal(0, sigma, 30)
+    both = Observations(obs.q, obs.x, Distances(qa, qb, dist, np.full(30, np.nan),
+                                                np.arange(30)))
+    after = _fit(both, start, ("angle_c",)).std_errors[arms]
+    assert np.all(after < before / 3), (before, after)
+
+
+def test_a_plane_of_unknown_tilt_is_estimated_like_a_parameter():
+    """x, y measured, z as the height above a tilted bed: the plane's height and slopes
+    come back (the endstops held: they would move the plane up and down with them)."""
+    plane = np.array([0.4, 0.002, -0.0015])
+    q0, x0 = _bed(40, 9)
+    x = x0.copy()
+    x[:, 2] = plane[0] + plane[1] * x[:, 0] + plane[2] * x[:, 1]
+    q = MECH.inverse_kinematics(DELTA.true, x, np.array(DELTA.working, float))
+    xm = x0.copy()  # heights above the plane: 0
+    robot = extended_robot(DELTA, plane=True)
+    assert robot.mechanism.params[-3:] == PLANE_PARAMS
+    start = np.concatenate([DELTA.true, np.zeros(3)])
+    fix = tuple(f"endstop_{t}" for t in "abc")
+    res = _fit(Observations(q, xm, plane=True), start, fix, robot=robot)
+    assert res.converged
+    assert np.allclose(res.values[-3:], plane, atol=1e-8)
+    assert np.allclose(res.values[:-3], DELTA.true, atol=1e-6)
+
+
+def test_a_planar_mechanism_measured_in_x_only():
+    """prrr with x measured and y not: a shift of the whole robot in y is invisible and
+    named; with P1y held the others come back."""
+    from pmcalib.selection import select_uniform
+    from pmcalib.simulation import simulate
+
+    robot = load_robot("prrr")
+    names = robot.mechanism.params
+    sel = select_uniform(robot, budget=80)
+    meas = simulate(robot, sel.joints, noise_std=0.0)
+    xm = meas.poses.copy()
+    xm[:, 1] = np.nan
+    obs = Observations(meas.joints, xm)
+    with pytest.raises(RankDeficientError) as err:
+        _fit(obs, robot.nominal, robot=robot)
+    assert set(err.value.combination) == {"P1y", "P2y"}
+    start = robot.nominal.copy()
+    start[names.index("P1y")] = robot.true[names.index("P1y")]
+    res = _fit(obs, start, ("P1y",), robot=robot)
+    assert res.converged and np.allclose(res.values, robot.true, atol=1e-6)
+
+
+# --- the command line -----------------------------------------------------------------
+
+
+def _csv(path, header, rows):
+    path.write_text(io.format_csv(header, rows).replace("nan", ""))
+    return path
+
+
+def test_calibrate_heights_on_the_command_line(tmp_path, capsys):
+    q, x = _bed(40, 11)
+    z = x[:, 2] + np.random.default_rng(12).normal(0, 0.02, len(x))
+    meas = _csv(tmp_path / "heights.csv", ["travel_a", "travel_b", "travel_c", "z"],
+                np.column_stack([q, z]))
+    out = tmp_path / "result.json"
+    args = ["calibrate", "--robot", "delta", "--measurements", str(meas), "--out", str(out)]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "1·angle_a + 1·angle_b + 1·angle_c" in err and "measure x, y" in err
+    assert "--distances" not in err  # distances cannot see a rotation
+    assert not out.exists()
+    assert main([*args, "--fix", "angle_c"]) == 0
+    cap = capsys.readouterr()
+    assert "weakly determined" in cap.out and "arm_a ±" in cap.out
+    assert "radius–arm_a" in cap.out
+    doc = json.loads(out.read_text())
+    assert doc["measured"]["coordinates"] == {"x": 0, "y": 0, "z": 40}
+    assert {"arm_a", "arm_b", "arm_c"} <= {w["name"] for w in doc["weakly_determined"]}
+
+
+def test_empty_cells_and_useless_rows(tmp_path, capsys):
+    q, x = _bed(20, 13)
+    rows = np.column_stack([q, x])
+    rows[::2, 3:5] = np.nan  # heights only on every other row
+    meas = _csv(tmp_path / "m.csv", ["travel_a", "travel_b", "travel_c", "x", "y", "z"], rows)
+    out = tmp_path / "r.json"
+    assert main(["calibrate", "--robot", "delta", "--measurements", str(meas), "--out",
+                 str(out)]) == 0
+    assert json.loads(out.read_text())["measured"]["coordinates"]["x"] == 10
+    rows[3, 3:] = np.nan  # line 5: joints only
+    meas = _csv(tmp_path / "m.csv", ["travel_a", "travel_b", "travel_c", "x", "y", "z"], rows)
+    out.unlink()
+    assert main(["calibrate", "--robot", "delta", "--measurements", str(meas), "--out",
+                 str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "m.csv: line(s) 5:" in err and not out.exists()
+
+
+def test_distances_file_on_the_command_line(tmp_path, capsys):
+    q, x = _bed(30, 14)
+    meas = _csv(tmp_path / "h.csv", ["travel_a", "travel_b", "travel_c", "z"],
+                np.column_stack([q, x[:, 2]]))
+    qa, xa = _bed(12, 15, z=2.0)
+    qb, xb = _bed(12, 16, z=40.0)
+    header = [f"travel_{t}_1" for t in "abc"] + [f"travel_{t}_2" for t in "abc"] + \
+        ["distance", "sigma"]
+    sig = np.full(12, np.nan)
+    sig[0] = 0.05
+    dist = _csv(tmp_path / "d.csv", header,
+                np.column_stack([qa, qb, np.linalg.norm(xa - xb, axis=1), sig]))
+    out = tmp_path / "r.json"
+    assert main(["calibrate", "--robot", "delta", "--measurements", str(meas), "--distances",
+                 str(dist), "--fix", "angle_c", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["measured"]["distances"] == 12 and doc["measured"]["residuals"] == 42
+    bad = tmp_path / "bad.csv"
+    bad.write_text(dist.read_text().replace(",0.05", ",-1", 1))
+    out.unlink()
+    assert main(["calibrate", "--robot", "delta", "--measurements", str(meas), "--distances",
+                 str(bad), "--out", str(out)]) == 2
+    assert "column sigma: must be positive" in capsys.readouterr().err
+    assert math.isfinite(doc["std_errors"]["arm_a"])
