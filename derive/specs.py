@@ -10,7 +10,28 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from derive.codegen import Body
+from .codegen import Body
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where a generated file comes from and how to make it again: its banner.
+
+    ``source`` is the mechanism file as the banner names it and ``link`` the same as a
+    path relative to the generated file; ``built_in`` is True for the mechanisms of
+    pmcalib.derive.mechanisms, which ``make generate`` writes into generated/.
+    """
+
+    generator: str
+    source: str
+    link: str
+    remake: str
+    built_in: bool
+
+    @classmethod
+    def of_built_in(cls, name: str) -> Provenance:
+        return cls("derive/generate.py", f"derive/mechanisms/{name}.py",
+                   f"../derive/mechanisms/{name}.py", "make generate", True)
 
 
 @dataclass(frozen=True)
@@ -53,6 +74,7 @@ class ModuleSpec:
     imports: tuple[str, ...]  # names imported from numpy
     constants: tuple[Constant, ...]
     functions: tuple[Function, ...]
+    provenance: Provenance
 
 
 @dataclass(frozen=True)
@@ -85,6 +107,7 @@ class DocumentSpec:
 
     mech: Any  # derive.model.Mechanism: names, LaTeX, units, descriptions
     input_hash: str
+    provenance: Provenance
     figure: str | None
     points: list[dict]
     lessons: list[dict]
@@ -109,3 +132,5 @@ class Spec:
 
     module: ModuleSpec
     document: DocumentSpec
+    header: Any  # derive.exported.KinematicsSpec: the C header
+    twin: Any  # derive.exported.KinematicsSpec: its NumPy twin (<name>_kinematics.py)

@@ -10,10 +10,9 @@ import sys
 import pytest
 import sympy as sp
 from conftest import HASH_SEED, ROOT
-
-from derive import verification
-from derive.generate import STALE, compare, discover, render, render_code
-from derive.model import ClosedForm, Constraint, GenerationError
+from pmcalib.derive import verification
+from pmcalib.derive.generate import STALE, compare, discover, render, render_code
+from pmcalib.derive.model import ClosedForm, Constraint, GenerationError
 
 
 def test_committed_generated_folder_is_up_to_date(regenerated):
@@ -90,11 +89,25 @@ def test_symbolic_check_proves_true_and_rejects_false_identities():
     assert not verification._is_zero_symbolically(sp.sqrt(x**2) - x)
 
 
+def test_what_a_document_says_was_proved_never_depends_on_the_clock():
+    """A closed form is proved symbolically, left by its prove=False, or refused when
+    its proof runs past the limit: never silently demoted to the numeric check."""
+    mechs = {m.name: m for m in discover()}
+    prrr, delta = mechs["prrr"], mechs["delta"]
+    shown, left = verification.verify_symbolically(prrr, prrr.inverse_kinematics)
+    assert len(shown) == 4 and not left
+    assert delta.forward_kinematics.prove is False
+    shown, left = verification.verify_symbolically(delta, delta.forward_kinematics)
+    assert not shown and len(left) == 6  # not attempted: instant, the same every time
+    with pytest.raises(GenerationError, match="took over .* prove=False"):
+        verification.verify_symbolically(prrr, prrr.inverse_kinematics, seconds=1e-4)
+
+
 def test_a_declared_quantity_is_a_symbol_that_keeps_its_declaration():
     import pickle
 
-    from derive.mechanisms import prrr
-    from derive.model import quantity
+    from pmcalib.derive.mechanisms import prrr
+    from pmcalib.derive.model import quantity
 
     assert isinstance(prrr.l21, sp.Symbol) and prrr.l21.is_real
     assert (prrr.l21**2).free_symbols == {prrr.l21}

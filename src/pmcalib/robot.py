@@ -16,6 +16,7 @@ import ast
 import json
 import math
 import operator
+import os
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -26,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pmcalib.errors import CalibrationError, InputError
-from pmcalib.mechanisms import Mechanism, available, mechanism
+from pmcalib.mechanisms import Mechanism, available, is_path, mechanism
 from pmcalib.values import MAX_ROBOT_BYTES, file_float, number, shown
 
 if TYPE_CHECKING:
@@ -269,11 +270,7 @@ def parse_robot(text: str, source: str) -> Robot:
                              f"{', '.join(sorted(known))}")
     if "mechanism" not in data:
         raise InputError(f"{source}: missing 'mechanism' (one of {', '.join(available())})")
-    name = data["mechanism"]
-    if not isinstance(name, str) or name not in available():
-        raise InputError(f"{source}: unknown mechanism {shown(name)}; available: "
-                         f"{', '.join(available())}")
-    mech = mechanism(name)
+    mech = robot_mechanism(data["mechanism"], source)
     degrees: set[str] = set()
 
     def quantity(value: Any, n: str, where: str) -> float:
@@ -415,7 +412,7 @@ def parse_robot(text: str, source: str) -> Robot:
                                      f"{key!r}, which mechanism {mech.name} does not have")
                 joint_noise[mech.joints.index(key)] = parse_number(
                     v, f"{source}: [measurement] joint_noise_std {key}", nonnegative=True)
-    label = data.get("name", Path(source).stem if not source.startswith("<") else name)
+    label = data.get("name", Path(source).stem if not source.startswith("<") else mech.name)
     if not isinstance(label, str) or not label.isprintable() or len(label) > 200:
         raise InputError(f"{source}: name must be one line of text (at most 200 printable "
                          f"characters), got {shown(label)}")
@@ -449,6 +446,23 @@ def _round(value: Any, mech: Mechanism, workspace: npt.NDArray[np.float64], wher
     return tuple(mech.pose.index(n) for n in names), reach
 
 
+def robot_mechanism(name: Any, source: str) -> Mechanism:
+    """A robot file's ``mechanism``: a built-in mechanism's name, or the path of a
+    generated module (``pmcalib derive``'s NAME.py), relative to the robot file."""
+    if isinstance(name, str) and is_path(name):
+        base = Path(source).parent if not source.startswith("<") else Path()
+        path = Path(name) if Path(name).is_absolute() else base / name
+        try:
+            return mechanism(path)
+        except InputError as exc:
+            raise InputError(f"{source}: mechanism = {shown(name)}: {exc}") from None
+    if not isinstance(name, str) or name not in available():
+        raise InputError(f"{source}: unknown mechanism {shown(name)}; available: "
+                         f"{', '.join(available())}, or the path of a module `pmcalib derive` "
+                         "wrote (generated/NAME.py, relative to the robot file)")
+    return mechanism(name)
+
+
 # --- Writing a calibrated robot ---------------------------------------------------
 
 
@@ -464,11 +478,13 @@ def _toml_value(value: Any) -> str:
     raise InputError(f"cannot write {value!r} to a robot file")
 
 
-def calibrated_robot_toml(robot: Robot, result: CalibrationResult) -> str:
+def calibrated_robot_toml(robot: Robot, result: CalibrationResult,
+                          folder: str | Path | None = None) -> str:
     """A robot file whose ``[nominal]`` values are the calibrated ones.
 
     Every other section of the robot's file is kept as it was; a comment
-    block records where the values came from and their standard errors.
+    block records where the values came from and their standard errors.  A
+    mechanism named by path is named relative to ``folder`` (where the file goes).
     """
     mech = result.mechanism
     if robot.mechanism.name != mech.name:
@@ -479,6 +495,9 @@ def calibrated_robot_toml(robot: Robot, result: CalibrationResult) -> str:
              f"{result.formulation} formulation, {result.loss} loss"
              + (f", fixed {', '.join(result.fixed)}" if result.fixed else "") + ".",
              "# [nominal] holds the calibrated values (standard errors in the comments)."]
+    if mech.file is not None:  # the generated module, from where the new file goes
+        data["mechanism"] = Path(os.path.relpath(mech.file, Path(folder or ".").resolve())
+                                 ).as_posix()
     for key, value in data.items():
         if not isinstance(value, dict) and key != "nominal":
             lines.append(f"{key} = {_toml_value(value)}")
@@ -521,4 +540,5 @@ def write_robot(robot: Robot, result: CalibrationResult, path: str | Path) -> Pa
         raise CalibrationError(f"{out}: will not write a robot file from a calibration that is "
                                f"not believed ({result.status}: {result.message})")
     inputs = {"--robot": None if robot.source.startswith("<") else robot.source}
-    return write_file(out, calibrated_robot_toml(robot, result), "--write-robot", inputs)
+    return write_file(out, calibrated_robot_toml(robot, result, out.parent), "--write-robot",
+                      inputs)
