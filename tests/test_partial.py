@@ -217,3 +217,33 @@ def test_distances_file_on_the_command_line(tmp_path, capsys):
                  str(bad), "--out", str(out)]) == 2
     assert "column sigma: must be positive" in capsys.readouterr().err
     assert math.isfinite(doc["std_errors"]["arm_a"])
+
+
+def test_d_optimal_probing_beside_the_usual_pattern(tmp_path, capsys):
+    """Heights only, on the bed (z = 0) within 120 mm: the d-optimal 7 points carry at
+    least the information (det) of the usual 7-point pattern, and both predictions of
+    the worst height error over the bed are printed."""
+    from pmcalib import probing
+    from pmcalib.options import fixed_mask
+
+    fix = "arm_a,arm_b,arm_c,angle_c"
+    out = tmp_path / "probe.csv"
+    args = ["select", "--robot", "delta", "--strategy", "d-optimal", "--measure", "z",
+            "--at", "z=0", "--within", "120", "--fix", fix, "--budget", "7", "--out", str(out)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "d-optimal" in text and "centre + 6 at 120" in text
+    table = io.read_table(out, MECH.joints + MECH.pose)
+    x = table.stack(MECH.pose)
+    assert len(x) == 7 and np.all(x[:, 2] == 0) and np.all(np.hypot(x[:, 0], x[:, 1]) <= 120)
+    free = ~fixed_mask(MECH, fix)
+
+    def logdet(q, x):
+        b = probing.information(DELTA, DELTA.nominal, q, x, ["z"], free, 0.05)
+        return np.linalg.slogdet(np.einsum("nkp,nkq->pq", b, b))[1]
+
+    pq, px = probing.pattern(DELTA, {"z": 0.0}, 120.0, 0.05)
+    assert logdet(table.stack(MECH.joints), x) >= logdet(pq, px)
+    assert main([*args[:-4], "--fix", "angle_c", "--budget", "7", "--out",
+                 str(tmp_path / "b.csv")]) == 2
+    assert "7 residuals for 9 free parameters" in capsys.readouterr().err

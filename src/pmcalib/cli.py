@@ -171,6 +171,12 @@ def cmd_select(args: argparse.Namespace) -> int:
     from pmcalib.experiment import points_csv, uniform_description
 
     robot = load_robot(args.robot)
+    if args.measure is not None:
+        return _select_partial(robot, args)
+    for option in ("at", "within", "fix"):
+        if getattr(args, option) is not None:
+            raise InputError(f"--{option.replace('_', '-')} is for a design of partial "
+                             "measurements: give --measure NAMES too")
     _check_budget(args.strategy, args.budget, args.step)
     tol = tolerance_option(robot, args.tolerance)
     with Outputs("select", {"--robot": args.robot}) as outputs:
@@ -190,6 +196,55 @@ def cmd_select(args: argparse.Namespace) -> int:
         return 0
     print(f"{len(sel)} calibration poses at grid step {sel.step:g} mm ({how}; "
           f"{sel.grid_size} grid poses) -> {args.out}")
+    return 0
+
+
+def _select_partial(robot: Robot, args: argparse.Namespace) -> int:
+    """select --strategy d-optimal --measure NAMES [--at NAME=V] [--within R] [--fix]:
+    where to measure when only some pose coordinates are measured (pmcalib.probing),
+    beside the usual pattern (the centre and six points at the probe radius)."""
+    from pmcalib import probing
+    from pmcalib.experiment import points_csv
+    from pmcalib.options import fixed_mask
+
+    mech = robot.mechanism
+    if args.strategy != "d-optimal":
+        raise InputError("--measure: the design of partial measurements is --strategy "
+                         "d-optimal")
+    measured = [n.strip() for n in args.measure.split(",") if n.strip()]
+    for n in measured:
+        if n not in mech.pose:
+            raise InputError(f"--measure: {mech.name} has no pose coordinate {shown(n)} "
+                             f"(pose: {', '.join(mech.pose)})")
+    at = io.named_values("--at", args.at, mech.pose, "pose coordinate", signed=True) \
+        if args.at else {}
+    free = ~fixed_mask(mech, args.fix)
+    if args.within is not None:
+        probing.round_centre(robot)
+    with Outputs("select", {"--robot": args.robot}) as outputs:
+        target = outputs.file(args.out, "--out")
+        best, usual, n_cand, n_targets = probing.design(
+            robot, args.budget, measured, at, args.within, free, args.margin)
+        where = ", ".join(f"{k} = {v:g}" for k, v in at.items())
+        how = (f"{args.budget} d-optimal poses measuring {', '.join(measured)}"
+               + (f" at {where}" if where else "")
+               + (f" within {args.within:g} of the centre" if args.within else "")
+               + f", from {n_cand} usable candidates"
+               + (f"; fixed: {args.fix}" if args.fix else ""))
+        target.set(points_csv(robot, best.joints, best.poses, how, "d-optimal"))
+        outputs.commit()
+    sigma = robot.noise_std if robot.noise_std > 0 else 1.0
+    unit = report.position_unit(robot)
+    print(f"{how} -> {args.out}")
+    print(f"\npredicted error of {', '.join(measured)} over {n_targets} usable poses"
+          + (f" at {where}" if where else "") + f" (σ = {sigma:g} {unit} per measurement):")
+    rows = [["d-optimal", str(len(best.joints)), f"{best.worst:.4g}", f"{best.rms:.4g}"]]
+    pattern = f"centre + {probing.PATTERN_POINTS} at {args.within:g}"
+    if isinstance(usual, probing.ProbeDesign):
+        rows.append([pattern, str(len(usual.joints)), f"{usual.worst:.4g}", f"{usual.rms:.4g}"])
+    print(report.text_table(["design", "poses", f"worst ({unit})", f"RMS ({unit})"], rows))
+    if isinstance(usual, str):
+        print(f"the usual pattern ({pattern}) cannot determine these parameters: {usual}")
     return 0
 
 
@@ -785,6 +840,17 @@ def build_parser() -> argparse.ArgumentParser:
                      help="whose Jacobian the d-optimal design uses")
     sel.add_argument("--replicates", action="store_true",
                      help="d-optimal, g-optimal: a pose may be chosen more than once")
+    sel.add_argument("--measure", metavar="NAME[,NAME]",
+                     help="d-optimal for partial measurements: the pose coordinates measured "
+                          "at each pose (e.g. z for a bed probe); compares with the usual "
+                          "pattern when --within is given")
+    sel.add_argument("--at", metavar="NAME=VALUE[,NAME=VALUE]",
+                     help="with --measure: hold these pose coordinates (e.g. z=0, the bed)")
+    sel.add_argument("--within", type=_positive_float, metavar="R",
+                     help="with --measure: candidates within R of the workspace's round "
+                          "centre; the usual pattern (centre and six points at R) beside")
+    sel.add_argument("--fix", metavar="NAME[,NAME]",
+                     help="with --measure: parameters held (not designed for)")
     sel.set_defaults(func=cmd_select)
 
     sim = sub.add_parser("simulate", help="measure points on a virtual robot",

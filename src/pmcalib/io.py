@@ -251,7 +251,7 @@ class OutputFolder:
 
 
 def named_values(option: str, text: str, names: tuple[str, ...], kind: str,
-                 ) -> dict[str, float]:
+                 signed: bool = False) -> dict[str, float]:
     """{name: value} from ``NAME=STD[,NAME=STD]``, each name one of ``names`` (once),
     each value a non-negative number (pmcalib.values); the error names the option
     and the bad part."""
@@ -265,5 +265,5 @@ def named_values(option: str, text: str, names: tuple[str, ...], kind: str,
                              f"{', '.join(names)})")
         if name in values:
             raise InputError(f"{option}: {name} is given twice")
-        values[name] = parse_decimal(value, f"{option} {name}", nonnegative=True)
+        values[name] = parse_decimal(value, f"{option} {name}", nonnegative=not signed)
     return values
