@@ -31,6 +31,12 @@ in the test suite.
    export --lang c`, cc -std=c99 -O2, its _batch functions through ctypes) and of the
    exported NumPy module against the generated NumPy module, 10⁵ poses, poses per
    second and the ratio in one run.
+8. The delta's basic calibration from probe heights (radius, angle_a, angle_b, the
+   endstops), from a start 1 mm and 0.5° off: a coordinate descent as Klipper
+   documents it (benchmarks/coordinate_descent.py) beside pmcalib's partial
+   measurements (z only), on Klipper's DELTA_CALIBRATE fixture and on a simulated
+   printer with 0.02 mm of probe noise (7 and 37 heights): iterations, time, the RMS
+   height at the probes and over the bed against the truth, each parameter's error.
 
     python benchmarks/run.py            # everything (a few minutes)
     python benchmarks/run.py --quick    # fewer repeats, N up to 10⁵
@@ -601,6 +607,105 @@ def bench_export(repeats: int, n: int = 100_000) -> None:
                    f"({n / c / 1e6:.1f} M/s against {n / base / 1e6:.1f} M/s)")
 
 
+# --- 8. the delta's calibration from probe heights beside Klipper's coordinate descent ------
+
+
+def bench_firmware(repeats: int) -> None:
+    """Klipper's DELTA_CALIBRATE fixture and a simulated printer with probe noise: the
+    basic calibration (radius, angle_a, angle_b, the endstops) by a coordinate descent
+    as Klipper documents it (benchmarks/coordinate_descent.py) and by pmcalib, from the
+    same start 1 mm and 0.5° off: iterations, time, the RMS height error at the probed
+    points (and over the bed against the truth, simulated), each parameter's error."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from coordinate_descent import coordinate_descent, height_error
+
+    from pmcalib import firmware, observations, probing
+    from pmcalib.calibration import calibrate_partial
+    from pmcalib.options import Estimator
+    from pmcalib.robot import load_robot
+
+    fix = ("arm_a", "arm_b", "arm_c", "angle_c")
+    with tempfile.TemporaryDirectory() as tmp:
+        _, files, _ = firmware.import_config(ROOT / "tests" / "data"
+                                             / "klipper_delta_calibrate.cfg")
+        for name, text in files.items():
+            (Path(tmp) / name).write_text(text)
+        fixture = load_robot(Path(tmp) / "robot.toml")
+        table = observations.read_table(fixture, str(Path(tmp) / "measurements.csv"))
+    mech = fixture.mechanism
+    names = mech.params
+    free = [i for i, n in enumerate(names) if n not in fix]
+    angles = {i for i in free if names[i] in mech.angles}
+    off = {"radius": 1.0, "angle_a": math.radians(0.5), "angle_b": -math.radians(0.5),
+           "endstop_a": 1.0, "endstop_b": -1.0, "endstop_c": 1.0}
+    cases = []
+    q = table.stack(mech.joints)
+    cases.append(("Klipper fixture, 7 heights", fixture, fixture.nominal.copy(), q,
+                  table.columns["z"], None))
+    # a simulated printer: the built-in delta's towers, radius and endstops off as a real
+    # one's are, its arms and angle_c as believed (the basic calibration's model holds);
+    # probe noise 0.02 mm at the usual seven points (radius 120) and at 37 quasi-random ones
+    sim = load_robot("delta")
+    truth = sim.true.copy()
+    for n in fix:
+        truth[names.index(n)] = sim.nominal[names.index(n)]
+    rng = np.random.default_rng(0)
+    pq, px = probing.pattern(sim, {"z": 0.0}, 120.0, 0.05)
+    cq, cx = probing.pool(sim, {"z": 0.0}, 120.0, 0.05, 400)
+    for label, x in (("simulated, 7 heights σ 0.02", px),
+                     ("simulated, 37 heights σ 0.02", cx[:37])):
+        qq = mech.inverse_kinematics(truth, x, np.array(sim.working, float))
+        cases.append((label, sim, truth, qq, rng.normal(0.0, 0.02, len(x)), truth))
+    bed = probing.pool(sim, {"z": 0.0}, None, 0.05, 2000)[1]
+    for label, robot, reference, qq, heights, true in cases:
+        start = reference.copy()
+        for n, v in off.items():
+            start[names.index(n)] += v
+        base = start.copy()
+        err_fn = height_error(mech, base, free, angles, qq, heights, robot.assembly_arg)
+        v0 = [math.degrees(start[i]) if i in angles else start[i] for i in free]
+        out = {}
+
+        def cd():
+            out["cd"] = coordinate_descent(err_fn, v0)
+
+        obs = observations.Observations(qq, np.column_stack(
+            [np.full(len(qq), np.nan), np.full(len(qq), np.nan), heights]))
+        starts = observations.start_poses(robot, start, obs)
+
+        def pm():
+            out["pm"] = calibrate_partial(robot, start, obs, starts,
+                                          estimator=Estimator(fix=fix))
+
+        stats = compare({"cd": cd, "pm": pm}, repeats, {"cd": 1, "pm": 1})
+        v, best, passes, evals = out["cd"]
+        d_cd = base.copy()
+        d_cd[free] = [math.radians(a) if i in angles else a for a, i in zip(v, free)]
+        res = out["pm"]
+        rows_ = []
+        for how, d, iters in (("coordinate descent (Klipper's algorithm)", d_cd,
+                               f"{passes} passes, {evals} evaluations"),
+                              ("pmcalib (weighted, partial: z only)", res.values,
+                               f"{res.iterations} Gauss-Newton iterations")):
+            z = mech.forward_kinematics(d, qq, robot.assembly_arg)[:, 2]
+            fit = math.sqrt(float(np.mean((z - heights) ** 2)))
+            note = f"{iters}; RMS height at the probes {fit * 1e3:.2f} µm"
+            ref = reference if true is None else true
+            if true is not None:  # the calibrated printer over the bed, against the truth
+                qb = mech.inverse_kinematics(d, bed, np.array(robot.working, float))
+                zb = mech.forward_kinematics(true, qb, robot.assembly_arg)[:, 2]
+                note += f", over the bed {math.sqrt(float(np.nanmean(zb ** 2))) * 1e3:.1f} µm"
+            errors = ", ".join(
+                f"{names[i]} {math.degrees(d[i] - ref[i]) if i in angles else d[i] - ref[i]:+.2g}"
+                + ("°" if i in angles else "") for i in free)
+            rows_.append((how, note + "; error vs " + ("the fixture" if true is None else
+                                                        "the truth") + f": {errors}"))
+        base_t = stats["cd"][1]
+        row(f"8. {label}", rows_[0][0], str(len(qq)), stats["cd"], "1.00", rows_[0][1])
+        row(f"8. {label}", rows_[1][0], str(len(qq)), stats["pm"],
+            f"{stats['pm'][1] / base_t:.3f}", rows_[1][1])
+
+
 def print_table() -> None:
     head = ("benchmark", "implementation", "N", "min", "median", "ratio (median)", "notes")
     print()
@@ -621,7 +726,7 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="fewer repeats, N ≤ 1e5")
     parser.add_argument("--strict", action="store_true", help="exit 1 if a target is missed")
     parser.add_argument("--only", type=int, nargs="+", metavar="K",
-                        help="run only these benchmarks (1-7)")
+                        help="run only these benchmarks (1-8)")
     parser.add_argument("--child-scale", nargs="+", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child_scale:
@@ -631,7 +736,7 @@ def main() -> int:
     repeats = 5 if args.quick else 15
     print(f"pmcalib benchmarks: Python {sys.version.split()[0]}, NumPy {np.__version__}, "
           f"{os.cpu_count()} cores; {blas_core()}")
-    chosen = set(args.only or range(1, 8))
+    chosen = set(args.only or range(1, 9))
     runs = {1: lambda: bench_default(repeats),
             2: lambda: bench_evaluation(max(3, repeats // 3)),
             3: lambda: bench_scale([1_000, 10_000, 100_000]
@@ -639,7 +744,8 @@ def main() -> int:
             4: lambda: bench_startup(max(5, repeats // 2)),
             5: lambda: bench_select(max(3, repeats // 3)),
             6: lambda: bench_default(repeats, "hexapod", "6"),
-            7: lambda: bench_export(max(5, repeats // 2))}
+            7: lambda: bench_export(max(5, repeats // 2)),
+            8: lambda: bench_firmware(max(3, repeats // 5))}
     for k in sorted(chosen & set(runs)):
         runs[k]()
     print_table()
