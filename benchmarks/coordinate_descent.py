@@ -47,7 +47,7 @@ def height_error(mech, base, free, angles, q, heights, assembly):
     """The error function over the free parameters (angles in degrees, as Klipper's)."""
     def error(v):
         d = base.copy()
-        d[free] = [math.radians(a) if f in angles else a for a, f in zip(v, free)]
+        d[free] = [math.radians(a) if f in angles else a for a, f in zip(v, free, strict=True)]
         z = mech.forward_kinematics(d, q, assembly)[:, 2]
         r = z - heights
         return float(r @ r) if np.isfinite(r).all() else math.inf

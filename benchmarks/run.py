@@ -664,23 +664,23 @@ def bench_firmware(repeats: int) -> None:
         base = start.copy()
         err_fn = height_error(mech, base, free, angles, qq, heights, robot.assembly_arg)
         v0 = [math.degrees(start[i]) if i in angles else start[i] for i in free]
-        out = {}
-
-        def cd():
-            out["cd"] = coordinate_descent(err_fn, v0)
-
+        out: dict = {}
         obs = observations.Observations(qq, np.column_stack(
             [np.full(len(qq), np.nan), np.full(len(qq), np.nan), heights]))
         starts = observations.start_poses(robot, start, obs)
 
-        def pm():
+        def cd(out=out, err_fn=err_fn, v0=v0):
+            out["cd"] = coordinate_descent(err_fn, v0)
+
+        def pm(out=out, robot=robot, start=start, obs=obs, starts=starts):
             out["pm"] = calibrate_partial(robot, start, obs, starts,
                                           estimator=Estimator(fix=fix))
 
         stats = compare({"cd": cd, "pm": pm}, repeats, {"cd": 1, "pm": 1})
         v, best, passes, evals = out["cd"]
         d_cd = base.copy()
-        d_cd[free] = [math.radians(a) if i in angles else a for a, i in zip(v, free)]
+        d_cd[free] = [math.radians(a) if i in angles else a
+                      for a, i in zip(v, free, strict=True)]
         res = out["pm"]
         rows_ = []
         for how, d, iters in (("coordinate descent (Klipper's algorithm)", d_cd,
