@@ -211,7 +211,7 @@ def separating(robot: Robot, d: Array, obs: Observations, start: Array,
         return []
     with np.errstate(invalid="ignore", divide="ignore"):
         gp, _ = explicit_jacobians(mech, d[:base], obs.q, start)
-    gv = np.einsum("nip,p->ni", gp, v)
+    gv = np.einsum("nip,p->ni", gp[:, :, :base], v)
     gv = gv[np.isfinite(gv).all(axis=1)]
     if len(gv) == 0:
         return []

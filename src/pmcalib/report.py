@@ -44,8 +44,9 @@ def parameter_rows(robot: Robot, result: CalibrationResult,
         if std_errors is not None:
             row.append(fmt_spread(robot, name, std_errors.get(name, float("nan"))))
         if robot.true is not None:
+            error = robot.display_value(name, result.values[i] - robot.true[i])
             row += [fmt(robot, name, robot.true[i]),
-                    f"{robot.display_value(name, result.values[i] - robot.true[i]):+.2e}"]
+                    f"{error:+.2e}" if math.isfinite(error) else "—"]
         rows.append(row)
     return rows
 
