@@ -147,3 +147,20 @@ def test_defaults_as_klipper_has_them(tmp_path, capsys):
     for i, name in enumerate(robot.mechanism.params):
         assert _degrees(robot, name, robot.nominal[i]) == pytest.approx(expect[name])
     assert not (out / "measurements.csv").exists()
+
+
+def test_includes_are_followed(tmp_path, capsys):
+    text = FIXTURE.read_text()
+    head, saved = text.split("#*#", 1)
+    steppers, rest = head.split("[printer]", 1)
+    (tmp_path / "steppers.cfg").write_text(steppers)
+    cfg = tmp_path / "printer.cfg"
+    cfg.write_text("[include steppers.cfg]\n\n[printer]" + rest + "#*#" + saved)
+    out = tmp_path / "out"
+    assert main(["klipper", "import", str(cfg), "--out", str(out)]) == 0
+    capsys.readouterr()
+    robot = load_robot(out / "robot.toml")
+    assert robot.nominal[robot.mechanism.params.index("arm_b")] == pytest.approx(332.999811)
+    cfg.write_text("[include missing.cfg]\n" + text)
+    assert main(["klipper", "import", str(cfg), "--out", str(tmp_path / "o2")]) == 2
+    assert "[include missing.cfg]: file not found" in capsys.readouterr().err

@@ -247,3 +247,21 @@ def test_d_optimal_probing_beside_the_usual_pattern(tmp_path, capsys):
     assert main([*args[:-4], "--fix", "angle_c", "--budget", "7", "--out",
                  str(tmp_path / "b.csv")]) == 2
     assert "7 residuals for 9 free parameters" in capsys.readouterr().err
+
+
+def test_plane_on_the_command_line(tmp_path, capsys):
+    """--plane: the plane's three parameters in the table and in result.json."""
+    q, x = _bed(30, 17)
+    meas = _csv(tmp_path / "m.csv", ["travel_a", "travel_b", "travel_c", "x", "y", "z"],
+                np.column_stack([q, x]))
+    out = tmp_path / "r.json"
+    assert main(["calibrate", "--robot", "delta", "--measurements", str(meas), "--plane",
+                 "--fix", "plane_height", "--out", str(out)]) == 0
+    assert "plane_slope_x" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["mechanism"] == "delta" and doc["measured"]["plane"] is True
+    assert set(PLANE_PARAMS) <= set(doc["parameters"])
+    assert abs(doc["parameters"]["plane_slope_x"]) < 1e-9  # the bed is level: exact data
+    assert main(["calibrate", "--robot", "delta", "--measurements", str(meas), "--plane",
+                 "--out", str(tmp_path / "r2.json")]) == 1
+    assert "plane_height" in capsys.readouterr().err
