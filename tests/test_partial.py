@@ -265,3 +265,31 @@ def test_plane_on_the_command_line(tmp_path, capsys):
     assert main(["calibrate", "--robot", "delta", "--measurements", str(meas), "--plane",
                  "--out", str(tmp_path / "r2.json")]) == 1
     assert "plane_height" in capsys.readouterr().err
+
+
+def test_the_cramer_rao_bound_of_partial_rows():
+    """With every coordinate measured the bound is pmcalib.stats.cramer_rao's; leaving
+    x, y out of half the rows can only raise it; and the bound is what a fit's
+    covariance predicts at the truth."""
+    from pmcalib import stats
+    from pmcalib.options import Noise, fixed_mask, resolve_noise
+    from pmcalib.partial import cramer_rao
+
+    q, x = _bed(50, 21)
+    x[:, 2] = np.linspace(0, 80, len(x))  # heights spread: every parameter seen
+    q = MECH.inverse_kinematics(DELTA.true, x, np.array(DELTA.working, float))
+    noise = resolve_noise(MECH, Noise(pose_std=0.05))
+    full = cramer_rao(MECH, DELTA.true, Observations(q, x), x, noise)
+    assert np.allclose(full, stats.cramer_rao(MECH, DELTA.true, q, x, 0.05), rtol=1e-6,
+                       atol=1e-14)
+    xm = x.copy()
+    xm[::2, :2] = np.nan
+    half = cramer_rao(MECH, DELTA.true, Observations(q, xm), x, noise)
+    assert np.all(np.diag(half) >= np.diag(full) * (1 - 1e-9))
+    heights = cramer_rao(MECH, DELTA.true, _heights(q, x), x, noise,
+                         ~fixed_mask(MECH, "angle_c"))
+    start = DELTA.nominal.copy()
+    start[P.index("angle_c")] = DELTA.true[P.index("angle_c")]
+    res = calibrate_partial(DELTA, start, _heights(q, x), (x, None, None),
+                            estimator=Estimator(fix="angle_c"), noise=Noise(pose_std=0.05))
+    assert np.allclose(res.covariance, heights, rtol=1e-5, atol=1e-14)

@@ -445,3 +445,24 @@ def _put(r, jac, cov, rows, rr, jj, cc) -> None:
     r[rows, :k] = rr
     jac[rows, :k] = jj
     cov[rows, :k, :k] = cc
+
+
+def cramer_rao(mech: Mechanism, p: Array, obs: Observations, true_poses: Array,
+               noise: NoiseModel, free: npt.NDArray[np.bool_] | None = None) -> Array:
+    """(P, P) Cramér–Rao bound of the parameters from partial observations: the inverse
+    of Σ JᵢᵀCᵢ⁻¹Jᵢ of the projected rows at the true parameters ``p`` and the true poses
+    (the unknown coordinates at their true values), the weighted formulation's
+    information with the unknowns eliminated; rows and columns of fixed parameters 0."""
+    from pmcalib.residuals import whiten
+    from pmcalib.stats import symmetric_inverse
+
+    model = PartialResiduals(mech, "weighted", obs, noise, true_poses)
+    model.fill = np.array(true_poses, dtype=np.float64)
+    r, jac, cov = model.evaluate(np.asarray(p, dtype=np.float64), slice(None))
+    jw = whiten(cov, r, jac)[1]
+    keep = np.ones(len(p), bool) if free is None else np.asarray(free, bool)
+    g = jw[:, :, keep]
+    info = np.einsum("nkp,nkq->pq", g, g)
+    out = np.zeros((len(p), len(p)))
+    out[np.ix_(keep, keep)] = symmetric_inverse(info)
+    return out
