@@ -164,3 +164,20 @@ def test_includes_are_followed(tmp_path, capsys):
     cfg.write_text("[include missing.cfg]\n" + text)
     assert main(["klipper", "import", str(cfg), "--out", str(tmp_path / "o2")]) == 2
     assert "[include missing.cfg]: file not found" in capsys.readouterr().err
+
+
+def test_saved_distances_are_imported(tmp_path, capsys):
+    cfg = tmp_path / "printer.cfg"
+    cfg.write_text(FIXTURE.read_text() + "#*# distance0 = 74.995\n"
+                   "#*# distance0_pos1 = 3163266.999,3163266.999,2727853.999\n"
+                   "#*# distance0_pos2 = 2869315.999,3303154.999,2869315.999\n")
+    out = tmp_path / "out"
+    assert main(["klipper", "import", str(cfg), "--out", str(out)]) == 0
+    assert "1 saved distances" in capsys.readouterr().out
+    lines = [ln for ln in (out / "distances.csv").read_text().splitlines()
+             if not ln.startswith("#")]
+    assert lines[0] == ("travel_a_1,travel_b_1,travel_c_1,travel_a_2,travel_b_2,travel_c_2,"
+                        "distance")
+    row = [float(v) for v in lines[1].split(",")]
+    assert row == pytest.approx([316.3266999, 316.3266999, 272.7853999, 286.9315999,
+                                 330.3154999, 286.9315999, 74.995])

@@ -224,7 +224,8 @@ def _select_partial(robot: Robot, args: argparse.Namespace) -> int:
     with Outputs("select", {"--robot": args.robot}) as outputs:
         target = outputs.file(args.out, "--out")
         best, usual, n_cand, n_targets = probing.design(
-            robot, args.budget, measured, at, args.within, free, args.margin)
+            robot, args.budget, measured, at, args.within, free, args.margin,
+            not args.replicates)
         where = ", ".join(f"{k} = {v:g}" for k, v in at.items())
         how = (f"{args.budget} d-optimal poses measuring {', '.join(measured)}"
                + (f" at {where}" if where else "")

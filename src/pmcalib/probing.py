@@ -91,11 +91,15 @@ def information(robot: Robot, d: Array, q: Array, x: Array, measured: list[str],
 
 
 def d_optimal(blocks: Array, budget: int, names: tuple[str, ...],
-              start: list[int] | None = None) -> npt.NDArray[np.intp]:
-    """Indices of ``budget`` rows (repeats allowed) maximising log det Σ JᵢᵀJᵢ: greedy
-    from a small ridge (after the rows of ``start``, if given), then exchanges until
-    none improves; from both the greedy start and ``start``, the better."""
+              start: list[int] | None = None, distinct: bool = True) -> npt.NDArray[np.intp]:
+    """Indices of ``budget`` rows (each at most once if ``distinct``) maximising
+    log det Σ JᵢᵀJᵢ: greedy from a small ridge (after the rows of ``start``, if given),
+    then exchanges until none improves; from both the greedy start and ``start``, the
+    better."""
     n, _, p = blocks.shape
+    if distinct and budget > n:
+        raise InputError(f"--budget {budget}: only {n} candidate poses are usable; ask for "
+                         "fewer, or allow --replicates")
     info = np.einsum("nkp,nkq->npq", blocks, blocks)
     total = info.sum(axis=0)
     _check_rank(total, names)
@@ -105,9 +109,12 @@ def d_optimal(blocks: Array, budget: int, names: tuple[str, ...],
         chosen = list(seed)
         m = ridge + sum((info[i] for i in chosen), np.zeros((p, p)))
         while len(chosen) < budget:
-            chosen.append(int(np.argmax(_gain(m, blocks))))
+            gains = _gain(m, blocks)
+            if distinct:
+                gains[chosen] = -np.inf
+            chosen.append(int(np.argmax(gains)))
             m = m + info[chosen[-1]]
-        chosen = _exchange(info, blocks, chosen, m - ridge, ridge)
+        chosen = _exchange(info, blocks, chosen, m - ridge, ridge, distinct)
         if not best or _logdet(sum(info[i] for i in chosen)) > \
                 _logdet(sum(info[i] for i in best)):
             best = chosen
@@ -115,14 +122,17 @@ def d_optimal(blocks: Array, budget: int, names: tuple[str, ...],
 
 
 def _exchange(info: Array, blocks: Array, chosen: list[int], m: Array,
-              ridge: Array) -> list[int]:
+              ridge: Array, distinct: bool) -> list[int]:
     """Fedorov exchanges: swap a chosen row for the candidate that raises log det most,
     until no swap does (at most EXCHANGE_PASSES passes)."""
     for _ in range(EXCHANGE_PASSES):
         improved = False
         for a in range(len(chosen)):
             rest = m - info[chosen[a]]
-            best = int(np.argmax(_gain(rest + ridge, blocks)))
+            gains = _gain(rest + ridge, blocks)
+            if distinct:
+                gains[[c for i, c in enumerate(chosen) if i != a]] = -np.inf
+            best = int(np.argmax(gains))
             now = _logdet(m)
             if best != chosen[a] and _logdet(rest + info[best]) > now + 1e-10 * abs(now):
                 chosen[a], m, improved = best, rest + info[best], True
@@ -195,7 +205,7 @@ def predict(robot: Robot, d: Array, blocks: Array, targets: tuple[Array, Array],
 
 def design(robot: Robot, budget: int, measured: list[str], at: dict[str, float],
            reach: float | None, free: npt.NDArray[np.bool_], margin: float,
-           ) -> tuple[ProbeDesign, ProbeDesign | str | None, int, int]:
+           distinct: bool = True) -> tuple[ProbeDesign, ProbeDesign | str | None, int, int]:
     """(d-optimal design, the usual pattern at ``reach`` (None without one; why not, in
     words, when it cannot determine the free parameters), candidates, targets)."""
     mech = robot.mechanism
@@ -224,7 +234,7 @@ def design(robot: Robot, budget: int, measured: list[str], at: dict[str, float],
                          f"ask for at least {-(-len(names) // per)} poses, or hold some "
                          "parameters (--fix)")
     try:
-        pick = d_optimal(blocks, budget, names, seed)
+        pick = d_optimal(blocks, budget, names, seed, distinct)
     except RankDeficientError as exc:
         raise RankDeficientError(f"measuring {', '.join(measured)} only: {exc}",
                                  exc.combination, exc.combinations) from None
