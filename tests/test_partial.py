@@ -293,3 +293,22 @@ def test_the_cramer_rao_bound_of_partial_rows():
     res = calibrate_partial(DELTA, start, _heights(q, x), (x, None, None),
                             estimator=Estimator(fix="angle_c"), noise=Noise(pose_std=0.05))
     assert np.allclose(res.covariance, heights, rtol=1e-5, atol=1e-14)
+
+
+def test_an_outlier_distance_is_named_by_its_line(tmp_path, capsys):
+    q, x = _bed(30, 31)
+    z = np.random.default_rng(32).normal(0, 0.05, 30)
+    meas = _csv(tmp_path / "h.csv", ["travel_a", "travel_b", "travel_c", "z"],
+                np.column_stack([q, z]))
+    qa, xa = _bed(15, 33, z=2.0)
+    qb, xb = _bed(15, 34, z=50.0)
+    dist = np.linalg.norm(xa - xb, axis=1) + np.random.default_rng(35).normal(0, 0.05, 15)
+    dist[4] += 5.0  # a misread caliper: line 6 of the file (header on line 1)
+    header = [f"travel_{t}_1" for t in "abc"] + [f"travel_{t}_2" for t in "abc"] + ["distance"]
+    dfile = _csv(tmp_path / "d.csv", header, np.column_stack([qa, qb, dist]))
+    out = tmp_path / "r.json"
+    main(["calibrate", "--robot", "delta", "--measurements", str(meas), "--distances",
+          str(dfile), "--fix", "angle_c", "--loss", "huber", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert f"{dfile} lines 6" in text, text
+    assert json.loads(out.read_text())["outlier_distance_lines"] == [6]

@@ -501,7 +501,14 @@ def _calibrate_partial(args: argparse.Namespace, robot: Robot, table: io.Table,
     outputs.commit()
     _print_calibration(ext, result, std)
     _print_trace(args, result)
-    _print_uncertainty(result, table)
+    _print_uncertainty(dataclasses.replace(result, outliers=np.zeros(0, np.int64)))
+    if len(result.outliers):
+        pose = [str(int(table.lines[i])) for i in result.outliers if i < n]
+        far = doc.get("outlier_distance_lines", [])
+        print(f"{len(result.outliers)} outlier row(s)"
+              + (f": {args.measurements} lines {', '.join(pose[:20])}" if pose else "")
+              + (f"; {args.distances} lines {', '.join(map(str, far[:20]))}" if far else "")
+              + ("; consider --loss huber or cauchy" if result.loss == "linear" else ""))
     measured = ", ".join(f"{c} at {k}" for c, k in doc["measured"]["coordinates"].items() if k)
     print(f"\npartial measurements: {n} rows ({measured})"
           + (f", {len(dist)} distances" if dist is not None else "")
