@@ -181,3 +181,12 @@ def test_saved_distances_are_imported(tmp_path, capsys):
     row = [float(v) for v in lines[1].split(",")]
     assert row == pytest.approx([316.3266999, 316.3266999, 272.7853999, 286.9315999,
                                  330.3154999, 286.9315999, 74.995])
+
+
+def test_too_few_heights_for_the_free_parameters(imported, capsys):
+    assert main(["calibrate", "--robot", str(imported / "robot.toml"), "--measurements",
+                 str(imported / "measurements.csv"), "--fix", "angle_c", "--out",
+                 str(imported / "r.json")]) == 1
+    err = capsys.readouterr().err
+    assert "7 residuals" in err and "9 free parameters" in err and "at least 2" in err
+    assert not (imported / "r.json").exists()

@@ -360,6 +360,13 @@ def calibrate_partial(
                          f"parameters of {mech.name}")
     problem = Problem(mech, obs.q, obs.x, est, nz, stop, assembly, observations=obs,
                       start=start)
+    if problem.n_residuals < len(problem.names):
+        short = len(problem.names) - problem.n_residuals
+        raise RankDeficientError(
+            f"{obs.n_rows} rows give {problem.n_residuals} residuals once their unknown "
+            f"coordinates are solved, for {len(problem.names)} free parameters: they cannot "
+            f"determine them all; hold at least {short} of them (--fix), or measure more "
+            "rows or more coordinates per row")
     return problem.fit(d0, srch, statistics=statistics)
 
 
