@@ -21,19 +21,32 @@ END = "<!-- synopsis: end -->"
 WIDTH = 92
 
 
+def _subcommands(parser: argparse.ArgumentParser) -> argparse._SubParsersAction | None:
+    return next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)),
+                None)
+
+
+def _usage(parser: argparse.ArgumentParser) -> str:
+    parser.formatter_class = functools.partial(argparse.HelpFormatter, width=WIDTH)
+    first, *rest = parser.format_usage().rstrip().split("\n")
+    indent = len("usage: ")  # argparse aligns the continuation lines after it
+    return "\n".join([first.removeprefix("usage: ")] + [line[indent:] for line in rest])
+
+
 def commands() -> list[tuple[str, str, str]]:
-    """(name, one-line help, usage) of every subcommand, in the order of ``--help``."""
+    """(name, one-line help, usage) of every subcommand, in the order of ``--help``; a
+    command with actions of its own (``klipper import|export``) gives each action's usage,
+    one per line."""
     from pmcalib.cli import build_parser
 
-    parser = build_parser()
-    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    action = _subcommands(build_parser())
+    assert action is not None
     helps = {c.dest: c.help for c in action._choices_actions}
     out = []
     for name, sub in action.choices.items():
-        sub.formatter_class = functools.partial(argparse.HelpFormatter, width=WIDTH)
-        first, *rest = sub.format_usage().rstrip().split("\n")
-        indent = len("usage: ")  # argparse aligns the continuation lines after it
-        usage = "\n".join([first.removeprefix("usage: ")] + [line[indent:] for line in rest])
+        nested = _subcommands(sub)
+        usage = _usage(sub) if nested is None else "\n".join(
+            _usage(child) for child in nested.choices.values())
         out.append((name, helps.get(name) or "", usage))
     return out
 
