@@ -268,8 +268,9 @@ def test_the_readme_walkthrough_runs(tmp_path, monkeypatch, capsys):
 
 
 def test_the_readme_synopsis_is_the_help():
-    """The README's synopsis is every subcommand's `--help` usage, the commands of the
-    other branches included (derive, export)."""
+    """The README's synopsis is every subcommand's `--help` usage, the commands and
+    options of the other branches included (derive, export; klipper, --distances, --plane,
+    --measure)."""
     from pmcalib import synopsis
 
     text = README.read_text(encoding="utf-8")
@@ -279,8 +280,11 @@ def test_the_readme_synopsis_is_the_help():
         "README.md's synopsis is stale: run `python -m pmcalib.synopsis README.md`")
     for name, _, usage in synopsis.commands():
         assert f"**`{name}`**" in text and usage in text
-    assert {"init", "mechanisms", "derive", "export", "calibrate"} <= {
+    assert {"init", "mechanisms", "derive", "export", "klipper", "calibrate"} <= {
         c[0] for c in synopsis.commands()}
+    for shown in ("pmcalib klipper import", "pmcalib klipper export", "[--distances FILE]",
+                  "[--plane]", "[--measure NAME[,NAME]]", "pmcalib derive", "pmcalib export"):
+        assert shown in text, shown
 
 
 def test_the_readme_and_docs_link_only_inside_the_repository():
