@@ -58,11 +58,19 @@ for i in LEGS:
                          rf"\theta_{{{i},0}}", reference=0.0, spread=0.1)
 
 # --- Joints q and pose (x, y, phi) -------------------------------------------
+# zero=: where the reading or coordinate is zero, as a user finds it on the machine
+# (`pmcalib mechanisms` and `pmcalib init` print it)
 theta = {i: quantity(f"theta{i}", "rad", f"motor angle of leg {i}", rf"\theta_{i}",
-                     sample_range=(-3.14, 3.14)) for i in LEGS}
-x = quantity("x", "mm", "platform frame origin P, x", "x", sample_range=(-30.0, 30.0))
-y = quantity("y", "mm", "platform frame origin P, y", "y", sample_range=(-30.0, 30.0))
-phi = quantity("phi", "rad", "platform orientation", r"\varphi", sample_range=(-0.4, 0.4))
+                     sample_range=(-3.14, 3.14),
+                     zero=f"0 with crank {i} at the angle θ{i},0 from the x axis; grows "
+                          "counter-clockwise") for i in LEGS}
+x = quantity("x", "mm", "platform frame origin P, x", "x", sample_range=(-30.0, 30.0),
+             zero="the origin of the base frame, the frame the platform is measured in")
+y = quantity("y", "mm", "platform frame origin P, y", "y", sample_range=(-30.0, 30.0),
+             zero="the origin of the base frame; y is x turned a quarter turn "
+                  "counter-clockwise")
+phi = quantity("phi", "rad", "platform orientation", r"\varphi", sample_range=(-0.4, 0.4),
+               zero="0 with the platform frame's axes parallel to the base frame's")
 
 elbow = {i: sign(f"s{i}", f"working mode of leg {i}: elbow C{i} on the left (+1) or right "
                  f"(-1) of A{i}→B{i}", f"s_{i}") for i in LEGS}

@@ -55,6 +55,8 @@ class Mechanism:
     constraint_names: tuple[str, ...]
     units: dict[str, str]
     descriptions: dict[str, str]
+    zeros: dict[str, str]
+    mode_descriptions: dict[str, str]
     positive: tuple[str, ...]
     angles: tuple[str, ...]
     working_modes: tuple[str, ...]
@@ -112,6 +114,12 @@ class Mechanism:
         """Fewest poses that can determine every parameter (constraints per pose count)."""
         m = len(self.constraint_names)
         return -(-len(self.params) // m)
+
+    def zero(self, name: str) -> str:
+        """Where the joint or pose coordinate ``name`` is zero (ZEROS), or that its
+        mechanism file does not say."""
+        return self.zeros.get(name) or ("not declared (its mechanism file can say it: "
+                                        "quantity(..., zero=...))")
 
     def angle_mask(self, names: Sequence[str]) -> npt.NDArray[np.bool_]:
         """True where ``names`` (e.g. ``mech.params``) are angles, in radians."""
