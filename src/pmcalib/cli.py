@@ -169,8 +169,9 @@ def cmd_run(args: argparse.Namespace) -> int:
              "the quasi-random sequence's next usable points")
     print(pose_counts_text(len(outcome.selection), len(outcome.measurements.dropped),
                            v.before_stats.n, where).replace("**", ""))
+    drawn = sorted(p.name for p in Path(args.out).glob("fig*.png"))
     print(f"report: {Path(args.out) / 'report.md'} (and points.csv, measurements.csv, "
-          "result.json, fig1_points.png … fig4_position_std.png)")
+          f"result.json, {', '.join(drawn)})")
     return 0 if outcome.result.converged else 1
 
 
