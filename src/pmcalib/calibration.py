@@ -260,6 +260,20 @@ def _free(mech: Mechanism, estimator: Estimator,
     return _FREE[key]
 
 
+def _options(target, estimator, noise, stopping, search):
+    """(mechanism, assembly, estimator, noise, stopping, search): the options given, the
+    defaults for the others; the robot's noise where none is given, and its expected
+    noise where the given one names none."""
+    mech, assembly, robot_noise = _resolve(target)
+    est, nz, stop, srch = (o if o is not None else default for o, default in
+                           zip((estimator, noise, stopping, search), _DEFAULTS, strict=True))
+    if noise is None:
+        nz = robot_noise
+    elif nz.pose_std is None and nz.expected_std is None and robot_noise.expected_std is not None:
+        nz = Noise(nz.pose_std, nz.joint_std, robot_noise.expected_std)
+    return mech, assembly, est, nz, stop, srch
+
+
 def _resolve(target) -> tuple[Mechanism, object, Noise]:
     """(mechanism, assembly mode, the noise the robot's measurements are expected to
     have) of a robot, or of a mechanism (given by name or object)."""
@@ -315,13 +329,7 @@ def calibrate(
     DivergedError : no step, however damped, lowers the cost, or the residuals
         cannot be evaluated, from the initial values or any start searched
     """
-    mech, assembly, robot_noise = _resolve(target)
-    est, nz, stop, srch = (o if o is not None else default for o, default in
-                           zip((estimator, noise, stopping, search), _DEFAULTS, strict=True))
-    if noise is None:
-        nz = robot_noise
-    elif nz.pose_std is None and nz.expected_std is None and robot_noise.expected_std is not None:
-        nz = Noise(nz.pose_std, nz.joint_std, robot_noise.expected_std)
+    mech, assembly, est, nz, stop, srch = _options(target, estimator, noise, stopping, search)
     d0 = parameter_vector(mech, initial)
     q, x = check_rows(mech, joints, poses)
     return Problem(mech, q, x, est, nz, stop, assembly).fit(d0, srch, statistics=statistics)
@@ -346,13 +354,7 @@ def calibrate_partial(
     the unknown coordinates are first solved from: (pose rows, first and second pose of
     each distance row), e.g. the forward kinematics at ``initial``.  The rest as for
     calibrate()."""
-    mech, assembly, robot_noise = _resolve(target)
-    est, nz, stop, srch = (o if o is not None else default for o, default in
-                           zip((estimator, noise, stopping, search), _DEFAULTS, strict=True))
-    if noise is None:
-        nz = robot_noise
-    elif nz.pose_std is None and nz.expected_std is None and robot_noise.expected_std is not None:
-        nz = Noise(nz.pose_std, nz.joint_std, robot_noise.expected_std)
+    mech, assembly, est, nz, stop, srch = _options(target, estimator, noise, stopping, search)
     d0 = parameter_vector(mech, initial)
     obs = observations
     if obs.n_rows * len(mech.constraint_names) < len(mech.params):

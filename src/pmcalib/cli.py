@@ -371,7 +371,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from pmcalib.experiment import calibration_report, final_std_errors
     from pmcalib.figures import REPORT_FIGURES
     from pmcalib.robot import calibrated_robot_toml
-    from pmcalib.validation import noise_floor, noise_floor_text, validate_measured
+    from pmcalib.validation import noise_floor, validate_measured
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
@@ -441,6 +441,16 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if validation is not None:
         print()
         print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(validation)))
+    return _said_at_the_end(args, robot, result, validation, floor, report_folder, robot_file)
+
+
+def _said_at_the_end(args, robot: Robot, result, validation, floor, report_folder,
+                     robot_file) -> int:
+    """calibrate's last lines: the held-out check, where the outputs went (or why the
+    robot file was not written); the exit code, which follows the verdict."""
+    from pmcalib.validation import noise_floor_text
+
+    if validation is not None:
         print(f"\nheld-out measurements ({args.held_out}, {validation.before_stats.n} poses): "
               f"RMS {validation.before_stats.rms:.4f} mm (nominal) -> "
               f"{validation.after_stats.rms:.4f} mm (calibrated)"
@@ -485,7 +495,7 @@ def _calibrate_partial(args: argparse.Namespace, robot: Robot, table: io.Table,
     from pmcalib.errors import RankDeficientError
     from pmcalib.experiment import final_std_errors
     from pmcalib.robot import calibrated_robot_toml
-    from pmcalib.validation import noise_floor, noise_floor_text, validate_measured
+    from pmcalib.validation import noise_floor, validate_measured
 
     mech = robot.mechanism
     if report_folder is not None:
@@ -552,20 +562,7 @@ def _calibrate_partial(args: argparse.Namespace, robot: Robot, table: io.Table,
             "solved per row")
     unmeasured = [c for c, k in doc["measured"]["coordinates"].items() if k < n]
     _print_weak(ext, result, weak, unmeasured, dist is not None)
-    if validation is not None:
-        print(f"\nheld-out measurements ({args.held_out}, {validation.before_stats.n} poses): "
-              f"RMS {validation.before_stats.rms:.4f} mm (nominal) -> "
-              f"{validation.after_stats.rms:.4f} mm (calibrated)"
-              + (f"; {noise_floor_text(robot, floor, validation.before_stats.n)}"
-                 if floor is not None else ""))
-    print(f"\nresult -> {args.out}")
-    if robot_file is not None:
-        if result.converged:
-            print(f"calibrated robot file -> {args.write_robot}")
-        else:
-            print(f"pmcalib: {args.write_robot} not written: the fit is not believed",
-                  file=sys.stderr)
-    return 0 if result.converged else 1
+    return _said_at_the_end(args, robot, result, validation, floor, None, robot_file)
 
 
 def _partial_rank_error(exc, robot: Robot, obs, start):

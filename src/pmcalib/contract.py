@@ -373,11 +373,18 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|")
 
 
-def update(path: Path) -> bool:
-    """Rewrite the contract section of the Markdown file ``path``; True if it changed."""
+def rewrite_section(path: Path, begin: str, end: str, section: str) -> bool:
+    """Replace the Markdown file's text from ``begin`` to ``end`` (both kept in
+    ``section``) by ``section``; True if it changed.  The contract table and the
+    command synopsis are rendered into the documentation so."""
     text = path.read_text(encoding="utf-8")
-    start, stop = text.index(BEGIN), text.index(END) + len(END)
-    new = text[:start] + markdown() + text[stop:]
+    start, stop = text.index(begin), text.index(end) + len(end)
+    new = text[:start] + section + text[stop:]
     if new != text:
         path.write_text(new, encoding="utf-8")
     return new != text
+
+
+def update(path: Path) -> bool:
+    """Rewrite the contract section of the Markdown file ``path``; True if it changed."""
+    return rewrite_section(path, BEGIN, END, markdown())

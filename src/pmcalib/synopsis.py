@@ -62,12 +62,9 @@ def markdown() -> str:
 
 def update(path: Path) -> bool:
     """Rewrite the synopsis section of the Markdown file ``path``; True if it changed."""
-    text = path.read_text(encoding="utf-8")
-    start, stop = text.index(BEGIN), text.index(END) + len(END)
-    new = text[:start] + markdown() + text[stop:]
-    if new != text:
-        path.write_text(new, encoding="utf-8")
-    return new != text
+    from pmcalib.contract import rewrite_section
+
+    return rewrite_section(path, BEGIN, END, markdown())
 
 
 if __name__ == "__main__":  # python -m pmcalib.synopsis README.md
