@@ -4,6 +4,7 @@ configurations of every generated mechanism."""
 from __future__ import annotations
 
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -89,6 +90,50 @@ class _Tutorial:
 
 _TUTORIAL: list[_Tutorial] = []
 
+#: The hash seed the code is rendered under beside the session's regeneration: a random
+#: one, never HASH_SEED (as the tests' own process ran it before, under Python's default).
+CODE_SEED = str(random.SystemRandom().choice([s for s in range(1, 2**16)
+                                              if str(s) != HASH_SEED]))
+_RENDER_CODE = """
+import sys
+from pathlib import Path
+from pmcalib.derive.generate import discover, render_code
+mechanisms = discover()
+render_code(mechanisms, Path(sys.argv[1]))
+render_code(mechanisms, Path(sys.argv[2]), cse=False)
+"""
+
+
+class _Code:
+    """derive.generate.render_code for every mechanism, with CSE (into ``cse``) and
+    without (into ``plain``), in a subprocess under PYTHONHASHSEED=CODE_SEED started
+    with the session as _Regeneration (it takes seconds of SymPy the tests' own process
+    need not spend)."""
+
+    def __init__(self) -> None:
+        self.out = Path(tempfile.mkdtemp(prefix="pmcalib-code-"))
+        self.log = tempfile.TemporaryFile("w+")
+        env = {**os.environ, "PYTHONHASHSEED": CODE_SEED}
+        self.process = subprocess.Popen(
+            [sys.executable, "-c", _RENDER_CODE, str(self.out / "cse"), str(self.out / "plain")],
+            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=self.log)
+
+    def result(self) -> tuple[Path, Path]:
+        code = self.process.wait()
+        self.log.seek(0)
+        assert code == 0, f"render_code failed:\n{self.log.read()}"
+        return self.out / "cse", self.out / "plain"
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        self.log.close()
+        shutil.rmtree(self.out, ignore_errors=True)
+
+
+_CODE: list[_Code] = []
+
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config,
                                   items: list[pytest.Item]) -> None:
@@ -96,6 +141,8 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
         _REGENERATION.append(_Regeneration())
     if any("tutorial" in getattr(item, "fixturenames", ()) for item in items):
         _TUTORIAL.append(_Tutorial())
+    if any("rendered_code" in getattr(item, "fixturenames", ()) for item in items):
+        _CODE.append(_Code())
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
@@ -103,6 +150,8 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         _REGENERATION.pop().close()
     while _TUTORIAL:
         _TUTORIAL.pop().close()
+    while _CODE:
+        _CODE.pop().close()
 
 
 @pytest.fixture(scope="session")
@@ -120,6 +169,15 @@ def regenerated() -> Path:
     if not _REGENERATION:  # collected only afterwards (e.g. by a plugin): start it now
         _REGENERATION.append(_Regeneration())
     return _REGENERATION[0].result()
+
+
+@pytest.fixture(scope="session")
+def rendered_code() -> tuple[Path, Path]:
+    """(with CSE, without CSE): the code of every mechanism rendered under
+    PYTHONHASHSEED=CODE_SEED (see _Code), once per test run."""
+    if not _CODE:
+        _CODE.append(_Code())
+    return _CODE[0].result()
 
 
 def perturbed(robot: pmcalib.Robot, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:

@@ -3,15 +3,14 @@ generated modules need NumPy only."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 
 import pytest
 import sympy as sp
-from conftest import HASH_SEED, ROOT
+from conftest import CODE_SEED, HASH_SEED, ROOT
 from pmcalib.derive import verification
-from pmcalib.derive.generate import STALE, compare, discover, render, render_code
+from pmcalib.derive.generate import STALE, compare, discover, render
 from pmcalib.derive.model import ClosedForm, Constraint, GenerationError
 
 
@@ -20,14 +19,19 @@ def test_committed_generated_folder_is_up_to_date(regenerated):
     assert problems == 0, f"{diff}\n{problems} {STALE}"
 
 
-def test_generation_is_deterministic_across_hash_seeds(regenerated, tmp_path):
-    """The session's regeneration ran under PYTHONHASHSEED=HASH_SEED; this process runs
-    under another, so its code must come out byte for byte the same (documents and
-    figures: the committed ones were made under a third, random seed, and the test above
-    compares them)."""
-    assert os.environ.get("PYTHONHASHSEED") != HASH_SEED
-    for path in render_code(discover(), tmp_path):
-        assert path.read_bytes() == (regenerated / path.name).read_bytes(), path.name
+def test_generation_is_deterministic_across_hash_seeds(regenerated, rendered_code):
+    """The session's regeneration ran under PYTHONHASHSEED=HASH_SEED; the code was also
+    rendered under another seed, CODE_SEED (in a subprocess beside the tests, see
+    conftest._Code), so it must come out byte for byte the same (documents and figures:
+    the committed ones were made under a third, random seed, and the test above compares
+    them)."""
+    assert CODE_SEED != HASH_SEED
+    paths = sorted(rendered_code[0].iterdir())
+    assert {p.name for p in paths} == {f"{m.name}{suffix}" for m in discover()
+                                       for suffix in (".py", ".h", "_kinematics.py")}
+    for path in paths:
+        assert path.read_bytes() == (regenerated / path.name).read_bytes(), \
+            f"{path.name} (PYTHONHASHSEED {CODE_SEED} against {HASH_SEED})"
 
 
 def test_generated_headers_have_banner_and_no_versions():

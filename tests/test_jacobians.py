@@ -104,12 +104,11 @@ def _load(path, module_name):
     return module
 
 
-def test_cse_and_no_cse_give_the_same_numbers(tmp_path):
-    from pmcalib.derive.generate import discover, render_code
-
-    render_code(discover(), tmp_path, cse=False)
+def test_cse_and_no_cse_give_the_same_numbers(rendered_code):
+    """The code rendered without CSE (conftest._Code) gives the same numbers."""
+    folder = rendered_code[1]
     for name in MECHANISMS:
-        plain = _load(tmp_path / f"{name}.py", f"_nocse_{name}")
+        plain = _load(folder / f"{name}.py", f"_nocse_{name}")
         mech = pmcalib.mechanism(name)
         p, q, x, asm = configurations(name, np.random.default_rng(3))
         for fn in ("constraints", "jacobian_params", "jacobian_joints", "jacobian_pose"):
