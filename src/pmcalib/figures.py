@@ -40,8 +40,13 @@ def pyplot():
 
 
 def png_bytes(fig) -> bytes:
+    """The figure as PNG.  A figure laid out already (tight_layout, or a layout engine)
+    is drawn once; any other is cropped to what it draws (bbox_inches="tight", which
+    draws it twice)."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight", metadata={"Software": None})
+    laid_out = fig.get_layout_engine() is not None
+    fig.savefig(buf, format="png", dpi=120, bbox_inches=None if laid_out else "tight",
+                metadata={"Software": None})
     pyplot().close(fig)
     return buf.getvalue()
 
