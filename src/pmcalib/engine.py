@@ -204,8 +204,15 @@ def _solve(provider: Provider, d: Array, free: npt.NDArray[np.bool_], names: tup
 
 def _trace(d: Array, free: npt.NDArray[np.bool_], delta: Array, lin: Linearization,
            step: NormalStep | Step) -> dict:
-    """d_k and Δd_k over the free parameters, the cost and cond(scaled J) at d_k."""
-    s = step.singular_values
-    return {"values": tuple(d[free].tolist()), "step": tuple(delta.tolist()),
-            "cost": float(lin.cost), "condition": float(s[0] / s[-1]) if s[-1] > 0
-            else math.inf}
+    """d_k and Δd_k over the free parameters, the cost and cond(scaled J) at d_k (from
+    the eigenvalues w of the scaled normal equations the step was solved with, √w being
+    the singular values: the same numbers, without forming them)."""
+    if isinstance(step, NormalStep):
+        w = step.eigenvalues
+        hi, lo = math.sqrt(w[-1]), math.sqrt(w[0])
+    else:
+        s = step.singular_values
+        hi, lo = float(s[0]), float(s[-1])
+    return {"values": tuple((d if len(d) == len(delta) else d[free]).tolist()),
+            "step": tuple(delta.tolist()), "cost": float(lin.cost),
+            "condition": hi / lo if lo > 0 else math.inf}

@@ -205,6 +205,23 @@ def _zero_column(names: Sequence[str], scale: npt.NDArray[np.float64]) -> None:
         raise RankDeficientError(rank_deficiency_message(names, combo), combo)
 
 
+def _numpy_eigh(a: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], ...]:
+    return np.linalg.eigh(a)
+
+
+try:  # the gufunc np.linalg.eigh calls (lower triangle), without its checks and
+    # np.errstate, a few µs of the 10 or so a 9 × 9 matrix takes: the same numbers
+    from numpy.linalg import _umath_linalg
+
+    def _direct_eigh(a: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], ...]:
+        return _umath_linalg.eigh_lo(a, signature="d->dd")
+
+    _direct_eigh(np.eye(2))
+    _eigh = _direct_eigh
+except Exception:  # noqa: BLE001 - another NumPy: its public eigh
+    _eigh = _numpy_eigh
+
+
 def normal_equations_step(
     jtj: npt.NDArray[np.float64],
     jtr: npt.NDArray[np.float64],
@@ -228,8 +245,11 @@ def normal_equations_step(
             _zero_column(names, np.sqrt(np.clip(diag, 0.0, None)))
         return None
     scale = np.sqrt(diag)
+    a = jtj / (scale[:, None] * scale)
+    if not np.isfinite(a).all():
+        return None
     try:
-        w, v = np.linalg.eigh(jtj / np.outer(scale, scale))
+        w, v = _eigh(a)
     except np.linalg.LinAlgError:
         return None
     lo, hi = w[0], w[-1]
