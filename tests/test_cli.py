@@ -111,13 +111,17 @@ def test_step_fixes_the_grid(tmp_path):
 
 
 def test_console_script_and_module_help():
-    out = subprocess.run([sys.executable, "-m", "pmcalib", "--help"], capture_output=True,
-                         text=True, check=True)
-    assert "run" in out.stdout and "calibrate" in out.stdout
-    for cmd in ("run", "select", "simulate", "calibrate", "validate"):
-        res = subprocess.run([sys.executable, "-m", "pmcalib", cmd, "--help"],
-                             capture_output=True, text=True)
-        assert res.returncode == 0 and "usage" in res.stdout
+    # the six processes at once (each is mostly Python's start-up and the imports)
+    commands = [[], ["run"], ["select"], ["simulate"], ["calibrate"], ["validate"]]
+    running = [subprocess.Popen([sys.executable, "-m", "pmcalib", *cmd, "--help"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               for cmd in commands]
+    results = [(proc.communicate(timeout=120), proc.returncode) for proc in running]
+    (out, err), code = results[0]
+    assert code == 0, err
+    assert "run" in out and "calibrate" in out
+    for ((out, _), code) in results[1:]:
+        assert code == 0 and "usage" in out
 
 
 # --- bad input: one-line error naming the file and row/column/parameter, exit code, no output
