@@ -39,13 +39,29 @@ def pyplot():
     return plt
 
 
+#: The resolution of every figure pmcalib writes.
+DPI = 120
+
+
 def png_bytes(fig) -> bytes:
-    """The figure as PNG.  A figure laid out already (tight_layout, or a layout engine)
-    is drawn once; any other is cropped to what it draws (bbox_inches="tight", which
-    draws it twice)."""
+    """The figure as PNG.  matplotlib draws a figure with a layout engine twice before
+    writing it, laying it out at each: here a figure laid out already
+    (``tight_layout()``) is drawn once, and a constrained layout is done once, at the
+    resolution written, then cropped to what it draws (bbox_inches="tight", as any
+    figure without a layout)."""
     buf = io.BytesIO()
-    laid_out = fig.get_layout_engine() is not None
-    fig.savefig(buf, format="png", dpi=120, bbox_inches=None if laid_out else "tight",
+    engine = fig.get_layout_engine()
+    crop = True
+    if engine is not None:
+        from matplotlib.layout_engine import PlaceHolderLayoutEngine
+
+        if isinstance(engine, PlaceHolderLayoutEngine):  # tight_layout() was done
+            crop = False
+        else:
+            fig.set_dpi(DPI)
+            engine.execute(fig)
+        fig.set_layout_engine(None)  # no layout engine: the axes stay where they are
+    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight" if crop else None,
                 metadata={"Software": None})
     pyplot().close(fig)
     return buf.getvalue()
