@@ -3,12 +3,15 @@ configurations of every generated mechanism."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,71 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 HASH_SEED = "54321" if os.environ.get("PYTHONHASHSEED") == "12345" else "12345"
 
 
-class _Regeneration:
-    """`python -m pmcalib.derive --out` into a temporary folder, in a subprocess under
-    PYTHONHASHSEED=HASH_SEED, started as soon as the collected tests are known to need
-    it, so that it runs beside the first tests (it takes seconds)."""
-
-    def __init__(self) -> None:
-        self.out = Path(tempfile.mkdtemp(prefix="pmcalib-regenerated-"))
-        self.log = tempfile.TemporaryFile("w+")
-        env = {**os.environ, "PYTHONHASHSEED": HASH_SEED}
-        # one worker: it shares the machine with the tests meanwhile
-        command = [sys.executable, "-m", "pmcalib.derive", "--jobs", "1", "--out",
-                   str(self.out / "generated")]
-        self.process = subprocess.Popen(command, cwd=ROOT, env=env,
-                                        stdout=subprocess.DEVNULL, stderr=self.log)
-
-    def result(self) -> Path:
-        code = self.process.wait()
-        self.log.seek(0)
-        assert code == 0, f"python -m pmcalib.derive failed:\n{self.log.read()}"
-        return self.out / "generated"
-
-    def close(self) -> None:
-        if self.process.poll() is None:
-            self.process.kill()
-            self.process.wait()
-        self.log.close()
-        shutil.rmtree(self.out, ignore_errors=True)
-
-
-_REGENERATION: list[_Regeneration] = []
-
-
-class _Tutorial:
-    """The README's tutorial begun in a folder outside the repository: a user's copy of
-    examples/3rrr/ (mechanism.py, robot.toml) and `pmcalib derive mechanism.py` in it,
-    in a subprocess started with the session (it takes seconds), as _Regeneration."""
-
-    FILES = ("mechanism.py", "robot.toml")
-
-    def __init__(self) -> None:
-        self.folder = Path(tempfile.mkdtemp(prefix="pmcalib-tutorial-"))
-        for name in self.FILES:
-            shutil.copy(ROOT / "examples" / "3rrr" / name, self.folder / name)
-        self.log = tempfile.TemporaryFile("w+")
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "pmcalib", "derive", "mechanism.py"], cwd=self.folder,
-            stdout=self.log, stderr=subprocess.STDOUT)
-
-    def result(self) -> tuple[Path, str]:
-        code = self.process.wait()
-        self.log.seek(0)
-        output = self.log.read()
-        assert code == 0, f"pmcalib derive mechanism.py failed:\n{output}"
-        return self.folder, output
-
-    def close(self) -> None:
-        if self.process.poll() is None:
-            self.process.kill()
-            self.process.wait()
-        self.log.close()
-        shutil.rmtree(self.folder, ignore_errors=True)
-
-
-_TUTORIAL: list[_Tutorial] = []
-
+#: Where the session's background jobs (below) live: made by the first process of a test
+#: run to need one, and shared with the others (pytest-xdist's workers: the controller
+#: makes the folder and hands it on in this environment variable before they start).
+SHARED = "PMCALIB_TESTS_SHARED"
 #: The hash seed the code is rendered under beside the session's regeneration: a random
 #: one, never HASH_SEED (as the tests' own process ran it before, under Python's default).
 CODE_SEED = str(random.SystemRandom().choice([s for s in range(1, 2**16)
@@ -102,82 +44,142 @@ mechanisms = discover()
 render_code(mechanisms, Path(sys.argv[1]))
 render_code(mechanisms, Path(sys.argv[2]), cse=False)
 """
+#: Runs a command (its output into ``log``), then writes its exit code to ``status``
+#: (written aside and renamed: whoever waits reads a whole number or nothing), in a
+#: process of its own: the job outlives the process that started it (an xdist worker
+#: may finish first), and is stopped by the pid of its process group.
+_LAUNCH = """
+import os, subprocess, sys
+status, log, cwd = sys.argv[1:4]
+if os.fork():
+    sys.exit(0)
+with open(log, "w") as out:
+    code = subprocess.call(sys.argv[4:], cwd=cwd, stdout=out, stderr=subprocess.STDOUT)
+with open(status + ".part", "w") as f:
+    f.write(str(code))
+os.replace(status + ".part", status)
+"""
 
 
-class _Code:
-    """derive.generate.render_code for every mechanism, with CSE (into ``cse``) and
-    without (into ``plain``), in a subprocess under PYTHONHASHSEED=CODE_SEED started
-    with the session as _Regeneration (it takes seconds of SymPy the tests' own process
-    need not spend)."""
-
-    def __init__(self) -> None:
-        self.out = Path(tempfile.mkdtemp(prefix="pmcalib-code-"))
-        self.log = tempfile.TemporaryFile("w+")
-        env = {**os.environ, "PYTHONHASHSEED": CODE_SEED}
-        self.process = subprocess.Popen(
-            [sys.executable, "-c", _RENDER_CODE, str(self.out / "cse"), str(self.out / "plain")],
-            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=self.log)
-
-    def result(self) -> tuple[Path, Path]:
-        code = self.process.wait()
-        self.log.seek(0)
-        assert code == 0, f"render_code failed:\n{self.log.read()}"
-        return self.out / "cse", self.out / "plain"
-
-    def close(self) -> None:
-        if self.process.poll() is None:
-            self.process.kill()
-            self.process.wait()
-        self.log.close()
-        shutil.rmtree(self.out, ignore_errors=True)
+def _shared_folder() -> Path:
+    if SHARED not in os.environ:  # a run of its own: the folder is this process's
+        os.environ[SHARED] = tempfile.mkdtemp(prefix="pmcalib-tests-")
+    return Path(os.environ[SHARED])
 
 
-_CODE: list[_Code] = []
+class _Job:
+    """A command run once per test run, in a subprocess started as soon as the collected
+    tests are known to need it, so that it runs beside the first tests (each takes
+    seconds); the process that starts it records its pid, and every process of the run
+    (one, or each xdist worker) waits for its exit code in the shared folder.
+
+    * ``regenerated``: `python -m pmcalib.derive --out` under PYTHONHASHSEED=HASH_SEED;
+    * ``tutorial``: the README's tutorial begun in a folder outside the repository, a
+      user's copy of examples/3rrr/ (mechanism.py, robot.toml) and `pmcalib derive
+      mechanism.py` in it;
+    * ``rendered_code``: derive.generate.render_code for every mechanism, with CSE (into
+      ``cse``) and without (into ``plain``), under PYTHONHASHSEED=CODE_SEED (seconds of
+      SymPy the tests' own processes need not spend).
+    """
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.folder = _shared_folder() / name
+        try:
+            self.folder.mkdir()
+        except FileExistsError:  # another process of this run started it
+            return
+        env, cwd = dict(os.environ), ROOT
+        if name == "regenerated":
+            env["PYTHONHASHSEED"] = HASH_SEED
+            # one worker: it shares the machine with the tests meanwhile
+            command = ["-m", "pmcalib.derive", "--jobs", "1", "--out",
+                       str(self.folder / "generated")]
+        elif name == "tutorial":
+            cwd = self.folder / "work"
+            cwd.mkdir()
+            for file in ("mechanism.py", "robot.toml"):
+                shutil.copy(ROOT / "examples" / "3rrr" / file, cwd / file)
+            command = ["-m", "pmcalib", "derive", "mechanism.py"]
+        else:
+            env["PYTHONHASHSEED"] = CODE_SEED
+            (self.folder / "seed").write_text(CODE_SEED)
+            command = ["-c", _RENDER_CODE, str(self.folder / "cse"), str(self.folder / "plain")]
+        process = subprocess.Popen(
+            [sys.executable, "-c", _LAUNCH, str(self.folder / "status"),
+             str(self.folder / "log"), str(cwd), sys.executable, *command],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            start_new_session=True)  # its own process group: stopped with its command
+        (self.folder / "pid").write_text(str(process.pid))
+        process.wait()  # at once: the job runs on in the launcher's fork
+
+    def result(self, timeout: float = 900.0):
+        status = self.folder / "status"
+        deadline = time.monotonic() + timeout
+        while not status.exists():
+            assert time.monotonic() < deadline, f"{self.name}: no result in {timeout:g} s"
+            time.sleep(0.05)
+        output = (self.folder / "log").read_text()
+        assert status.read_text() == "0", f"{self.name} failed:\n{output}"
+        if self.name == "regenerated":
+            return self.folder / "generated"
+        if self.name == "tutorial":
+            return self.folder / "work", output
+        return self.folder / "cse", self.folder / "plain", (self.folder / "seed").read_text()
+
+
+_JOBS: dict[str, _Job] = {}
+
+
+def _job(name: str) -> _Job:
+    if name not in _JOBS:
+        _JOBS[name] = _Job(name)
+    return _JOBS[name]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if not hasattr(config, "workerinput") and config.getoption("numprocesses", None):
+        _shared_folder()  # the xdist controller: made before the workers start
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config,
                                   items: list[pytest.Item]) -> None:
-    if any("regenerated" in getattr(item, "fixturenames", ()) for item in items):
-        _REGENERATION.append(_Regeneration())
-    if any("tutorial" in getattr(item, "fixturenames", ()) for item in items):
-        _TUTORIAL.append(_Tutorial())
-    if any("rendered_code" in getattr(item, "fixturenames", ()) for item in items):
-        _CODE.append(_Code())
+    for name in ("regenerated", "tutorial", "rendered_code"):
+        if any(name in getattr(item, "fixturenames", ()) for item in items):
+            _job(name)
 
 
-def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
-    while _REGENERATION:
-        _REGENERATION.pop().close()
-    while _TUTORIAL:
-        _TUTORIAL.pop().close()
-    while _CODE:
-        _CODE.pop().close()
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """The run's last process (the only one, or the xdist controller) stops the jobs
+    still running and removes the shared folder."""
+    if hasattr(config, "workerinput") or SHARED not in os.environ:
+        return
+    shared = Path(os.environ.pop(SHARED))
+    for pid in shared.glob("*/pid"):
+        if not (pid.parent / "status").exists():
+            with contextlib.suppress(ProcessLookupError, ValueError, PermissionError):
+                os.killpg(int(pid.read_text()), signal.SIGKILL)
+    shutil.rmtree(shared, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
 def tutorial() -> tuple[Path, str]:
     """(the folder, what `pmcalib derive` printed): a user's folder outside the
-    repository after the tutorial's first step (see _Tutorial), once per test run."""
-    if not _TUTORIAL:
-        _TUTORIAL.append(_Tutorial())
-    return _TUTORIAL[0].result()
+    repository after the tutorial's first step (see _Job), once per test run."""
+    return _job("tutorial").result()
 
 
 @pytest.fixture(scope="session")
 def regenerated() -> Path:
-    """generated/ made afresh, once per test run (see _Regeneration)."""
-    if not _REGENERATION:  # collected only afterwards (e.g. by a plugin): start it now
-        _REGENERATION.append(_Regeneration())
-    return _REGENERATION[0].result()
+    """generated/ made afresh, once per test run (see _Job)."""
+    return _job("regenerated").result()
 
 
 @pytest.fixture(scope="session")
-def rendered_code() -> tuple[Path, Path]:
-    """(with CSE, without CSE): the code of every mechanism rendered under
-    PYTHONHASHSEED=CODE_SEED (see _Code), once per test run."""
-    if not _CODE:
-        _CODE.append(_Code())
-    return _CODE[0].result()
+def rendered_code() -> tuple[Path, Path, str]:
+    """(with CSE, without CSE, the hash seed): the code of every mechanism rendered under
+    PYTHONHASHSEED=CODE_SEED (see _Job), once per test run."""
+    return _job("rendered_code").result()
 
 
 def perturbed(robot: pmcalib.Robot, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:

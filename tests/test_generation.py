@@ -8,7 +8,7 @@ import sys
 
 import pytest
 import sympy as sp
-from conftest import CODE_SEED, HASH_SEED, ROOT
+from conftest import HASH_SEED, ROOT
 from pmcalib.derive import verification
 from pmcalib.derive.generate import STALE, compare, discover, render
 from pmcalib.derive.model import ClosedForm, Constraint, GenerationError
@@ -21,17 +21,18 @@ def test_committed_generated_folder_is_up_to_date(regenerated):
 
 def test_generation_is_deterministic_across_hash_seeds(regenerated, rendered_code):
     """The session's regeneration ran under PYTHONHASHSEED=HASH_SEED; the code was also
-    rendered under another seed, CODE_SEED (in a subprocess beside the tests, see
-    conftest._Code), so it must come out byte for byte the same (documents and figures:
+    rendered under another, random seed (in a subprocess beside the tests, see
+    conftest._Job), so it must come out byte for byte the same (documents and figures:
     the committed ones were made under a third, random seed, and the test above compares
     them)."""
-    assert CODE_SEED != HASH_SEED
-    paths = sorted(rendered_code[0].iterdir())
+    folder, _, seed = rendered_code
+    assert seed != HASH_SEED
+    paths = sorted(folder.iterdir())
     assert {p.name for p in paths} == {f"{m.name}{suffix}" for m in discover()
                                        for suffix in (".py", ".h", "_kinematics.py")}
     for path in paths:
         assert path.read_bytes() == (regenerated / path.name).read_bytes(), \
-            f"{path.name} (PYTHONHASHSEED {CODE_SEED} against {HASH_SEED})"
+            f"{path.name} (PYTHONHASHSEED {seed} against {HASH_SEED})"
 
 
 def test_generated_headers_have_banner_and_no_versions():

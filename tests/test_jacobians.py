@@ -105,7 +105,7 @@ def _load(path, module_name):
 
 
 def test_cse_and_no_cse_give_the_same_numbers(rendered_code):
-    """The code rendered without CSE (conftest._Code) gives the same numbers."""
+    """The code rendered without CSE (conftest._Job) gives the same numbers."""
     folder = rendered_code[1]
     for name in MECHANISMS:
         plain = _load(folder / f"{name}.py", f"_nocse_{name}")
