@@ -23,8 +23,10 @@ check-generated: $(STAMP)
 
 # The tests regenerate generated/ once (tests/conftest.py) and compare it with the
 # committed files, so `test` does not run `check-generated` (which a git hook uses) first.
+# Two pytest-xdist workers, a test file each at a time (a file's tests share its fixtures
+# and folders as in a run of one process); the session's background jobs run once for both.
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 run: $(STAMP)
 	$(PY) -m pmcalib run --out out/
