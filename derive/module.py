@@ -246,6 +246,10 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
         "POSE": tuple(q.name for q in mech.pose), "CONSTRAINTS": tuple(c.name for c in C),
         "UNITS": {q.name: q.unit for q in mech.inputs},
         "DESCRIPTIONS": {q.name: q.description for q in mech.inputs},
+        "ZEROS": {q.name: q.zero for q in mech.joints + mech.pose},
+        "MODE_DESCRIPTIONS": {s.name: s.description for form in (mech.inverse_kinematics,
+                                                                  mech.forward_kinematics)
+                              if form is not None for s in form.modes},
         "POSITIVE": tuple(q.name for q in P if q.positive),
         "ANGLES": tuple(q.name for q in mech.inputs if q.unit == contract.ANGLE_UNIT),
         "WORKING_MODES": tuple(q.name for q in mech.inverse_kinematics.modes)
@@ -270,7 +274,7 @@ def spec(mech: Mechanism, partials: dict[str, list[list[Partial]]], tex, *,
          "closed-form kinematics.", "",
          "Vectorised over N poses; NumPy only.  The derivation of every formula is in",
          f"{mech.name}.md beside this file.  The constants and functions are pmcalib's",
-         "generated-module contract (pmcalib.contract, listed in the README)."),
+         "generated-module contract (pmcalib.contract, listed in docs/internals.md)."),
         tuple(b.printer.used()), constants, tuple(b.functions),
         provenance or Provenance.of_built_in(mech.name))
 

@@ -74,7 +74,7 @@ class _Job:
     (one, or each xdist worker) waits for its exit code in the shared folder.
 
     * ``regenerated``: `python -m pmcalib.derive --out` under PYTHONHASHSEED=HASH_SEED;
-    * ``tutorial``: the README's tutorial begun in a folder outside the repository, a
+    * ``tutorial``: docs/derive.md's tutorial begun in a folder outside the repository, a
       user's copy of examples/3rrr/ (mechanism.py, robot.toml) and `pmcalib derive
       mechanism.py` in it;
     * ``rendered_code``: derive.generate.render_code for every mechanism, with CSE (into

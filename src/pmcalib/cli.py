@@ -14,6 +14,7 @@ import importlib
 import math
 import os
 import sys
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -40,8 +41,8 @@ from pmcalib.values import MAX_DESIGN_POSES, MAX_ITERATIONS, MAX_POSES, shown
 
 #: Modules that add subcommands: each has ``register(subparsers)``, which adds
 #: its parser and sets ``func``; heavy imports belong inside ``func``.
-COMMAND_MODULES: tuple[str, ...] = ("pmcalib.catalog", "pmcalib.study", "pmcalib.audit",
-                                    "pmcalib.worksheet", "pmcalib.derivation",
+COMMAND_MODULES: tuple[str, ...] = ("pmcalib.starter", "pmcalib.catalog", "pmcalib.study",
+                                    "pmcalib.audit", "pmcalib.worksheet", "pmcalib.derivation",
                                     "pmcalib.export", "pmcalib.firmware")
 
 
@@ -91,6 +92,8 @@ def _print_calibration(robot: Robot, result, std_errors) -> None:
                             report.parameter_rows(robot, result, std_errors)))
     print()
     print(report.text_table(report.CONVERGENCE_HEADER, report.convergence_rows(result)))
+    print(textwrap.fill(report.residual_text(result, terminal=True), 88,
+                        break_on_hyphens=False))
     if result.converged:
         print(f"\nconverged after {result.iterations} iterations: {result.stop_reason}")
     else:
@@ -134,7 +137,7 @@ def _no_poses(robot: Robot, sel, how: str) -> InputError:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from pmcalib.experiment import RUN_FOLDER, run
+    from pmcalib.experiment import RUN_FOLDER, VALIDATION_GRID, pose_counts_text, run
 
     robot = _robot(args.robot)
     if robot.true is None:
@@ -162,6 +165,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(report.text_table(report.VALIDATION_HEADER, report.validation_rows(v)))
     print(f"\nvalidation at {v.before_stats.n} held-out poses: RMS position error "
           f"{v.before_stats.rms:.3f} mm -> {v.after_stats.rms:.4f} mm")
+    where = (VALIDATION_GRID if outcome.selection.step is not None else
+             "the quasi-random sequence's next usable points")
+    print(pose_counts_text(len(outcome.selection), len(outcome.measurements.dropped),
+                           v.before_stats.n, where).replace("**", ""))
     print(f"report: {Path(args.out) / 'report.md'} (and points.csv, measurements.csv, "
           "result.json, fig1_points.png … fig4_position_std.png)")
     return 0 if outcome.result.converged else 1
@@ -271,7 +278,7 @@ def _select_optimal(robot: Robot, args: argparse.Namespace, outputs: Outputs, ta
                            distinct=not args.replicates, margin=args.margin, tolerance=tol,
                            targets=usable, pool=cand)
     # predicted accuracy against the seed's grid at the same budget, and against the
-    # same grid rule on the guarded region (README: the workspace of the comparison)
+    # same grid rule on the guarded region (docs/design.md: which workspace)
     sigma = robot.noise_std if robot.noise_std > 0 else 1.0
     uni = select_uniform(robot, budget=budget, min_margin=args.margin)
     ug = design.uniform_guarded(robot, budget, margin=args.margin, tolerance=tol, pool=cand)
@@ -363,7 +370,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from pmcalib.experiment import calibration_report, final_std_errors
     from pmcalib.figures import REPORT_FIGURES
     from pmcalib.robot import calibrated_robot_toml
-    from pmcalib.validation import noise_floor, validate_measured
+    from pmcalib.validation import noise_floor, noise_floor_text, validate_measured
 
     robot = load_robot(args.robot)
     mech = robot.mechanism
@@ -383,6 +390,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if len(table) < mech.min_poses:
             read_measurements(robot, args.measurements)  # says it, as for any file
         q, x = table.stack(mech.joints), table.stack(mech.pose)
+        robot, finding, modes_said = modes_from_measurements(robot, q, x)
         held = read_measurements(robot, args.held_out) if args.held_out else None
         estimator, noise = estimator_options(args, robot)
         try:
@@ -393,6 +401,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             raise InputError(f"{args.measurements}: line(s) {lines}"
                              f"{' …' if len(exc.rows) > 10 else ''}: {exc.detail}") from None
         std = final_std_errors(result)
+        if result.converged:  # from values near the robot's the vote decides every sign
+            from pmcalib.modes import check_calibrated
+
+            for warning in check_calibrated(robot, result.values, q, x):
+                print(f"pmcalib: warning: {warning}", file=sys.stderr)
         pose_std = None
         if noise.pose_std is not None:  # the noise it was told, per coordinate (validate uses it)
             given = noise.pose_std
@@ -409,12 +422,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             robot, result, std_errors=std, measurements=str(args.measurements),
             pose_std=pose_std, outlier_lines=outlier_lines, validation=validation,
             held_out=args.held_out, noise_floor=None if floor is None else floor[0])
+        if finding.votes:
+            doc["modes"] = finding.as_dict(robot)
         result_file.set(io.format_json(doc))
         if report_folder is not None:  # everything is drawn before anything is written
             report_folder.set_files(calibration_report(
                 robot, result, std, q, x, measurements=str(args.measurements),
                 result_file=str(args.out), validation=validation, held_out=args.held_out,
-                floor=floor, outlier_lines=outlier_lines, pose_std=pose_std))
+                floor=floor, outlier_lines=outlier_lines, pose_std=pose_std,
+                modes="; ".join(line.removeprefix("modes: ") for line in modes_said)))
         if robot_file is not None and result.converged:
             robot_file.set(calibrated_robot_toml(robot, result))
         outputs.commit()
@@ -427,7 +443,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"\nheld-out measurements ({args.held_out}, {validation.before_stats.n} poses): "
               f"RMS {validation.before_stats.rms:.4f} mm (nominal) -> "
               f"{validation.after_stats.rms:.4f} mm (calibrated)"
-              + (f"; the measurement noise alone gives about {floor[0]:.4f} mm"
+              + (f"; {noise_floor_text(robot, floor, validation.before_stats.n)}"
                  if floor is not None else ""))
     print(f"\nresult -> {args.out}")
     if report_folder is not None:
@@ -442,6 +458,24 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0 if result.converged else 1
 
 
+def modes_from_measurements(robot: Robot, q, x):
+    """The working and assembly modes the measurements show at the nominal parameters
+    (pmcalib.modes), said on the terminal; where they contradict the robot file, a
+    warning naming the sign, and the robot in the measured modes.  Returns (the robot,
+    the finding, what was said)."""
+    from pmcalib import modes
+
+    finding = modes.infer(robot, robot.nominal, q, x)
+    lines, warns = modes.explain(robot, finding)
+    for line in lines:
+        print(line)
+    for warning in warns:
+        print(f"pmcalib: warning: {warning}", file=sys.stderr)
+    if warns:
+        robot = modes.with_modes(robot, *finding.modes(robot))
+    return robot, finding, lines + warns
+
+
 def _calibrate_partial(args: argparse.Namespace, robot: Robot, table: io.Table,
                        outputs: Outputs, result_file, report_folder, robot_file) -> int:
     """calibrate from partial measurements (pmcalib.partial): some pose coordinates,
@@ -450,7 +484,7 @@ def _calibrate_partial(args: argparse.Namespace, robot: Robot, table: io.Table,
     from pmcalib.errors import RankDeficientError
     from pmcalib.experiment import final_std_errors
     from pmcalib.robot import calibrated_robot_toml
-    from pmcalib.validation import noise_floor, validate_measured
+    from pmcalib.validation import noise_floor, noise_floor_text, validate_measured
 
     mech = robot.mechanism
     if report_folder is not None:
@@ -520,7 +554,9 @@ def _calibrate_partial(args: argparse.Namespace, robot: Robot, table: io.Table,
     if validation is not None:
         print(f"\nheld-out measurements ({args.held_out}, {validation.before_stats.n} poses): "
               f"RMS {validation.before_stats.rms:.4f} mm (nominal) -> "
-              f"{validation.after_stats.rms:.4f} mm (calibrated)")
+              f"{validation.after_stats.rms:.4f} mm (calibrated)"
+              + (f"; {noise_floor_text(robot, floor, validation.before_stats.n)}"
+                 if floor is not None else ""))
     print(f"\nresult -> {args.out}")
     if robot_file is not None:
         if result.converged:
@@ -702,6 +738,8 @@ def result_fields(robot: Robot, doc: dict, path: str) -> tuple:
 def cmd_validate(args: argparse.Namespace) -> int:
     from pmcalib.validation import (
         noise_floor,
+        noise_floor_spread,
+        noise_floor_text,
         validate_measured,
         validate_virtual,
         validation_poses,
@@ -716,9 +754,13 @@ def cmd_validate(args: argparse.Namespace) -> int:
         doc = io.read_json(args.result)
         params, converged, noise = result_fields(robot, doc, args.result)
         if args.measurements:
+            from pmcalib.modes import check_calibrated
+
             table = read_measurements(robot, args.measurements)
-            v = validate_measured(robot, params, table.stack(mech.joints),
-                                  table.stack(mech.pose))
+            q, x = table.stack(mech.joints), table.stack(mech.pose)
+            for warning in check_calibrated(robot, params, q, x):
+                print(f"pmcalib: warning: {warning}", file=sys.stderr)
+            v = validate_measured(robot, params, q, x)
         else:
             if robot.true is None:
                 raise InputError(f"{args.robot}: a real robot (no [true] section) is validated "
@@ -730,6 +772,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
         floor = noise_floor(robot, noise) if args.measurements else None
         if floor is not None:
             stats["noise_floor_rms"] = floor[0]
+            stats["noise_floor_spread"] = noise_floor_spread(robot, floor[0],
+                                                             v.before_stats.n)
         if target is not None:
             target.set(io.format_json(stats))
             outputs.commit()
@@ -737,9 +781,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"\n{v.method} at {v.before_stats.n} poses: RMS {v.before_stats.rms:.4f} mm "
           f"(nominal) -> {v.after_stats.rms:.4f} mm (calibrated)")
     if floor is not None:
-        rms, how = floor
-        print(f"the measurement noise alone gives an RMS of about {rms:.4f} mm ({how}); "
-              "what is above it is model error and the calibration's own uncertainty")
+        print(noise_floor_text(robot, floor, v.before_stats.n))
     if not converged:
         print(f"pmcalib: {args.result}: the calibration did not converge (status "
               f"{shown(doc.get('status'), 40)}): its parameters are not believed, and neither "
@@ -978,12 +1020,14 @@ def _report_warnings(caught: list[warnings.WarningMessage]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The command line; returns the exit code (0, 1 or 2; 130 when interrupted)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """The command line; returns the exit code (0, 1 or 2; 130 when interrupted).
+
+    stdout goes quiet once its reader has gone, --help and usage included (_QuietPipe):
+    the one place a closed pipe is handled."""
     stdout, sys.stdout = sys.stdout, _QuietPipe(sys.stdout)
     caught: list[warnings.WarningMessage] = []
     try:
+        args = build_parser().parse_args(argv)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default", RuntimeWarning)
             return args.func(args)

@@ -4,8 +4,8 @@ One table (:data:`ENTRIES`), read three ways:
 
 * ``derive/`` renders the comments and docstrings of each generated module from
   it (with the mechanism's numbers in the shapes);
-* the README's section on the contract is :func:`markdown` (a test compares;
-  ``python -m pmcalib.derive --contract README.md`` rewrites it);
+* the section on the contract in docs/internals.md is :func:`markdown` (a test
+  compares; ``python -m pmcalib.derive --contract docs/internals.md`` rewrites it);
 * :func:`problems` checks a module against it, which :mod:`pmcalib.mechanisms`
   does on load, naming what is missing or malformed.
 
@@ -113,6 +113,12 @@ ENTRIES: tuple[Entry, ...] = (
               f"or {ANGLE_UNIT!r} (an angle)"),
     _constant("DESCRIPTIONS", "descriptions", "dict[str, str]", "P + J + X",
               "what each parameter, joint and pose coordinate is"),
+    _constant("ZEROS", "zeros", "dict[str, str]", "J + X",
+              "where each joint reading and pose coordinate is zero and which way it grows, "
+              "as found on the machine"),
+    _constant("MODE_DESCRIPTIONS", "mode_descriptions", "dict[str, str]", "W + A",
+              "how to tell each branch sign of WORKING_MODES and ASSEMBLY_MODES on the "
+              "machine"),
     _constant("POSITIVE", "positive", "tuple[str, ...]", "some of PARAMS",
               "parameters only positive values of which make sense (link lengths)"),
     _constant("ANGLES", "angles", "tuple[str, ...]", "some of P + J + X",
@@ -253,8 +259,14 @@ def _check_value(e: Entry, v: Any, m: Any) -> str | None:
     if e.type == "dict[str, str]":
         if not (isinstance(v, dict) and all(isinstance(s, str) for s in v.values())):
             return "not a dict of strings"
-        if tuple(v) != inputs:
-            return "keys are not PARAMS + JOINTS + POSE, in order"
+        keys, which = {
+            "ZEROS": ((*_names_of(m, "JOINTS"), *_names_of(m, "POSE")), "JOINTS + POSE"),
+            "MODE_DESCRIPTIONS": ((*_names_of(m, "WORKING_MODES"),
+                                   *_names_of(m, "ASSEMBLY_MODES")),
+                                  "WORKING_MODES + ASSEMBLY_MODES"),
+        }.get(e.name, (inputs, "PARAMS + JOINTS + POSE"))
+        if tuple(v) != keys:
+            return f"keys are not {which}, in order"
         if e.name == "UNITS":
             bad = sorted({u for u in v.values()} - {LENGTH_UNIT, ANGLE_UNIT})
             if bad:
@@ -330,14 +342,14 @@ def problems(module: ModuleType | Any) -> list[str]:
     return found
 
 
-# --- The README section ---------------------------------------------------------------
+# --- The documentation's section (docs/internals.md) ---------------------------------
 
 BEGIN = "<!-- contract: begin (rendered from src/pmcalib/contract.py) -->"
 END = "<!-- contract: end -->"
 
 
 def markdown() -> str:
-    """The README's section on the contract, between :data:`BEGIN` and :data:`END`."""
+    """The documentation's section on the contract, between :data:`BEGIN` and :data:`END`."""
     lines = [BEGIN, "",
              "| name | `Mechanism.` | kind | shape | type | meaning |",
              "|---|---|---|---|---|---|"]
