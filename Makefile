@@ -25,10 +25,11 @@ check-generated: $(STAMP)
 
 # The tests regenerate generated/ once (tests/conftest.py) and compare it with the
 # committed files, so `test` does not run `check-generated` (which a git hook uses) first.
-# Two pytest-xdist workers, a test file each at a time (a file's tests share its fixtures
-# and folders as in a run of one process); the session's background jobs run once for both.
+# Two pytest-xdist workers that steal tests from each other as they finish (a module's
+# fixtures may then be made once in each worker; measured 61-65 s against 64-73 s for a
+# test file per worker); the session's background jobs run once for both.
 test: $(STAMP)
-	$(PY) -m pytest -n 2 --dist loadfile
+	$(PY) -m pytest -n 2 --dist worksteal
 
 run: $(STAMP)
 	$(PY) -m pmcalib run --out out/
