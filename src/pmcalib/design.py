@@ -308,8 +308,7 @@ def position_jacobians(robot: Robot, joints: npt.ArrayLike, poses: npt.ArrayLike
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     gp, _ = explicit_jacobians(mech, p, np.asarray(joints, dtype=np.float64),
                                np.asarray(poses, dtype=np.float64))
-    lengths = [i for i, n in enumerate(mech.pose) if n not in mech.angles]
-    return gp[:, lengths, :][:, :, ~fixed_mask(mech, fix)]
+    return gp[:, mech.pose_lengths, :][:, :, ~fixed_mask(mech, fix)]
 
 
 # --- choosing ---------------------------------------------------------------------------

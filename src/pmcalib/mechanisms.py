@@ -125,6 +125,12 @@ class Mechanism:
         """True where ``names`` (e.g. ``mech.params``) are angles, in radians."""
         return np.array([n in self.angles for n in names], dtype=bool)
 
+    @property
+    def pose_lengths(self) -> list[int]:
+        """Indices of the pose coordinates that are lengths (the end effector's position,
+        not its orientation), in POSE order: a list, to index arrays with."""
+        return [i for i, n in enumerate(self.pose) if n not in self.angles]
+
     def length_mask(self, names: Sequence[str]) -> npt.NDArray[np.bool_]:
         """True where ``names`` are lengths, in the contract's length unit (mm)."""
         return np.array([self.units[n] == contract.LENGTH_UNIT for n in names], dtype=bool)

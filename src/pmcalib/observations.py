@@ -24,7 +24,7 @@ import numpy.typing as npt
 
 from pmcalib import io
 from pmcalib.errors import InputError
-from pmcalib.partial import PLANE_PARAMS, Distances, Observations, lengths, with_plane
+from pmcalib.partial import PLANE_PARAMS, Distances, Observations, with_plane
 from pmcalib.robot import Robot
 
 Array = npt.NDArray[np.float64]
@@ -101,7 +101,7 @@ def read_distances(robot: Robot, path: str) -> io.Table:
     (``NAME_2``), ``distance`` between the positions there, optional ``sigma``."""
     mech = robot.mechanism
     cols = [f"{j}_1" for j in mech.joints] + [f"{j}_2" for j in mech.joints] + [DISTANCE]
-    if len(lengths(mech)) == 0:
+    if len(mech.pose_lengths) == 0:
         raise InputError(f"--distances: the pose of {mech.name} has no length coordinate")
     return io.read_table(path, cols, (DISTANCE_STD,), what="distances", blank=(DISTANCE_STD,))
 
@@ -221,7 +221,7 @@ def separating(robot: Robot, d: Array, obs: Observations, start: Array,
     seen = np.isfinite(obs.x)
     out = [n for i, n in enumerate(mech.pose)
            if not seen[:, i].all() and np.max(np.abs(gv[:, i])) > 1e-6 * top]
-    idx = lengths(mech)
+    idx = mech.pose_lengths
     rng = np.random.default_rng(0)
     a, b = rng.integers(0, len(gv), (2, pairs))
     diff = start[a][:, idx] - start[b][:, idx]

@@ -86,14 +86,9 @@ class Observations:
         return Observations(self.q[pose], self.x[pose], d, self.plane)
 
 
-def lengths(mech: Mechanism) -> list[int]:
-    """Indices of the pose coordinates that are lengths (the position of the end effector)."""
-    return [i for i, n in enumerate(mech.pose) if n not in mech.angles]
-
-
 def plane_axes(mech: Mechanism) -> tuple[int, int, int]:
     """(p₁, p₂, height) pose indices of --plane: the first three length coordinates."""
-    idx = lengths(mech)
+    idx = mech.pose_lengths
     if len(idx) < 3:
         raise InputError(f"--plane: the pose of {mech.name} ({', '.join(mech.pose)}) has "
                          f"{len(idx)} length coordinate(s); a plane needs three")
@@ -355,7 +350,7 @@ class PartialResiduals:
         """Variance of each distance: its own σ (relative to the noise the pose noise is
         measured in when that is estimated), else the length coordinates' noise."""
         dist = self.obs.distances
-        length = float(np.mean(self.pose_var[lengths(self.mech)]))
+        length = float(np.mean(self.pose_var[self.mech.pose_lengths]))
         std = dist.std
         if self.given:
             own = std**2
@@ -379,7 +374,7 @@ class PartialResiduals:
 
     def _implicit_distances(self, d: Array):
         mech, base, dist = self.mech, d[:self.base], self.obs.distances
-        m, nx, idx = len(mech.constraint_names), len(mech.pose), lengths(mech)
+        m, nx, idx = len(mech.constraint_names), len(mech.pose), mech.pose_lengths
         self.fill_a = self._solve_free(d, dist.qa, self.fill_a)
         self.fill_b = self._solve_free(d, dist.qb, self.fill_b)
         xa, xb = self.fill_a, self.fill_b
@@ -411,7 +406,7 @@ class PartialResiduals:
 
     def _explicit_distances(self, d: Array):
         mech, base, dist = self.mech, d[:self.base], self.obs.distances
-        idx = lengths(mech)
+        idx = mech.pose_lengths
         xa = self.predict(d, dist.qa, self.fill_a)
         xb = self.predict(d, dist.qb, self.fill_b)
         self.fill_a, self.fill_b = xa, xb

@@ -84,7 +84,7 @@ class FitQuality(NamedTuple):
 def pose_spread(mech: Mechanism, x: Array) -> float:
     """RMS spread of the measured pose coordinates that are lengths (not radians),
     from at most SPREAD_POSES poses evenly taken (a scale, not a statistic)."""
-    lengths = [i for i, n in enumerate(mech.pose) if n not in mech.angles]
+    lengths = mech.pose_lengths
     if not lengths or len(x) < 2:
         return math.nan
     xs = x[:: max(1, len(x) // SPREAD_POSES)]
