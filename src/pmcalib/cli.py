@@ -359,7 +359,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def read_measurements(robot: Robot, path: str) -> io.Table:
     mech = robot.mechanism
-    table = io.read_table(path, mech.joints + mech.pose, what="measurements")
+    return _enough_poses(robot, path, io.read_table(path, mech.joints + mech.pose,
+                                                    what="measurements"))
+
+
+def _enough_poses(robot: Robot, path: str, table: io.Table) -> io.Table:
+    """The table, if it has the poses to calibrate every parameter; else the error."""
+    mech = robot.mechanism
     if len(table) < mech.min_poses:
         raise InputError(f"{path}: {len(table)} poses are too few to calibrate "
                          f"{len(mech.params)} parameters of {mech.name}: need at least "
@@ -388,8 +394,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if args.distances or args.plane or observing.is_partial(robot, table):
             return _calibrate_partial(args, robot, table, outputs, result_file, report_folder,
                                       robot_file)
-        if len(table) < mech.min_poses:
-            read_measurements(robot, args.measurements)  # says it, as for any file
+        _enough_poses(robot, args.measurements, table)
         q, x = table.stack(mech.joints), table.stack(mech.pose)
         robot, finding, modes_said = modes_from_measurements(robot, q, x)
         held = read_measurements(robot, args.held_out) if args.held_out else None
