@@ -147,7 +147,9 @@ class Problem:
             n = len(self.q)
             x = np.where(model.measured, self.observations.x, model.fill)
             rows = self._rows(subset)
-            rows = rows[rows < n] if len(rows[rows < n]) else np.arange(n)
+            rows = rows[rows < n]  # the pose rows (distance rows are numbered after them)
+            if not len(rows):
+                rows = np.arange(n)
             return self.q[rows], x[rows]
         if not subset:
             return self.q, self.x
