@@ -17,8 +17,9 @@ in the test suite.
    a per-pose loop.
 3. The default call at N = 10³ … 10⁶: time and peak memory, in a child
    process.
-4. `python -m pmcalib.derive --out <tmp>` (what `make generate` runs) from clean, and
-   `python -c "import pmcalib"`.
+4. `python -m pmcalib.derive --out <tmp>` (what `make generate` runs) from clean, the
+   same pipeline on the three planar mechanisms alone (the ones target (4) was set
+   for), and `python -c "import pmcalib"`.
 5. `pmcalib select --robot prrr --strategy d-optimal --budget 250`, end to end in
    a child process, beside the uniform select; and its exchange (design.d_optimal)
    beside the plain exchange that evaluates every candidate's gain at every step
@@ -415,6 +416,10 @@ def bench_scale(sizes: list[int], repeats: int) -> None:
                b["peak"] < 300 * 2**20, f"{b['peak'] / 2**20:.0f} MB")
 
 
+#: The mechanisms there were when target (4) was set.
+PLANAR = ("prrr", "fivebar", "rpr3")
+
+
 # --- 4. generate and import --------------------------------------------------------------
 
 
@@ -425,6 +430,15 @@ def bench_startup(repeats: int) -> None:
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([py, "-m", "pmcalib.derive", "--out", tmp], check=True, cwd=ROOT,
                            capture_output=True)
+
+    # target (4) was set (issue 5) when there were the three planar mechanisms: the same
+    # pipeline (derive's render, with its worker processes) on just those
+    planar = ("import pathlib, sys; from pmcalib.derive.generate import discover, render; "
+              f"render([m for m in discover() if m.name in {PLANAR!r}], pathlib.Path(sys.argv[1]))")
+
+    def generate_planar():
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run([py, "-c", planar, tmp], check=True, cwd=ROOT, capture_output=True)
 
     probe = ("import sys, pmcalib; bad = [m for m in ('sympy', 'matplotlib', 'scipy') "
              "if m in sys.modules]; sys.exit(1 if bad else 0)")
@@ -439,19 +453,23 @@ def bench_startup(repeats: int) -> None:
         subprocess.run([py, "-c", "import numpy"], check=True)
 
     t_gen = measure(generate, max(2, repeats // 4))
+    t_planar = measure(generate_planar, max(2, repeats // 4))
     t = compare({"pmcalib": import_pmcalib, "numpy": import_numpy,
                  "scipy": import_scipy_optimize}, repeats, dict.fromkeys(
                      ("pmcalib", "numpy", "scipy"), 1))
     t_imp, t_np, t_sc = t["pmcalib"], t["numpy"], t["scipy"]
     row("4. start-up", "python -m pmcalib.derive --out <tmp>", "all mechanisms", t_gen, "",
         "what `make generate` runs")
+    row("4. start-up", "  the same, the three planar mechanisms", ", ".join(PLANAR), t_planar, "",
+        "derive's render on just those (issue 5's target)")
     row("4. start-up", 'python -c "import pmcalib"', "", t_imp, "1",
         "no sympy, matplotlib, scipy")
     row("4. start-up", 'python -c "import numpy"', "", t_np, f"{t_np[1] / t_imp[1]:.2f}",
         "the floor")
     row("4. start-up", 'python -c "import scipy.optimize"', "", t_sc,
         f"{t_sc[1] / t_imp[1]:.2f}", "the peer")
-    target("(4) make generate under 10 s", t_gen[1] < 10, fmt(t_gen[1]))
+    target("(4) generation of the three planar mechanisms under 10 s", t_planar[1] < 10,
+           f"{fmt(t_planar[1])} (all mechanisms: {fmt(t_gen[1])})")
     target("(6) make generate, all five mechanisms, under 30 s", t_gen[1] < 30,
            fmt(t_gen[1]))
     target("(4) import pmcalib under 0.3 s, no sympy/matplotlib", t_imp[1] < 0.3,
