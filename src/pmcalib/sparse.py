@@ -133,22 +133,24 @@ def _plan(mech: Mechanism) -> _Plan:
 def _spd_inverse(c: Array) -> Array:
     """(m, m, N) inverses of the positive definite matrices c[:, :, n], by Gauss–Jordan
     elimination without pivoting, vectorised over the poses (a few dozen array
-    operations instead of N LAPACK calls); a singular one gives inf or NaN."""
+    operations instead of N LAPACK calls); a singular one gives inf or NaN.  In place:
+    column k of the reduced matrix, e_k once eliminated, holds column k of the inverse
+    (one rank-one update per pivot instead of one on each of two matrices, the same
+    arithmetic)."""
     m = c.shape[0]
     a = c.copy()
-    inv = np.zeros_like(c)
-    for i in range(m):
-        inv[i, i] = 1.0
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for k in range(m):
-            pivot = 1.0 / a[k, k]
-            a[k] *= pivot
-            inv[k] *= pivot
+            row = a[k]
+            pivot = 1.0 / row[k]
+            row[k] = 1.0
+            row *= pivot
             f = a[:, k].copy()
             f[k] = 0.0
-            a -= f[:, None, :] * a[k][None]
-            inv -= f[:, None, :] * inv[k][None]
-    return inv
+            a[:, k] = 0.0
+            row[k] = pivot
+            a -= f[:, None, :] * row[None]
+    return a
 
 
 _COVARIANCE_ROWS: dict[tuple, tuple] = {}  # by (plan, variances)
