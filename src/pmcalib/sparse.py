@@ -8,7 +8,9 @@ and, for the weighted one, the nonzero ∂f/∂pose and ∂f/∂joints.  From th
 two the covariance Cₙ = J_x Σ_x J_xᵀ + J_q Σ_q J_qᵀ of every pose follows, and its
 inverse Wₙ (in closed form for two constraints); the normal equations are then
 the m(m+1)/2 block products (Bᵢ·Wᵢⱼ) Bⱼᵀ, Bᵢ the rows of constraint i (its f and
-partials) — one product of the W-weighted blocks, stacked, with [f; ∂f/∂p] —
+partials) — for one or two constraints one product of the W-weighted blocks,
+stacked, with [f; ∂f/∂p]; for more, only the blocks themselves, one product per
+constraint (_Plan) —
 scattered into JᵀWJ, JᵀWf and fᵀWf by a table built once per mechanism from
 PARAMS_SPARSITY and SPARSE_ROW_SCALE.  The implicit formulation is the same with
 W = I: one product R Rᵀ.  Nothing of size (N, m, P) is built.  The interface is
@@ -44,8 +46,14 @@ class _Plan:
 
     R[:m + nnz] are the f rows, then constraint by constraint the nonzero ∂f/∂p
     (each less its constant factor): the right factor of every block product.
-    The left factor stacks, pair (i, j) after pair, the rows of constraint i (its
-    f and partials) times Wᵢⱼ; ``left_rows``, ``left_i`` and ``left_j`` say which.
+    With one or two constraints the left factor stacks, pair (i, j) after pair, the
+    rows of constraint i (its f and partials) times Wᵢⱼ; ``left_rows`` and
+    ``left_w`` say which.  With more, only the blocks (i, j), i <= j, are formed:
+    ``block_rows`` (m, s) are the R rows of constraint i (f, then its partials),
+    padded to a common s with its own f row (products of a padding row are never
+    scattered), and the products are, constraint i after constraint i, the
+    (s, (m − i)·s) matrix Bᵢ [Wᵢᵢ Bᵢ; Wᵢ,ᵢ₊₁ Bᵢ₊₁; …]ᵀ, flattened: m(m + 1)/2 blocks
+    of s × s instead of (all pairs' rows) × (all rows).
     """
 
     m: int
@@ -54,6 +62,7 @@ class _Plan:
     pairs: npt.NDArray[np.intp]  # (pairs, 2): (i, j), i <= j
     left_rows: npt.NDArray[np.intp]
     left_w: npt.NDArray[np.intp]  # the entry i·m + j of Wₙ each left row is weighed by
+    block_rows: npt.NDArray[np.intp] | None  # (m, s): the rows of each constraint (m > 2)
     f_scale: Array  # the constant factor of each f row
     unit_f: bool  # every f row's factor is 1
     cov_rows: npt.NDArray[np.intp]  # (m, K): R row of ∂f_i/∂(pose, joints)_k
@@ -90,40 +99,60 @@ def _plan(mech: Mechanism) -> _Plan:
                 cov_rows[i, base + k], cov_mask[i, base + k] = row, 1.0
                 row += 1
 
+    size = max(len(b) for b in blocks)
+    block_rows = np.array([b + [b[0]] * (size - len(b)) for b in blocks], np.intp) \
+        if m > 2 else None
+
+    def entries(weighted: bool):
+        """(index in the block products, i, j, left row, right row) of every product
+        the normal equations take, in the layout products() makes."""
+        if not weighted:  # the left factor is R[:right] itself
+            return [(r * right + rc, i, i, r, rc)
+                    for i in range(m) for r in blocks[i] for rc in blocks[i]], right * right
+        if block_rows is None:
+            lefts = [(p, r) for p, (i, _) in enumerate(pairs) for r in blocks[i]]
+            return [(li * right + rc, *pairs[p], r, rc) for li, (p, r) in enumerate(lefts)
+                    for rc in blocks[pairs[p][1]]], len(lefts) * right
+        out, base = [], 0
+        for i in range(m):
+            width = (m - i) * size
+            for a, r in enumerate(blocks[i]):
+                for j in range(i, m):
+                    out += [(base + a * width + (j - i) * size + b, i, j, r, rc)
+                            for b, rc in enumerate(blocks[j])]
+            base += size * width
+        return out, base
+
     def scatter(weighted: bool):
-        """(source, target, factor): entry ``source`` of the block products (flattened,
-        left rows × right rows), times ``factor`` (the rows' constant factors), adds
-        to entry ``target`` of [JᵀWJ (n·n, row-major), JᵀWf (n), fᵀWf (1)]."""
+        """(source, target, factor): entry ``source`` of the block products (flattened),
+        times ``factor`` (the rows' constant factors), adds to entry ``target`` of
+        [JᵀWJ (n·n, row-major), JᵀWf (n), fᵀWf (1)]."""
         src, dst, fac = [], [], []
-        lefts = [(p, r) for p, (i, _) in enumerate(pairs) for r in blocks[i]] if weighted \
-            else [(i, r) for i in range(m) for r in blocks[i]]
-        for li, (p, r) in enumerate(lefts):
-            i, j = pairs[p] if weighted else (p, p)
-            for rc in (blocks[j] if weighted else blocks[i]):
-                (a, _), (b, _) = owner[r], owner[rc]
-                targets = []
-                if a < 0 and b < 0:
-                    targets = [n * n + n] * (1 if i == j else 2)
-                elif b < 0:
-                    targets = [n * n + a]
-                elif a < 0:
-                    targets = [n * n + b] if i != j else []
-                else:
-                    targets = [a * n + b] + ([b * n + a] if i != j else [])
-                for t in targets:  # implicit: the left factor is R[:right] itself
-                    src.append((li if weighted else r) * right + rc)
-                    dst.append(t)
-                    fac.append(scale[r] * scale[rc])
+        listed, count = entries(weighted)
+        for source, i, j, r, rc in listed:
+            (a, _), (b, _) = owner[r], owner[rc]
+            targets = []
+            if a < 0 and b < 0:
+                targets = [n * n + n] * (1 if i == j else 2)
+            elif b < 0:
+                targets = [n * n + a]
+            elif a < 0:
+                targets = [n * n + b] if i != j else []
+            else:
+                targets = [a * n + b] + ([b * n + a] if i != j else [])
+            for t in targets:
+                src.append(source)
+                dst.append(t)
+                fac.append(scale[r] * scale[rc])
         src_a, dst_a, fac_a = np.array(src, np.intp), np.array(dst, np.intp), np.array(fac)
-        size = (n * n + n + 1) * (len(lefts) * right)
-        if size > DENSE_SCATTER:
+        if (n * n + n + 1) * count > DENSE_SCATTER:
             return src_a, dst_a, fac_a
-        pick = np.zeros((n * n + n + 1, len(lefts) * right if weighted else right * right))
+        pick = np.zeros((n * n + n + 1, count))
         np.add.at(pick, (dst_a, src_a), fac_a)
         return pick
 
     plan = _Plan(m, n, right, np.array(pairs, np.intp), np.array(left_rows, np.intp),
-                 np.array([i * m + j for i, j in left_ij], np.intp), scale[:m],
+                 np.array([i * m + j for i, j in left_ij], np.intp), block_rows, scale[:m],
                  bool(np.all(scale[:m] == 1)), cov_rows, cov_mask,
                  {w: scatter(w) for w in (False, True)})
     _PLANS[mech.name] = plan
@@ -151,6 +180,49 @@ def _spd_inverse(c: Array) -> Array:
             row[k] = pivot
             a -= f[:, None, :] * row[None]
     return a
+
+
+def _block_products(blocks: Array, w: Array) -> Array:
+    """Bᵢ [Wᵢᵢ Bᵢ; Wᵢ,ᵢ₊₁ Bᵢ₊₁; …]ᵀ (s, (m − i)·s) summed over the poses, constraint i
+    after constraint i, flattened, for blocks B (m, s, N) and W (m, m, N)."""
+    m, s, count = blocks.shape
+    out = np.empty(s * s * m * (m + 1) // 2)
+    base = 0
+    for i in range(m):
+        width = (m - i) * s
+        weighed = blocks[i:] * w[i, i:, None, :]
+        np.matmul(blocks[i], weighed.reshape(width, count).T,
+                  out=out[base: base + s * width].reshape(s, width))
+        base += s * width
+    return out
+
+
+def products(plan: _Plan, rows: Array, inv: Array | None) -> Array:
+    """The block products of the rows R of one chunk (flattened, summed over its poses):
+    without W (implicit) R[:right] R[:right]ᵀ; with W (m, m, N) and one or two
+    constraints, the left factor (the rows of constraint i, times Wᵢⱼ, pair after
+    pair) against R[:right]; with more, each constraint's rows against the
+    Wᵢⱼ-weighted rows of the constraints j >= i (the layout of _Plan)."""
+    right = rows[: plan.right]
+    if inv is None:
+        return (right @ right.T).reshape(-1)
+    if plan.block_rows is None:
+        left = rows[plan.left_rows] * inv.reshape(plan.m * plan.m, -1).take(plan.left_w, axis=0)
+        return (left @ right.T).reshape(-1)
+    return _block_products(rows.take(plan.block_rows, axis=0), inv)
+
+
+def sums(plan: _Plan, products: Array, weighted: bool) -> tuple[Array, Array, float]:
+    """JᵀWJ (n, n), JᵀWf (n) and fᵀWf over every parameter from the block products
+    (W = I when not ``weighted``)."""
+    scatter = plan.scatter[weighted]
+    n = plan.n
+    if isinstance(scatter, tuple):
+        src, dst, fac = scatter
+        out = np.bincount(dst, weights=products[src] * fac, minlength=n * n + n + 1)
+    else:
+        out = scatter @ products
+    return out[: n * n].reshape(n, n), out[n * n: n * n + n], float(out[-1])
 
 
 _COVARIANCE_ROWS: dict[tuple, tuple] = {}  # by (plan, variances)
@@ -269,27 +341,13 @@ class SparseProvider:
         return f if self.plan.unit_f else f * self.plan.f_scale[:, None]
 
     def _products(self, rows: Array, inv: Array | None) -> Array:
-        """The block products: left factor (the rows of constraint i, times Wᵢⱼ, pair
-        after pair; or R[:right] itself) against the right factor R[:right]."""
-        plan = self.plan
-        right = rows[: plan.right]
-        if inv is None:
-            return (right @ right.T).reshape(-1)
-        left = rows[plan.left_rows] * inv.reshape(plan.m * plan.m, -1).take(plan.left_w, axis=0)
-        return (left @ right.T).reshape(-1)
+        return products(self.plan, rows, inv)
 
     def _sums(self, products: Array, weighted: bool) -> tuple[Array, Array, float]:
-        scatter = self.plan.scatter[weighted]
-        n = self.plan.n
-        if isinstance(scatter, tuple):
-            src, dst, fac = scatter
-            out = np.bincount(dst, weights=products[src] * fac, minlength=n * n + n + 1)
-        else:
-            out = scatter @ products
-        jtj, jtr = out[: n * n].reshape(n, n), out[n * n: n * n + n]
+        jtj, jtr, cost = sums(self.plan, products, weighted)
         if not self.all_free:
             jtj, jtr = jtj[np.ix_(self.free, self.free)], jtr[self.free]
-        return jtj, jtr, float(out[-1])
+        return jtj, jtr, cost
 
     def evaluate(self, d: Array, frozen: Linearization | None = None) -> Linearization:
         """The normal equations at ``d``, and the frozen cost against ``frozen``."""
