@@ -166,13 +166,23 @@ class NormalStep:
     With D = diag(scale) and A = D⁻¹ JᵀJ D⁻¹ = V diag(w) Vᵀ (w ascending),
     ``inverse`` is A⁻¹, and the unscaled (JᵀJ)⁻¹ — the covariance of the
     parameters up to the noise variance — is ``inverse / scale / scale[:, None]``.
-    The singular values of the column-scaled J are √w.
+    The singular values of the column-scaled J are √w.  The eigenvalues come first
+    (they decide whether the step is safe); V only when something asks for it (a
+    damped step, the statistics), from ``matrix`` = A, once.
     """
 
     delta: npt.NDArray[np.float64]
     scale: npt.NDArray[np.float64]  # column norms of J
     eigenvalues: npt.NDArray[np.float64] = field(repr=False)  # of A, ascending
-    eigenvectors: npt.NDArray[np.float64] = field(repr=False)  # of A, columns
+    matrix: npt.NDArray[np.float64] = field(repr=False)  # A
+    vectors: list = field(default_factory=list, repr=False, compare=False)  # [V] once made
+
+    @property
+    def eigenvectors(self) -> npt.NDArray[np.float64]:
+        """V, the eigenvectors of A (columns, in the order of ``eigenvalues``)."""
+        if not self.vectors:
+            self.vectors.append(_eigh(self.matrix)[1])
+        return self.vectors[0]
 
     @property
     def condition(self) -> float:
@@ -209,17 +219,25 @@ def _numpy_eigh(a: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], ..
     return np.linalg.eigh(a)
 
 
-try:  # the gufunc np.linalg.eigh calls (lower triangle), without its checks and
-    # np.errstate, a few µs of the 10 or so a 9 × 9 matrix takes: the same numbers
+try:  # the gufuncs np.linalg.eigh, eigvalsh and solve call (lower triangle), without
+    # their checks and np.errstate, a few µs of the 10 or so a 9 × 9 matrix takes: the
+    # same numbers
     from numpy.linalg import _umath_linalg
 
     def _direct_eigh(a: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], ...]:
         return _umath_linalg.eigh_lo(a, signature="d->dd")
 
-    _direct_eigh(np.eye(2))
-    _eigh = _direct_eigh
-except Exception:  # noqa: BLE001 - another NumPy: its public eigh
-    _eigh = _numpy_eigh
+    def _direct_eigvalsh(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return _umath_linalg.eigvalsh_lo(a, signature="d->d")
+
+    def _direct_solve(a: npt.NDArray[np.float64],
+                      b: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return _umath_linalg.solve1(a, b, signature="dd->d")
+
+    _direct_eigh(np.eye(2)), _direct_eigvalsh(np.eye(2)), _direct_solve(np.eye(2), np.ones(2))
+    _eigh, _eigvalsh, _solve = _direct_eigh, _direct_eigvalsh, _direct_solve
+except Exception:  # noqa: BLE001 - another NumPy: its public eigh, eigvalsh and solve
+    _eigh, _eigvalsh, _solve = _numpy_eigh, np.linalg.eigvalsh, np.linalg.solve
 
 
 def normal_equations_step(
@@ -230,8 +248,9 @@ def normal_equations_step(
 ) -> NormalStep | None:
     """Δ minimising ‖J Δ + r‖ from JᵀJ (P, P) and Jᵀr (P,), or None if not safe.
 
-    The normal equations are scaled to unit diagonal, A = D⁻¹ JᵀJ D⁻¹, and
-    diagonalised, A = V diag(w) Vᵀ; then Δ = -D⁻¹ V diag(1/w) Vᵀ D⁻¹ Jᵀr.  The
+    The normal equations are scaled to unit diagonal, A = D⁻¹ JᵀJ D⁻¹, its
+    eigenvalues w found, and Δ = -D⁻¹ A⁻¹ D⁻¹ Jᵀr solved (LU; the eigenvectors V of
+    A = V diag(w) Vᵀ are left to whoever needs them, NormalStep.eigenvectors).  The
     step is taken only when A is positive definite and its condition number
     w_max / w_min is at most ``condition_limit``; otherwise None is returned and
     the caller solves by QR/SVD, which also names any parameters the data cannot
@@ -249,14 +268,17 @@ def normal_equations_step(
     if not np.isfinite(a).all():
         return None
     try:
-        w, v = _eigh(a)
+        w = _eigvalsh(a)
     except np.linalg.LinAlgError:
         return None
     lo, hi = w[0], w[-1]
     if not (lo > 0 and hi <= condition_limit * lo):
         return None
-    delta = (v @ (((jtr / scale) @ v) / w)) / -scale
-    return NormalStep(delta, scale, w, v)
+    step = NormalStep(_solve(a, jtr / -scale) / scale, scale, w, a)
+    if not np.isfinite(step.delta).all():  # rounding beyond the bound: the eigenvectors
+        v = step.eigenvectors
+        step = NormalStep((v @ (((jtr / scale) @ v) / w)) / -scale, scale, w, a, [v])
+    return step
 
 
 def qr_reduce(
