@@ -166,9 +166,9 @@ class NormalStep:
     With D = diag(scale) and A = D⁻¹ JᵀJ D⁻¹ = V diag(w) Vᵀ (w ascending),
     ``inverse`` is A⁻¹, and the unscaled (JᵀJ)⁻¹ — the covariance of the
     parameters up to the noise variance — is ``inverse / scale / scale[:, None]``.
-    The singular values of the column-scaled J are √w.  The eigenvalues come first
-    (they decide whether the step is safe); V only when something asks for it (a
-    damped step, the statistics), from ``matrix`` = A, once.
+    The singular values of the column-scaled J are √w.  V is made from ``matrix``
+    = A when first asked for (a damped step, the statistics), unless
+    normal_equations_step made it with w.
     """
 
     delta: npt.NDArray[np.float64]
@@ -240,6 +240,13 @@ except Exception:  # noqa: BLE001 - another NumPy: its public eigh, eigvalsh and
     _eigh, _eigvalsh, _solve = _numpy_eigh, np.linalg.eigvalsh, np.linalg.solve
 
 
+#: Up to this many parameters normal_equations_step diagonalises A at once (V then costs
+#: less than the eigenvalues alone and a solve would save); beyond, the eigenvalues
+#: decide, a solve gives the step, and V waits until asked for (a damped step, the
+#: statistics): 42 parameters, 124 µs against 55 + 11 µs.
+EAGER_EIGENVECTORS = 16
+
+
 def normal_equations_step(
     jtj: npt.NDArray[np.float64],
     jtr: npt.NDArray[np.float64],
@@ -248,9 +255,10 @@ def normal_equations_step(
 ) -> NormalStep | None:
     """Δ minimising ‖J Δ + r‖ from JᵀJ (P, P) and Jᵀr (P,), or None if not safe.
 
-    The normal equations are scaled to unit diagonal, A = D⁻¹ JᵀJ D⁻¹, its
-    eigenvalues w found, and Δ = -D⁻¹ A⁻¹ D⁻¹ Jᵀr solved (LU; the eigenvectors V of
-    A = V diag(w) Vᵀ are left to whoever needs them, NormalStep.eigenvectors).  The
+    The normal equations are scaled to unit diagonal, A = D⁻¹ JᵀJ D⁻¹, and
+    diagonalised, A = V diag(w) Vᵀ; then Δ = -D⁻¹ V diag(1/w) Vᵀ D⁻¹ Jᵀr (beyond
+    EAGER_EIGENVECTORS parameters Δ = -D⁻¹ A⁻¹ D⁻¹ Jᵀr by LU from the eigenvalues
+    alone, V made when NormalStep.eigenvectors is first asked for).  The
     step is taken only when A is positive definite and its condition number
     w_max / w_min is at most ``condition_limit``; otherwise None is returned and
     the caller solves by QR/SVD, which also names any parameters the data cannot
@@ -267,18 +275,20 @@ def normal_equations_step(
     a = jtj / (scale[:, None] * scale)
     if not np.isfinite(a).all():
         return None
+    eager = len(diag) <= EAGER_EIGENVECTORS
     try:
-        w = _eigvalsh(a)
+        w, v = _eigh(a) if eager else (_eigvalsh(a), None)
     except np.linalg.LinAlgError:
         return None
     lo, hi = w[0], w[-1]
     if not (lo > 0 and hi <= condition_limit * lo):
         return None
-    step = NormalStep(_solve(a, jtr / -scale) / scale, scale, w, a)
-    if not np.isfinite(step.delta).all():  # rounding beyond the bound: the eigenvectors
-        v = step.eigenvectors
-        step = NormalStep((v @ (((jtr / scale) @ v) / w)) / -scale, scale, w, a, [v])
-    return step
+    if v is None:
+        delta = _solve(a, jtr / -scale) / scale
+        if np.isfinite(delta).all():
+            return NormalStep(delta, scale, w, a)
+        v = _eigh(a)[1]  # rounding beyond the bound: by the eigenvectors
+    return NormalStep((v @ (((jtr / scale) @ v) / w)) / -scale, scale, w, a, [v])
 
 
 def qr_reduce(
