@@ -86,3 +86,27 @@ def test_the_batched_inverse_is_the_inverse(m):
     np.testing.assert_allclose(inv.transpose(2, 0, 1), np.linalg.inv(c.transpose(2, 0, 1)),
                                rtol=1e-9, atol=1e-12 * np.abs(inv).max())
     np.testing.assert_array_equal(c, np.einsum("ikn,jkn->ijn", g, g))  # c is left as it was
+
+
+@pytest.mark.parametrize("m", [3, 6])
+def test_the_weights_of_more_than_two_constraints_and_which_are_regular(m):
+    """W = C⁻¹ pose by pose; a singular C (here rank m − 1) or one that cannot be
+    evaluated (NaN) makes the linearization not regular."""
+    rng = np.random.default_rng(m)
+    g = rng.normal(size=(m, m + 1, 30))
+    provider = SimpleNamespace(plan=SimpleNamespace(m=m), _partials=lambda rows: rows)
+    inv, good = sparse.SparseProvider._inverse(provider, g)
+    c = np.einsum("ikn,jkn->ijn", g, g)
+    assert good
+    np.testing.assert_allclose(inv.transpose(2, 0, 1), np.linalg.inv(c.transpose(2, 0, 1)),
+                               rtol=1e-9, atol=1e-12 * np.abs(inv).max())
+    for bad in ("singular", "nan"):
+        h = g.copy()
+        if bad == "singular":
+            h[0, :, 4] = h[1, :, 4]  # two constraints alike at pose 4
+        else:
+            h[2, 0, 4] = np.nan
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            inv, good = sparse.SparseProvider._inverse(provider, h)
+        assert not good
+        np.testing.assert_allclose(inv[:, :, 5], np.linalg.inv(c[:, :, 5]), rtol=1e-9)

@@ -326,7 +326,7 @@ class SparseProvider:
         # PD_TOLERANCE for every pose (the usual case) no eigenvalue is needed
         inv = _spd_inverse(c)
         bound = np.einsum("iin->n", c) * np.einsum("iin->n", inv)
-        if np.all(bound > 0) and np.all(bound * PD_TOLERANCE < 1):
+        if not bound.size or (bound.min() > 0 and bound.max() * PD_TOLERANCE < 1):  # NaN: no
             return inv, True
         full = c.transpose(2, 0, 1)
         ok = np.isfinite(full).all(axis=(1, 2))
