@@ -22,6 +22,7 @@ import pmcalib
 from pmcalib import kinematics
 from pmcalib.cli import main
 from pmcalib.export import C_FLAGS, CLibrary
+from pmcalib.robot import default_robot_name
 
 CC = shutil.which("cc")
 needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (cc) on PATH: the exported "
@@ -71,6 +72,23 @@ def exported(tmp_path, mech, values):
             import_path(tmp_path / f"{mech.name}_export.py", f"_export_{mech.name}"))
 
 
+@pytest.fixture(scope="module")
+def exports(tmp_path_factory):
+    """exports(name): exported() of the built-in robot ``name`` at its true parameters,
+    made once per module (the tests below only call the library and the module, and
+    each of them exports the same robot at the same values)."""
+    made: dict = {}
+
+    def get(name: str):
+        if name not in made:
+            robot = pmcalib.load_robot(name)
+            made[name] = exported(tmp_path_factory.mktemp(f"export-{name}"), robot.mechanism,
+                                  robot.true)
+        return made[name]
+
+    return get
+
+
 def assert_agree(values, status, reference, label, scale=None):
     """status OK exactly where the reference is finite; there, 1e-12 relative (to
     ``scale`` where given: a residual that cancels is compared with its typical size)."""
@@ -95,11 +113,11 @@ def modes(count):
 
 @needs_cc
 @pytest.mark.parametrize("name", MECHANISMS)
-def test_exported_c_and_python_agree_with_the_generated_module(name, tmp_path):
+def test_exported_c_and_python_agree_with_the_generated_module(name, exports):
     robot = pmcalib.load_robot(name)
     mech, p = robot.mechanism, robot.true
     gen = importlib.import_module(f"pmcalib.generated.{name}")
-    lib, py = exported(tmp_path, mech, p)
+    lib, py = exports(name)
     rng = np.random.default_rng(15)
     lo, hi = robot.workspace[:, 0], robot.workspace[:, 1]
     if mech.has_inverse_kinematics:
@@ -130,7 +148,7 @@ def test_exported_c_and_python_agree_with_the_generated_module(name, tmp_path):
 
 @needs_cc
 @pytest.mark.parametrize("name", MECHANISMS)
-def test_exported_newton_solves_where_pmcalib_does(name, tmp_path):
+def test_exported_newton_solves_where_pmcalib_does(name, exports):
     """Newton's method from a start near the solution (and from hopeless starts): the C,
     the exported NumPy module and pmcalib.kinematics.newton give the same statuses and,
     where solved, the same values to within the stopping rule (a step ≤ XTOL·(1 + |u|);
@@ -138,7 +156,7 @@ def test_exported_newton_solves_where_pmcalib_does(name, tmp_path):
     points that differ by about that much), the solution near the start."""
     robot = pmcalib.load_robot(name)
     mech, p = robot.mechanism, robot.true
-    lib, py = exported(tmp_path, mech, p)
+    lib, py = exports(name)
     rng = np.random.default_rng(16)
     # pairs that close the loop: joints from the closed form at poses (or the reverse)
     if mech.has_inverse_kinematics:
@@ -176,10 +194,9 @@ def test_exported_newton_solves_where_pmcalib_does(name, tmp_path):
 
 
 @needs_cc
-def test_invalid_modes_and_inputs_are_a_status_not_nan(tmp_path):
-    robot = pmcalib.default_robot()
-    mech = robot.mechanism
-    lib, py = exported(tmp_path, mech, robot.true)
+def test_invalid_modes_and_inputs_are_a_status_not_nan(exports):
+    robot = pmcalib.load_robot(default_robot_name())
+    lib, py = exports(default_robot_name())
     x = np.array([[0.0, 0.0], [np.nan, 1.0], [np.inf, 0.0], [500.0, 500.0]])
     q, status = lib.solve_inverse(x, robot.working)
     assert list(status) == [0, 1, 1, 2] and np.isnan(q[1:]).all()
