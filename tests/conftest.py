@@ -14,6 +14,12 @@ import tempfile
 import time
 from pathlib import Path
 
+#: One BLAS thread in each process of the run (the xdist workers, the session's jobs and
+#: the tests' subprocesses inherit it): they already share the cores, and OpenBLAS's own
+#: threads, waiting on them, took an eighth more CPU (`make bench` runs with one too).
+#: Set before NumPy loads it here, and before pytest-xdist starts its workers.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import numpy as np
 import pytest
 
