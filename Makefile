@@ -28,7 +28,11 @@ check-generated: $(STAMP)
 # Two pytest-xdist workers that steal tests from each other as they finish (a module's
 # fixtures may then be made once in each worker; measured 61-65 s against 64-73 s for a
 # test file per worker); the session's background jobs run once for both.
+# compileall first: where PYTHONDONTWRITEBYTECODE is set no process writes bytecode, so
+# each of the run's ~30 Python processes compiled the package afresh (~3 s of CPU); with
+# __pycache__/ written here (ignored by git) they read it, and still write none elsewhere.
 test: $(STAMP)
+	$(PY) -m compileall -q src generated derive
 	$(PY) -m pytest -n 2 --dist worksteal
 
 run: $(STAMP)
