@@ -148,6 +148,20 @@ def pytest_configure(config: pytest.Config) -> None:
         _shared_folder()  # the xdist controller: made before the workers start
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_collection(session: pytest.Session):
+    """While the test modules are imported, pytest may cache them as it rewrites their
+    asserts (tests/__pycache__/, ignored by git), even where PYTHONDONTWRITEBYTECODE is
+    set: rewriting them took each xdist worker 0.7 s of CPU.  Nothing else is imported
+    then that a test expects to leave no bytecode beside it (the tests' own folders are
+    made later), and the setting is back as the first test runs."""
+    was, sys.dont_write_bytecode = sys.dont_write_bytecode, False
+    try:
+        return (yield)
+    finally:
+        sys.dont_write_bytecode = was
+
+
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config,
                                   items: list[pytest.Item]) -> None:
     for name in ("regenerated", "tutorial", "rendered_code"):
