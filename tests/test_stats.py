@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy import stats as sps
 
 import pmcalib
 from pmcalib import stats
@@ -18,6 +17,10 @@ def robot():
 
 @pytest.mark.parametrize("k", [1, 2, 3, 4, 5, 6])
 def test_chi_square_tail_and_quantile(k):
+    # the reference imported here: scipy.stats takes 0.6 s to load, which every xdist
+    # worker paid as it collected this module
+    from scipy import stats as sps
+
     for x in (0.1, 1.0, 3.0, 12.0):
         assert stats.chi2_sf(x, k) == pytest.approx(sps.chi2.sf(x, k), rel=1e-10)
     for prob in (0.5, 0.95, 0.999):
