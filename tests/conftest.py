@@ -14,6 +14,18 @@ import tempfile
 import time
 from pathlib import Path
 
+#: One BLAS thread in each process of the run (the xdist workers, the session's jobs and
+#: the tests' subprocesses inherit it): they already share the cores, and OpenBLAS's own
+#: threads, waiting on them, took an eighth more CPU (`make bench` runs with one too).
+#: Set before NumPy loads it here, and before pytest-xdist starts its workers.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+#: SymPy's cache (read as SymPy loads; 1000 entries by default) holds ten times as many
+#: entries in every process of the run: the session's regeneration took 17.4 s of CPU
+#: with it against 20.0 s, the code rendered beside it 8.8-9.1 against 9.4-10.1, the
+#: tutorial's derive 6.5 against 6.8; the same bytes (the tests compare the regenerated
+#: files with the committed ones, which `make generate` made under the default).
+os.environ.setdefault("SYMPY_CACHE_SIZE", "10000")
+
 import numpy as np
 import pytest
 
@@ -140,6 +152,20 @@ def _job(name: str) -> _Job:
 def pytest_configure(config: pytest.Config) -> None:
     if not hasattr(config, "workerinput") and config.getoption("numprocesses", None):
         _shared_folder()  # the xdist controller: made before the workers start
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_collection(session: pytest.Session):
+    """While the test modules are imported, pytest may cache them as it rewrites their
+    asserts (tests/__pycache__/, ignored by git), even where PYTHONDONTWRITEBYTECODE is
+    set: rewriting them took each xdist worker 0.7 s of CPU.  Nothing else is imported
+    then that a test expects to leave no bytecode beside it (the tests' own folders are
+    made later), and the setting is back as the first test runs."""
+    was, sys.dont_write_bytecode = sys.dont_write_bytecode, False
+    try:
+        return (yield)
+    finally:
+        sys.dont_write_bytecode = was
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config,
