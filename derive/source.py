@@ -67,7 +67,8 @@ def load(path: str | Path) -> tuple[Mechanism, bytes]:
         raise GenerationError(f"{path}: not a Python file")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module  # dataclasses and pickling look modules up by name
-    try:
+    keep, sys.dont_write_bytecode = sys.dont_write_bytecode, True  # no __pycache__/ beside
+    try:  # the user's file
         try:
             compile(data, str(path), "exec")
         except SyntaxError as exc:
@@ -93,6 +94,7 @@ def load(path: str | Path) -> tuple[Mechanism, bytes]:
             raise GenerationError(f"{path}:{line}: {type(exc).__name__}: {exc}") from None
     finally:
         sys.modules.pop(name, None)
+        sys.dont_write_bytecode = keep
     mech = getattr(module, "MECHANISM", None)
     if not isinstance(mech, Mechanism):
         found = "none" if mech is None else f"a {type(mech).__name__}"

@@ -173,9 +173,12 @@ def test_derive_refuses_what_is_not_a_mechanism_file(tmp_path, capsys):
     assert not (tmp_path / "g").exists()
 
 
-def test_derive_refuses_an_output_folder_it_cannot_use(tutorial, tmp_path, capsys):
+def test_derive_refuses_an_output_folder_it_cannot_use(tutorial, tmp_path, capsys,
+                                                       monkeypatch):
     """Before the pipeline runs: an empty --out, a file where the folder goes, a file of
-    the module's name that is the derivation itself."""
+    the module's name that is the derivation itself (and running the user's file leaves
+    no __pycache__/ beside it, where Python may write bytecode)."""
+    monkeypatch.setattr(sys, "dont_write_bytecode", False)
     folder, _ = tutorial
     source = folder / "mechanism.py"
     (tmp_path / "file").write_text("x")
@@ -189,6 +192,19 @@ def test_derive_refuses_an_output_folder_it_cannot_use(tutorial, tmp_path, capsy
     assert "refusing to overwrite" in capsys.readouterr().err
     assert mine.read_text() == source.read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "rrr3.py"]
+    assert sys.dont_write_bytecode is False  # as it was
+
+
+def test_loading_a_generated_module_writes_nothing_beside_it(tutorial, tmp_path,
+                                                             monkeypatch):
+    """A user's generated module is run where it is: no __pycache__/ appears there."""
+    monkeypatch.setattr(sys, "dont_write_bytecode", False)
+    folder, _ = tutorial
+    shutil.copy(folder / "generated" / "rrr3.py", tmp_path / "rrr3.py")
+    mech = pmcalib.mechanism(tmp_path / "rrr3.py")
+    assert mech.name == "rrr3" and len(mech.params) == 21
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rrr3.py"]
+    assert sys.dont_write_bytecode is False
 
 
 @pytest.mark.parametrize("missing", ["sympy", "jinja2"])

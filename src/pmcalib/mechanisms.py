@@ -12,6 +12,7 @@ import hashlib
 import importlib
 import importlib.util
 import os
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -195,11 +196,14 @@ def from_path(path: str | Path) -> Mechanism:
     if spec is None or spec.loader is None:  # pragma: no cover - a .py file always has one
         raise InputError(f"{path}: cannot load it as a Python module")
     module = importlib.util.module_from_spec(spec)
-    try:
+    keep, sys.dont_write_bytecode = sys.dont_write_bytecode, True  # no __pycache__/ beside
+    try:  # the user's files
         spec.loader.exec_module(module)
     except Exception as exc:  # noqa: BLE001 - a damaged module: say so, in one line
         raise InputError(f"{path}: cannot load the generated module ({type(exc).__name__}: "
                          f"{' '.join(str(exc).split())})") from None
+    finally:
+        sys.dont_write_bytecode = keep
     mech = Mechanism.from_module(module, file=key[0])
     _BY_PATH[key] = mech
     return mech
