@@ -23,6 +23,15 @@ differentiates, verifies and renders it.  The public names, by what they are for
 docs/derive.md (*Your own mechanism*) walks through a complete file.
 """
 
+import os
+import sys
+
+if "sympy" not in sys.modules:
+    #: SymPy's cache, read as SymPy loads (1000 entries by default): ten times as many
+    #: make a derivation about a tenth faster, with the same output (the worker processes
+    #: of `make generate` inherit it).
+    os.environ.setdefault("SYMPY_CACHE_SIZE", "10000")
+
 try:
     import sympy  # noqa: F401
 except ImportError as exc:  # pragma: no cover - depends on the installation
