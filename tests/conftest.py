@@ -19,11 +19,11 @@ from pathlib import Path
 #: threads, waiting on them, took an eighth more CPU (`make bench` runs with one too).
 #: Set before NumPy loads it here, and before pytest-xdist starts its workers.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-#: SymPy's cache (read as SymPy loads; 1000 entries by default) holds ten times as many
-#: entries in every process of the run: the session's regeneration took 17.4 s of CPU
-#: with it against 20.0 s, the code rendered beside it 8.8-9.1 against 9.4-10.1, the
-#: tutorial's derive 6.5 against 6.8; the same bytes (the tests compare the regenerated
-#: files with the committed ones, which `make generate` made under the default).
+#: SymPy's cache at the size pmcalib.derive sets when it loads SymPy first (10000 entries,
+#: against 1000): here for the test modules that import SymPy before pmcalib.derive.  The
+#: session's jobs (regeneration, the code under another seed, the tutorial's derive) go
+#: through derive and took 17.4, 8.8-9.1 and 6.5 s of CPU with it against 20.0, 9.4-10.1
+#: and 6.8; the same bytes.
 os.environ.setdefault("SYMPY_CACHE_SIZE", "10000")
 
 import numpy as np
