@@ -23,6 +23,8 @@ import tokenize
 import traceback
 from pathlib import Path
 
+from pmcalib.mechanisms import without_bytecode
+
 from . import generate
 from .model import GenerationError, Mechanism
 from .specs import Provenance, Spec
@@ -67,8 +69,7 @@ def load(path: str | Path) -> tuple[Mechanism, bytes]:
         raise GenerationError(f"{path}: not a Python file")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module  # dataclasses and pickling look modules up by name
-    keep, sys.dont_write_bytecode = sys.dont_write_bytecode, True  # no __pycache__/ beside
-    try:  # the user's file
+    try:
         try:
             compile(data, str(path), "exec")
         except SyntaxError as exc:
@@ -76,7 +77,8 @@ def load(path: str | Path) -> tuple[Mechanism, bytes]:
         except ValueError as exc:  # e.g. null bytes
             raise GenerationError(f"{path}: not Python source ({exc})") from None
         try:
-            spec.loader.exec_module(module)
+            with without_bytecode():
+                spec.loader.exec_module(module)
         except GenerationError as exc:
             if exc.origin is not None:
                 raise
@@ -94,7 +96,6 @@ def load(path: str | Path) -> tuple[Mechanism, bytes]:
             raise GenerationError(f"{path}:{line}: {type(exc).__name__}: {exc}") from None
     finally:
         sys.modules.pop(name, None)
-        sys.dont_write_bytecode = keep
     mech = getattr(module, "MECHANISM", None)
     if not isinstance(mech, Mechanism):
         found = "none" if mech is None else f"a {type(mech).__name__}"

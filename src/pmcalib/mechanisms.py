@@ -8,12 +8,13 @@ the same things under typed, snake-case names.  Nothing here knows any mechanism
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib
 import importlib.util
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -156,6 +157,17 @@ def is_path(name: str) -> bool:
     return name.endswith(".py") or "/" in name or os.sep in name
 
 
+@contextlib.contextmanager
+def without_bytecode() -> Iterator[None]:
+    """Run a user's file (a generated module, a mechanism's derivation) where it is,
+    leaving no __pycache__/ beside it; the setting is back afterwards."""
+    keep, sys.dont_write_bytecode = sys.dont_write_bytecode, True
+    try:
+        yield
+    finally:
+        sys.dont_write_bytecode = keep
+
+
 def from_path(path: str | Path) -> Mechanism:
     """The mechanism of the generated module at ``path`` (a file ``pmcalib derive`` wrote).
 
@@ -196,14 +208,12 @@ def from_path(path: str | Path) -> Mechanism:
     if spec is None or spec.loader is None:  # pragma: no cover - a .py file always has one
         raise InputError(f"{path}: cannot load it as a Python module")
     module = importlib.util.module_from_spec(spec)
-    keep, sys.dont_write_bytecode = sys.dont_write_bytecode, True  # no __pycache__/ beside
-    try:  # the user's files
-        spec.loader.exec_module(module)
+    try:
+        with without_bytecode():
+            spec.loader.exec_module(module)
     except Exception as exc:  # noqa: BLE001 - a damaged module: say so, in one line
         raise InputError(f"{path}: cannot load the generated module ({type(exc).__name__}: "
                          f"{' '.join(str(exc).split())})") from None
-    finally:
-        sys.dont_write_bytecode = keep
     mech = Mechanism.from_module(module, file=key[0])
     _BY_PATH[key] = mech
     return mech
