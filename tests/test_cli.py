@@ -427,3 +427,45 @@ def test_result_json_is_built_in_one_place_from_what_the_command_knows():
     assert "selection" not in doc and set(doc["errors"]) == set(robot.mechanism.params)
     bare = report.result_document(robot, result, std_errors=final_std_errors(result))
     assert not {"measurements", "pose_std", "outlier_lines", "validation"} & set(bare)
+
+
+def _parsed(parser, argv: list[str], capsys) -> tuple:
+    """(namespace as a dict, exit code, stdout, stderr) of one parse; the command by name."""
+    try:
+        ns, code = vars(parser.parse_args(argv)), None
+    except SystemExit as exc:
+        ns, code = None, exc.code
+    out, err = capsys.readouterr()
+    if ns is not None:
+        func = ns.pop("func")
+        ns["func"] = (func.module, func.name)
+    return ns, code, out, err
+
+
+def test_the_parser_made_once_parses_as_one_made_afresh(monkeypatch, capsys):
+    """main() parses with one parser per process (cli._parser): every command's help and
+    usage errors, and a parse after any other, are those of a parser made afresh."""
+    from pmcalib import cli
+
+    monkeypatch.setenv("COLUMNS", "100")  # the help's width, taken as each help is made
+    monkeypatch.setattr(cli, "_PARSER", None)
+    names = list(cli.build_parser()._actions[-1].choices)
+    assert {"run", "select", "calibrate", "audit", "klipper", "export"} <= set(names)
+    argvs = [["--help"], [], ["nope"], ["run"], ["run", "--budget", "20", "--seed", "3"],
+             ["run", "--budget", "20", "--step", "2"], ["run", "--budget", "0"],
+             ["run", "--strategy", "d-optimal", "--tolerance", "0", "--fix", "a,b"],
+             ["select", "--robot", "prrr", "--out", "p.csv", "--budget", "30"],
+             ["calibrate", "--robot", "prrr", "--measurements", "m.csv", "--out", "r.json",
+              "--pose-std", "0.1", "--loss", "huber"], ["calibrate", "--robot", "prrr"],
+             ["audit", "f.txt", "--rename", "a=b", "--rename", "c=d"], ["audit", "g.txt"],
+             ["klipper", "import", "--help"], ["klipper"], ["study", "--robot", "prrr"]]
+    argvs += [[name, "--help"] for name in names]
+    once = cli._parser()
+    assert cli._parser() is once  # made once
+    for argv in argvs + argvs[::-1]:  # each parse after all the others, in both orders
+        assert _parsed(once, argv, capsys) == _parsed(cli.build_parser(), argv, capsys), argv
+    first = once.parse_args(["audit", "f.txt", "--rename", "a=b"])
+    first.rename.append("x=y")  # a command changing its namespace changes no later one
+    assert once.parse_args(["audit", "f.txt"]).rename is None
+    assert once.parse_args(["audit", "f.txt", "--rename", "c=d"]).rename == ["c=d"]
+    assert cli._immutable_defaults(once)

@@ -966,7 +966,74 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in COMMAND_MODULES:
         importlib.import_module(module).register(sub)
+    _by_name(parser)
     return parser
+
+
+class _Command:
+    """A subcommand's ``func``, found by its module and name when it is called: a parser
+    made once (_parser) runs whatever the module holds under that name then, as a parser
+    made afresh would (a test may have replaced ``pmcalib.cli.cmd_simulate``)."""
+
+    __slots__ = ("module", "name")
+
+    def __init__(self, module: str, name: str) -> None:
+        self.module, self.name = module, name
+
+    def __call__(self, args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(self.module), self.name)(args)
+
+    def __repr__(self) -> str:
+        return f"<command {self.module}.{self.name}>"
+
+
+def _by_name(parser: argparse.ArgumentParser) -> None:
+    """Every ``func`` default of ``parser`` and its subparsers (nested too) as a _Command."""
+    func = parser.get_default("func")
+    if callable(func) and not isinstance(func, _Command):
+        module, name = getattr(func, "__module__", None), getattr(func, "__qualname__", "")
+        if module and getattr(sys.modules.get(module), name, None) is func:
+            parser.set_defaults(func=_Command(module, name))
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):  # aliases: one parser
+                _by_name(child)
+
+
+#: The parser main() parses with, made once per process (building it took ~4 ms, and
+#: the tests call main() some 500 times), with what its help was made from: the built-in
+#: robots, the default one and the mechanisms (made again should any of them change).
+_PARSER: tuple[tuple, argparse.ArgumentParser] | None = None
+
+
+def _parser() -> argparse.ArgumentParser:
+    """build_parser(), made once: parsing leaves no state in a parser (each parse makes its
+    own namespace; the defaults are never lists or other objects a command could change,
+    see _immutable_defaults), and the commands are found by name (_Command)."""
+    global _PARSER
+    from pmcalib.mechanisms import available
+
+    key = (builtin_robots(), default_robot_name(), available())
+    if _PARSER is None or _PARSER[0] != key:
+        parser = build_parser()
+        _PARSER = (key, parser) if _immutable_defaults(parser) else None
+        return parser
+    return _PARSER[1]
+
+
+def _immutable_defaults(parser: argparse.ArgumentParser) -> bool:
+    """Whether every default of ``parser`` and its subparsers is an object no command
+    can change in place (shared by every namespace parsed with it)."""
+    plain = (type(None), str, int, float, bool, tuple, frozenset, _Command)
+    if not all(isinstance(v, plain) for v in parser._defaults.values()):
+        return False
+    for action in parser._actions:
+        if not isinstance(action.default, plain) and action.default is not argparse.SUPPRESS:
+            return False
+        if isinstance(action, argparse._SubParsersAction) and not all(
+                _immutable_defaults(child) for child in action.choices.values()):
+            return False
+    return True
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -1030,7 +1097,7 @@ def main(argv: list[str] | None = None) -> int:
     stdout, sys.stdout = sys.stdout, _QuietPipe(sys.stdout)
     caught: list[warnings.WarningMessage] = []
     try:
-        args = build_parser().parse_args(argv)
+        args = _parser().parse_args(argv)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default", RuntimeWarning)
             return args.func(args)
