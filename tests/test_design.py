@@ -382,3 +382,29 @@ def test_three_fold_over_the_guarded_region(robot, fine, budget):
     seed = select_uniform(robot, budget=budget)
     s = design.predict(robot, seed.joints, seed.poses, cand, pose_std=sigma)
     assert s.worst_position_std < 3 * sigma * np.sqrt(p / budget)
+
+
+def test_candidates_kept_are_the_candidates_computed_and_every_call_owns_its_arrays(robot):
+    """candidates() keeps its last answers by everything they follow from: a second call
+    gives what computing again gives, in arrays of its own; a robot changed in place, or
+    another argument, is computed afresh."""
+    first = design.candidates(robot, step=3.0)
+    again = design.candidates(robot, step=3.0)
+    fresh = design._candidates(robot, 3.0, DEFAULT_MARGIN, robot.nominal, None)
+    for name in ("poses", "joints", "margin"):
+        a, b, c = (getattr(x, name) for x in (first, again, fresh))
+        assert np.array_equal(a, c) and np.array_equal(b, c)
+        assert a.flags.writeable and not np.shares_memory(a, b)
+        a[...] = np.nan  # a caller may change what it was given
+    assert again.step == fresh.step == 3.0
+    assert np.array_equal(design.candidates(robot, step=3.0).poses, fresh.poses)
+    changed = pmcalib.load_robot("prrr")
+    changed.nominal[0] += 5.0  # the same mechanism, another geometry
+    moved = design.candidates(changed, step=3.0)
+    assert np.array_equal(moved.poses, design._candidates(
+        changed, 3.0, DEFAULT_MARGIN, changed.nominal, None).poses)
+    assert not np.array_equal(moved.poses, fresh.poses)
+    for margin, tolerance in ((0.2, None), (DEFAULT_MARGIN, 0.0), (DEFAULT_MARGIN, 3.0)):
+        assert np.array_equal(design.candidates(robot, 3.0, margin, tolerance=tolerance).poses,
+                              design._candidates(robot, 3.0, margin, robot.nominal,
+                                                 tolerance).poses)
