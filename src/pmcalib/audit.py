@@ -299,6 +299,23 @@ def _polish(f: Any, jx: Any, pose: list, fixed: dict, x: Sequence[float],
     return list(xs)
 
 
+def mechanism_of(name: Any) -> Any:
+    """The ``pmcalib.derive.Mechanism`` of ``name``: a mechanism of
+    pmcalib.derive.mechanisms (KeyError if there is none), the path of a mechanism file
+    (GenerationError: the file, what is wrong), or a Mechanism itself."""
+    if isinstance(name, str) and is_path(name):
+        from pmcalib.derive.source import derivation_of
+
+        return derivation_of(name)
+    if isinstance(name, str):
+        try:
+            module = importlib.import_module(f"pmcalib.derive.mechanisms.{name}")
+        except ModuleNotFoundError:
+            raise KeyError(name) from None
+        return module.MECHANISM
+    return name
+
+
 class Derivation:
     """One mechanism's derivation (derive/), with what a claim may name."""
 
@@ -310,18 +327,7 @@ class Derivation:
         from pmcalib.derive import calculus, readable
         from pmcalib.derive.sampling import Sampler
 
-        if isinstance(name, str) and is_path(name):
-            from pmcalib.derive.source import derivation_of
-
-            mech = derivation_of(name)  # GenerationError: the file, what is wrong
-        elif isinstance(name, str):
-            try:
-                module = importlib.import_module(f"pmcalib.derive.mechanisms.{name}")
-            except ModuleNotFoundError:
-                raise KeyError(name) from None
-            mech = module.MECHANISM
-        else:
-            mech = name
+        mech = mechanism_of(name)
         self.mech = mech
         self.calculus, self.forms = calculus, readable
         self.vocabulary = vocabulary(mech)
@@ -738,19 +744,15 @@ def _claim_text(raw: str) -> str:
     return raw.split("#", 1)[0]
 
 
-def audit_text(d: Derivation, lines: list[str], rename: Mapping[str, str] | None = None,
-               *, claim_seconds: float | None = CLAIM_SECONDS,
-               file_seconds: float | None = FILE_SECONDS) -> Audit:
-    """Audit ``lines`` (a file's) against ``d``, with the student's ``rename``s."""
-    import numpy as np
-
-    d.shown.clear()
-    d._shown_by.clear()
+def read_lines(lines: Sequence[str]) -> tuple[dict[str, str], list[tuple[int, list[str]]],
+                                              list[tuple[int, str]], list[Outcome]]:
+    """(renames, parameter lists, claims, unreadable directives) of a file's lines, each
+    with its line number: what audit_text reads before it checks a claim (no SymPy)."""
     given: dict[str, str] = {}
     lists: list[tuple[int, list[str]]] = []
     claims: list[tuple[int, str]] = []
-    notes: list[str] = []
     early: list[Outcome] = []
+    listed: dict[str, list[str] | None] = {}  # parameter_list of each text, once
     for number, raw in enumerate(lines, start=1):
         found = directive(raw)
         if found is not None:
@@ -766,11 +768,56 @@ def audit_text(d: Derivation, lines: list[str], rename: Mapping[str, str] | None
         claim = _claim_text(raw)
         if not claim.strip():
             continue
-        items = parameter_list(claim)
+        if claim not in listed:
+            listed[claim] = parameter_list(claim)
+        items = listed[claim]
         if items is not None:
-            lists.append((number, items))
+            lists.append((number, list(items)))
             continue
         claims.append((number, claim))
+    return given, lists, claims, early
+
+
+def _too_many(count: int) -> str:
+    return f"{count} claims; pmcalib audit checks at most {MAX_CLAIMS} in one file: split it"
+
+
+@dataclass
+class _Unsampled:
+    """What a refused file's audit shows of its mechanism (refused_audit): its names, and
+    no configurations; a Derivation would sample them first."""
+
+    mech: Any
+    vocabulary: Vocabulary
+    shown: list = field(default_factory=list)
+
+
+def refused_audit(mech: Any, lines: Sequence[str], rename: Mapping[str, str] | None = None,
+                  ) -> Audit | None:
+    """The audit of a file with more than MAX_CLAIMS claims, as audit_text refuses it
+    (the same report, JSON and message), made from the mechanism without sampling a
+    Derivation; None for any other file (``mech``: a ``pmcalib.derive.Mechanism``)."""
+    if len(lines) <= MAX_CLAIMS:  # no more claims than lines
+        return None
+    given, _, claims, _ = read_lines(lines)
+    if len(claims) <= MAX_CLAIMS:
+        return None
+    given.update(rename or {})
+    d = _Unsampled(mech, vocabulary(mech))
+    return Audit(d, [], d.vocabulary.with_renames(given),  # type: ignore[arg-type]
+                 refused=_too_many(len(claims)))
+
+
+def audit_text(d: Derivation, lines: list[str], rename: Mapping[str, str] | None = None,
+               *, claim_seconds: float | None = CLAIM_SECONDS,
+               file_seconds: float | None = FILE_SECONDS) -> Audit:
+    """Audit ``lines`` (a file's) against ``d``, with the student's ``rename``s."""
+    import numpy as np
+
+    d.shown.clear()
+    d._shown_by.clear()
+    given, lists, claims, early = read_lines(lines)
+    notes: list[str] = []
     given.update(rename or {})
     vocab = d.vocabulary.with_renames(given)
     bad = [f"{k}={v}" for k, v in given.items() if v not in vocab.names]
@@ -780,8 +827,7 @@ def audit_text(d: Derivation, lines: list[str], rename: Mapping[str, str] | None
             f"({', '.join(n for n, k in vocab.names.items() if k != 'intermediate')})"]))
     audit = Audit(d, [], vocab, notes=notes)
     if len(claims) > MAX_CLAIMS:
-        audit.refused = (f"{len(claims)} claims; pmcalib audit checks at most {MAX_CLAIMS} "
-                         "in one file: split it")
+        audit.refused = _too_many(len(claims))
         return audit
     outcomes = list(early)
     start = time.monotonic()
@@ -1181,8 +1227,16 @@ def cmd_audit(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"pmcalib audit: {args.file}: {exc}", file=sys.stderr)
         return 2
+    refused = None
     try:
-        derivation = _DERIVATIONS.get(name) or _DERIVATIONS.setdefault(name, Derivation(name))
+        derivation = _DERIVATIONS.get(name)
+        if derivation is None and len(lines) > MAX_CLAIMS:  # refused before any sampling?
+            mech = mechanism_of(name)
+            refused = refused_audit(mech, lines, rename)
+            if refused is None:
+                derivation = _DERIVATIONS.setdefault(name, Derivation(mech))
+        elif derivation is None:
+            derivation = _DERIVATIONS.setdefault(name, Derivation(name))
     except KeyError:
         print(f"pmcalib audit: unknown mechanism {cut(name, 40)!r}; available: "
               f"{', '.join(_mechanism_names())}, or the path of a mechanism file (or of the "
@@ -1194,7 +1248,7 @@ def cmd_audit(args: argparse.Namespace) -> int:
         print(f"pmcalib audit: --mechanism: {' '.join(str(exc).split())[:380]}",
               file=sys.stderr)
         return 2
-    audit = audit_text(derivation, lines, rename)
+    audit = refused if refused is not None else audit_text(derivation, lines, rename)
     if note:
         audit.notes.insert(0, note)
     if args.json:
