@@ -204,3 +204,29 @@ def test_plain_newton_from_a_nearby_start_solves_both_ways(mech_name):
     bad = kinematics.newton(mech_name, p, "q", q, start)
     assert bad.status[0] == kinematics.INVALID_INPUT and np.isnan(bad.values[0]).all()
     assert bad.ok[1:].all()
+
+
+@pytest.mark.parametrize("k", [2, 3, 6])
+def test_the_singularity_check_is_the_inverse_condition_number(k):
+    """_health calls a Jacobian singular exactly where the inverse condition number of
+    its equilibrated form is at most SINGULAR_TOLERANCE (it takes the singular values
+    only where |det| does not settle it), and gives det's sign."""
+    rng = np.random.default_rng(k)
+    u, _ = np.linalg.qr(rng.normal(size=(400, k, k)))
+    v, _ = np.linalg.qr(rng.normal(size=(400, k, k)))
+    # inverse condition numbers from 1 down to 1e-13, many near the tolerance
+    smallest = 10.0 ** rng.uniform(-13, 0, 400)
+    smallest[:100] = kinematics.SINGULAR_TOLERANCE * 10.0 ** rng.uniform(-1.5, 1.5, 100)
+    s = np.ones((400, k))
+    s[:, -1] = smallest
+    j = np.einsum("nij,nj,nkj->nik", u, s, v) * rng.uniform(0.1, 100, (400, k, 1))
+    j[7, 0, :] = np.nan
+    j[9] = 0.0
+    sign, singular = kinematics._health(j)
+    e = kinematics._equilibrated(j)
+    finite = np.isfinite(e).all(axis=(1, 2))
+    sv = np.linalg.svd(np.where(finite[:, None, None], e, 1.0), compute_uv=False)
+    expected = ~finite | (sv[:, -1] / sv[:, 0] <= kinematics.SINGULAR_TOLERANCE)
+    assert np.array_equal(singular, expected)
+    assert 20 < expected.sum() < 380 and singular[7] and singular[9]
+    assert np.array_equal(sign[finite], np.sign(np.linalg.det(e[finite])))

@@ -347,17 +347,32 @@ def _equilibrated(j: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         return j / np.linalg.norm(j, axis=1, keepdims=True)
 
 
-def _health(j: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray]:
-    """(sign of det, inverse condition number) of each equilibrated Jacobian."""
+def _health(j: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64],
+                                                npt.NDArray[np.bool_]]:
+    """(sign of det, whether singular) of each equilibrated Jacobian: singular where its
+    inverse condition number s_min/s_max is at most SINGULAR_TOLERANCE (or it is not
+    finite).
+
+    The singular values are needed only where |det| does not settle it: the columns
+    of an equilibrated k × k matrix have unit length, so s_max ≤ ‖E‖_F = √k and
+    s_min/s_max ≥ |det| / s_max^k ≥ |det| / k^(k/2); a row with |det| above twice
+    SINGULAR_TOLERANCE · k^(k/2) is far from singular (the margin of 2 dwarfs the
+    rounding of det, of the norms and of the singular values), the others get their
+    singular values.
+    """
     e = _equilibrated(j)
     finite = np.isfinite(e).all(axis=(1, 2))
     sign = np.zeros(len(j))
-    rcond = np.zeros(len(j))
+    singular = ~finite
     if finite.any():
-        sign[finite] = np.sign(np.linalg.det(e[finite]))
-        s = np.linalg.svd(e[finite], compute_uv=False)
-        rcond[finite] = s[:, -1] / s[:, 0]
-    return sign, rcond
+        det = np.linalg.det(e[finite])
+        sign[finite] = np.sign(det)
+        k = e.shape[-1]
+        unsure = np.flatnonzero(finite)[~(np.abs(det) > 2 * SINGULAR_TOLERANCE * k ** (k / 2))]
+        if len(unsure):
+            s = np.linalg.svd(e[unsure], compute_uv=False)
+            singular[unsure] = s[:, -1] / s[:, 0] <= SINGULAR_TOLERANCE
+    return sign, singular
 
 
 def _solve(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]
@@ -422,8 +437,8 @@ def _continue(mech: Mechanism, p, known: str, k_target, ref: Configuration,
     if not conv[0] and not singular[0]:
         raise KinematicsError(f"the reference configuration does not close the loop of "
                               f"{mech.name} for these parameters")
-    sign_ref, rcond_ref = _health(system.ju(k0[None], u_ref))
-    if singular[0] or rcond_ref[0] <= SINGULAR_TOLERANCE:
+    sign_ref, singular_ref = _health(system.ju(k0[None], u_ref))
+    if singular[0] or singular_ref[0]:
         raise KinematicsError(f"the reference configuration of {mech.name} is singular: it "
                               "cannot define a branch; choose one away from singularities")
 
@@ -482,14 +497,14 @@ def _track(system: _System, k_start, u_start, sign0, k1, count):
         code[idx[fail & sing]] = SINGULAR
         code[idx[fail & ~sing]] = NO_CONVERGENCE
         ju_new = system.ju(k_next, u_new)
-        sign, rcond = _health(ju_new)
+        sign, near = _health(ju_new)
         crossed = conv & (sign != sign0)
         # the corrector may only refine the prediction, not jump to another branch
         size = np.abs(np.where(ok[:, None], du, u_new - ui)).max(axis=1)
         jump = np.abs(u_new - u_pred).max(axis=1)
         jumped = conv & (jump > 0.5 * size + 1e-9 * (1.0 + np.abs(u_new).max(axis=1)))
         code[idx[crossed | jumped]] = BRANCH_CHANGE
-        singular = conv & ~crossed & (rcond <= SINGULAR_TOLERANCE)
+        singular = conv & ~crossed & near
         code[idx[singular]] = SINGULAR
         solved = code[idx] == OK
         alive[idx[~solved]] = False
