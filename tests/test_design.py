@@ -404,7 +404,10 @@ def test_candidates_kept_are_the_candidates_computed_and_every_call_owns_its_arr
     assert np.array_equal(moved.poses, design._candidates(
         changed, 3.0, DEFAULT_MARGIN, changed.nominal, None).poses)
     assert not np.array_equal(moved.poses, fresh.poses)
-    for margin, tolerance in ((0.2, None), (DEFAULT_MARGIN, 0.0), (DEFAULT_MARGIN, 3.0)):
+    spelt = {n: design.PARAMETER_TOLERANCE["rad" if n in robot.mechanism.angles else "length"]
+             for n in robot.mechanism.params}  # the default, spelt out
+    tolerances = (None, 0.0, 3.0, {"l21": 2.0}, spelt)
+    for margin, tolerance in itertools.product((DEFAULT_MARGIN, 0.2), tolerances):
         assert np.array_equal(design.candidates(robot, 3.0, margin, tolerance=tolerance).poses,
                               design._candidates(robot, 3.0, margin, robot.nominal,
                                                  tolerance).poses)

@@ -185,30 +185,37 @@ def candidates(robot: Robot, step: float | None = None, margin: float = DEFAULT_
     with the parameters at every corner of the box nominal ± ``tolerance``
     (default PARAMETER_TOLERANCE: 1 length unit, 0.02 rad; 0: no guard).
 
-    The last few answers are kept (CANDIDATES_KEPT), by everything they follow from
-    (_candidates_key); each call returns arrays of its own.
+    The last answers are kept (CANDIDATES_KEPT of them, CANDIDATES_BYTES at most), by
+    everything they follow from (_candidates_key); each call returns arrays of its own.
     """
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     try:
         key = _candidates_key(robot, step, margin, p, tolerance)
         kept = _CANDIDATES.pop(key, None)
-    except TypeError:  # an argument that cannot be a key: computed, not kept
+    except (TypeError, ValueError, InputError):  # no key (a bad argument): as it is
         return _candidates(robot, step, margin, p, tolerance)
     if kept is None:
         kept = _candidates(robot, step, margin, p, tolerance)
         for a in (kept.poses, kept.joints, kept.margin):
             a.setflags(write=False)  # only ever copied out
-        while len(_CANDIDATES) >= CANDIDATES_KEPT:
-            _CANDIDATES.pop(next(iter(_CANDIDATES)))
     _CANDIDATES[key] = kept  # the most recently used last
+    while len(_CANDIDATES) > CANDIDATES_KEPT or (
+            len(_CANDIDATES) > 1 and sum(map(_nbytes, _CANDIDATES.values())) > CANDIDATES_BYTES):
+        _CANDIDATES.pop(next(iter(_CANDIDATES)))
     return Candidates(kept.poses.copy(), kept.joints.copy(), kept.margin.copy(), kept.step)
 
 
-#: How many answers of candidates() are kept (each a few MB at most: the guard's forward
-#: kinematics at every corner of the tolerance box took ~0.9 s for the default robot's
-#: 38 126 candidates, asked for several times by one `pmcalib select` or test run).
-CANDIDATES_KEPT = 4
+#: How many answers of candidates() are kept, and how many bytes of arrays at most (the
+#: default robot's 38 126 candidates are 2 MB; the guard's forward kinematics at every
+#: corner of the tolerance box took ~0.9 s for them, asked for several times by one
+#: `pmcalib select` or test run).
+CANDIDATES_KEPT = 16
+CANDIDATES_BYTES = 64 * 2**20
 _CANDIDATES: dict[tuple, Candidates] = {}
+
+
+def _nbytes(c: Candidates) -> int:
+    return c.poses.nbytes + c.joints.nbytes + c.margin.nbytes
 
 
 def _array_key(a: npt.ArrayLike | None) -> tuple | None:
@@ -221,16 +228,16 @@ def _array_key(a: npt.ArrayLike | None) -> tuple | None:
 def _candidates_key(robot: Robot, step: float | None, margin: float, p: Array,
                     tolerance: float | dict[str, float] | None) -> tuple:
     """What candidates() follows from: the mechanism itself (the object: its functions),
-    each robot value the usable test, the grid and the guard read, the arguments and the
-    module settings; values, not identities, so that a robot changed in place or made
-    again keys as it now is."""
-    tol = tuple(sorted(tolerance.items())) if isinstance(tolerance, dict) else tolerance
+    each robot value the usable test, the grid and the guard read, the arguments (the
+    tolerance as the guard reads it: one per parameter) and the module settings; values,
+    not identities, so that a robot changed in place or made again keys as it now is."""
+    tol = _array_key(parameter_tolerance(robot, tolerance))  # what the guard uses
     return (robot.mechanism, _array_key(robot.nominal), _array_key(robot.joint_limits),
             tuple(robot.working), tuple(robot.assembly), _array_key(robot.workspace),
             _array_key(robot.reference_pose), _array_key(robot.reference_joints),
             robot.workspace_round, step, margin,
             _array_key(p), tol, CANDIDATE_STEP, MAX_CANDIDATES, SEQUENCE_CANDIDATES,
-            SEQUENCE_START, tuple(sorted(PARAMETER_TOLERANCE.items())))
+            SEQUENCE_START)
 
 
 def _candidates(robot: Robot, step: float | None, margin: float, p: Array,
