@@ -340,7 +340,7 @@ class Derivation:
         self._total: dict[str, dict] = {}
         self._partials: dict[tuple[str, str], Any] = {}
         self._sp = sp
-        sampler = Sampler(mech)
+        sampler = Sampler.of(mech)  # one per mechanism and process (it lambdifies)
         self._sampler = sampler
         rng = np.random.default_rng(20211209)
         self.configurations: list[tuple[str, dict, bool]] = []
