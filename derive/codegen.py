@@ -8,6 +8,7 @@ template imports exactly those.
 
 from __future__ import annotations
 
+from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -19,12 +20,36 @@ from .model import GenerationError, Step
 
 
 class Printer(NumPyPrinter):
-    """NumPy printer that names functions bare (``cos``) and records them."""
+    """NumPy printer that names functions bare (``cos``) and records them.
+
+    Each expression is printed once per process (_PRINTED): the modules print many
+    of them several times (``constraints`` is cut from ``linearize``, whose statements
+    ``linearize_sparse`` and ``linearize_full`` share, and the code without CSE repeats
+    the Jacobians), and ordering the terms of a sum is most of the printing.  What a
+    print adds to ``module_imports`` is kept with its text and added again."""
 
     def __init__(self) -> None:
         super().__init__(
             {"fully_qualified_modules": False, "allow_unknown_functions": False, "order": "old"}
         )
+
+    def doprint(self, expr, assign_to=None) -> str:
+        if type(self) is not Printer:  # a printer of other settings or state
+            return super().doprint(expr, assign_to)
+        key = (expr, assign_to)
+        hit = _PRINTED.get(key)
+        if hit is None:
+            kept, self.module_imports = self.module_imports, defaultdict(set)
+            try:
+                text = super().doprint(expr, assign_to)
+                hit = _PRINTED[key] = (text, {m: frozenset(v)
+                                              for m, v in self.module_imports.items()})
+            finally:
+                self.module_imports = kept
+        text, imports = hit
+        for module, members in imports.items():
+            self.module_imports[module] |= members
+        return text
 
     def used(self) -> list[str]:
         names: set[str] = set()
@@ -47,6 +72,10 @@ class Body:
     @property
     def names(self) -> set[str]:
         return {t for t, _ in self.intermediates}
+
+
+#: (expression, assign_to) -> (the code Printer prints for it, the imports it records).
+_PRINTED: dict[tuple, tuple[str, dict[str, frozenset[str]]]] = {}
 
 
 def needed_steps(exprs: Sequence[sp.Expr], steps: Sequence[Step]) -> list[Step]:

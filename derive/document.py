@@ -372,7 +372,7 @@ def correlations(mech: Mechanism, threshold: float = 0.5) -> tuple[dict, ...]:
     from .identifiability import POSES, SEED
     from .sampling import Sampler
 
-    sampler = Sampler(mech)
+    sampler = Sampler.of(mech)  # as identifiability and the figure take it
     rng = np.random.default_rng(SEED)
     p = np.array([q.reference for q in mech.params])
     q, x = sampler.poses(p, 4 * POSES, rng)
