@@ -224,6 +224,10 @@ def test_the_singularity_check_is_the_inverse_condition_number(k):
     j[9] = 0.0
     sign, singular = kinematics._health(j)
     e = kinematics._equilibrated(j)
+    with np.errstate(invalid="ignore", divide="ignore"):  # the same bits as with norm
+        rows = j / np.linalg.norm(j, axis=2, keepdims=True)
+        assert np.array_equal(e, rows / np.linalg.norm(rows, axis=1, keepdims=True),
+                              equal_nan=True)
     finite = np.isfinite(e).all(axis=(1, 2))
     sv = np.linalg.svd(np.where(finite[:, None, None], e, 1.0), compute_uv=False)
     expected = ~finite | (sv[:, -1] / sv[:, 0] <= kinematics.SINGULAR_TOLERANCE)

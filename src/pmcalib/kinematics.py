@@ -341,10 +341,12 @@ class _System:
 
 
 def _equilibrated(j: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Rows, then columns, scaled to unit length (NaN-safe)."""
+    """Rows, then columns, scaled to unit length (NaN-safe).  The lengths as
+    np.linalg.norm takes them of real arrays (the root of the summed squares, the same
+    bits), without its conjugated copy: this runs at every Newton iteration."""
     with np.errstate(invalid="ignore", divide="ignore"):
-        j = j / np.linalg.norm(j, axis=2, keepdims=True)
-        return j / np.linalg.norm(j, axis=1, keepdims=True)
+        j = j / np.sqrt(np.add.reduce(j * j, axis=2, keepdims=True))
+        return j / np.sqrt(np.add.reduce(j * j, axis=1, keepdims=True))
 
 
 def _health(j: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64],
