@@ -18,8 +18,45 @@ from sympy.printing.numpy import NumPyPrinter
 from .declarations import check_declared
 from .model import GenerationError, Step
 
+#: Each term's exponent p3 in its match against p1 * p2**p3 (None: no match), once per
+#: process: what SymPy's printers compare terms by to sort a sum in order="old".
+_POWERS: dict[sp.Expr, sp.Expr | None] = {}
 
-class Printer(NumPyPrinter):
+
+def _power(term: sp.Expr) -> sp.Expr | None:
+    if term not in _POWERS:
+        p1, p2, p3 = sp.Wild("p1"), sp.Wild("p2"), sp.Wild("p3")
+        found = term.match(p1 * p2**p3)
+        _POWERS[term] = found[p3] if found and p3 in found else None
+    return _POWERS[term]
+
+
+class OldOrder:
+    """order="old" as SymPy's printers sort the terms of a sum (Printer._compare_pretty,
+    the same comparisons) with each term matched against p1 * p2**p3 once, not at every
+    comparison: the matching was most of the time spent printing."""
+
+    def _compare_pretty(self, a, b) -> int:
+        from sympy.series.order import Order
+
+        if isinstance(a, Order) and not isinstance(b, Order):
+            return 1
+        if not isinstance(a, Order) and isinstance(b, Order):
+            return -1
+        if isinstance(a, sp.Rational) and isinstance(b, sp.Rational):
+            left, right = a.p * b.q, b.p * a.q
+            return (left > right) - (left < right)
+        a3 = _power(a)
+        if a3 is not None:
+            b3 = _power(b)
+            if b3 is not None:
+                c = sp.Basic.compare(a3, b3)
+                if c != 0:
+                    return c
+        return sp.Basic.compare(a, b)
+
+
+class Printer(OldOrder, NumPyPrinter):
     """NumPy printer that names functions bare (``cos``) and records them.
 
     Each expression is printed once per process (_PRINTED): the modules print many

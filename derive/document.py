@@ -29,12 +29,18 @@ import re
 from collections.abc import Sequence
 
 import sympy as sp
+from sympy.printing.latex import LatexPrinter
 
 from . import calculus
+from .codegen import OldOrder
 from .identifiability import PARAMETER_SETS, POSES, generic_ranks
 from .model import Mechanism
 from .readable import differences, readable
 from .specs import ClosedFormSection, DocumentSpec, Equation, Provenance
+
+
+class _LatexPrinter(OldOrder, LatexPrinter):
+    """sp.latex's printer, its sums sorted in order="old" as codegen.OldOrder sorts them."""
 
 
 class Latex:
@@ -44,7 +50,7 @@ class Latex:
         self.names: dict[sp.Symbol, str] = {}
 
     def __call__(self, expr: sp.Expr) -> str:
-        return sp.latex(expr, symbol_names=self.names, order="old")
+        return _LatexPrinter({"symbol_names": self.names, "order": "old"}).doprint(expr)
 
     def factor(self, expr: sp.Expr) -> str:
         """LaTeX of ``expr`` as a factor of a product, parenthesised where needed."""

@@ -53,7 +53,7 @@ def c_name(name: str) -> str:
     return name
 
 
-class CPrinter(C99CodePrinter):
+class CPrinter(codegen.OldOrder, C99CodePrinter):
     """C99 printer for the header: squares as products, π as a literal, and, where
     ``checked``, square roots and arc-cosines through helpers that flag a domain error
     (an unreachable pose) in the function's ``_bad``.  ``used`` records the helpers."""
