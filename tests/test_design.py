@@ -411,3 +411,30 @@ def test_candidates_kept_are_the_candidates_computed_and_every_call_owns_its_arr
         assert np.array_equal(design.candidates(robot, 3.0, margin, tolerance=tolerance).poses,
                               design._candidates(robot, 3.0, margin, robot.nominal,
                                                  tolerance).poses)
+
+
+def test_usable_grids_kept_are_the_grids_computed(robot):
+    """selection.usable_grid keeps its last answers by the robot's values, the step and
+    the margin (select_uniform's grid rule tries the same grids for every budget): a
+    second call gives what usable() of the grid gives, in arrays of its own; a robot
+    changed in place is computed afresh, and every budget selects as before."""
+    from pmcalib.selection import grid, usable, usable_grid
+
+    first = usable_grid(robot, 7.5, DEFAULT_MARGIN)
+    again = usable_grid(robot, 7.5, DEFAULT_MARGIN)
+    fresh = (*usable(robot, grid(robot, 7.5), DEFAULT_MARGIN), len(grid(robot, 7.5)))
+    for a, b, c in zip(first[:3], again[:3], fresh[:3], strict=True):
+        assert np.array_equal(a, c) and np.array_equal(b, c)
+        assert a.flags.writeable and not np.shares_memory(a, b)
+        a[...] = np.nan
+    assert first[3] == again[3] == fresh[3]
+    assert np.array_equal(usable_grid(robot, 7.5, DEFAULT_MARGIN)[0], fresh[0])
+    changed = pmcalib.load_robot("prrr")
+    changed.joint_limits[0, 1] -= 50.0
+    assert np.array_equal(usable_grid(changed, 7.5, DEFAULT_MARGIN)[0],
+                          usable(changed, grid(changed, 7.5), DEFAULT_MARGIN)[0])
+    assert len(usable_grid(changed, 7.5, DEFAULT_MARGIN)[0]) < len(fresh[0])
+    for budget in (250, 40, 250, 12):  # the same selection with and without kept grids
+        sel = select_uniform(robot, budget=budget)
+        assert np.array_equal(sel.poses, usable(robot, grid(robot, sel.step),
+                                                DEFAULT_MARGIN)[0])

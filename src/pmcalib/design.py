@@ -30,12 +30,14 @@ from pmcalib.selection import (
     SEQUENCE_START,
     STRATEGIES,
     Selection,
+    array_key,
     grid,
     gridded,
     lattice_rule,
     lattice_unit,
     quasi_random,
     reachable,
+    robot_key,
     select_uniform,
     singularity_margin,
     usable,
@@ -218,26 +220,14 @@ def _nbytes(c: Candidates) -> int:
     return c.poses.nbytes + c.joints.nbytes + c.margin.nbytes
 
 
-def _array_key(a: npt.ArrayLike | None) -> tuple | None:
-    if a is None:
-        return None
-    a = np.asarray(a)
-    return a.dtype.str, a.shape, a.tobytes()
-
-
 def _candidates_key(robot: Robot, step: float | None, margin: float, p: Array,
                     tolerance: float | dict[str, float] | None) -> tuple:
-    """What candidates() follows from: the mechanism itself (the object: its functions),
-    each robot value the usable test, the grid and the guard read, the arguments (the
-    tolerance as the guard reads it: one per parameter) and the module settings; values,
-    not identities, so that a robot changed in place or made again keys as it now is."""
-    tol = _array_key(parameter_tolerance(robot, tolerance))  # what the guard uses
-    return (robot.mechanism, _array_key(robot.nominal), _array_key(robot.joint_limits),
-            tuple(robot.working), tuple(robot.assembly), _array_key(robot.workspace),
-            _array_key(robot.reference_pose), _array_key(robot.reference_joints),
-            robot.workspace_round, step, margin,
-            _array_key(p), tol, CANDIDATE_STEP, MAX_CANDIDATES, SEQUENCE_CANDIDATES,
-            SEQUENCE_START)
+    """What candidates() follows from: the robot (selection.robot_key: the mechanism and
+    each value the usable test, the grid and the guard read), the arguments (the
+    tolerance as the guard reads it: one per parameter) and the module settings."""
+    tol = array_key(parameter_tolerance(robot, tolerance))  # what the guard uses
+    return (robot_key(robot), step, margin, array_key(p), tol, CANDIDATE_STEP,
+            MAX_CANDIDATES, SEQUENCE_CANDIDATES, SEQUENCE_START)
 
 
 def _candidates(robot: Robot, step: float | None, margin: float, p: Array,

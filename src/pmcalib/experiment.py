@@ -20,12 +20,12 @@ from pmcalib.selection import (
     DEFAULT_MARGIN,
     SEQUENCE_START,
     Selection,
-    grid,
     gridded,
     quasi_random,
     select_uniform,
     singularity_margin,
     usable,
+    usable_grid,
 )
 from pmcalib.simulation import Measurements, simulate
 from pmcalib.validation import Validation, noise_floor_text, validate_virtual, validation_poses
@@ -95,7 +95,7 @@ def usable_region(robot: Robot, step: float | None, margin: float):
     if not gridded(robot):
         return usable(robot, quasi_random(robot, SEQUENCE_START, REGION_POINTS), margin)[0]
     h = step / 3 if step else grid_step(robot, 0.01, 20_000)
-    return usable(robot, grid(robot, h), margin)[0]
+    return usable_grid(robot, h, margin)[0]
 
 
 def points_csv(robot: Robot, joints, poses, description: str,

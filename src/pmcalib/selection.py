@@ -235,6 +235,62 @@ def usable(robot: Robot, poses: npt.ArrayLike, min_margin: float = DEFAULT_MARGI
     return x[first], q[first], margin[first]
 
 
+def array_key(a: npt.ArrayLike | None) -> tuple | None:
+    """An array as a dictionary key: its dtype, shape and bytes (None as None)."""
+    if a is None:
+        return None
+    a = np.asarray(a)
+    return a.dtype.str, a.shape, a.tobytes()
+
+
+def robot_key(robot: Robot) -> tuple:
+    """What the usable test and the workspace grid read of a robot, as a dictionary key:
+    the mechanism itself (the object: its functions) and the robot's values as they are
+    now (a robot changed in place, or made again, keys as its values say)."""
+    return (robot.mechanism, array_key(robot.nominal), array_key(robot.joint_limits),
+            tuple(robot.working), tuple(robot.assembly), array_key(robot.workspace),
+            array_key(robot.reference_pose), array_key(robot.reference_joints),
+            robot.workspace_round)
+
+
+def usable_grid(robot: Robot, step: float, min_margin: float = DEFAULT_MARGIN,
+                points: npt.ArrayLike | None = None, joints: npt.ArrayLike | None = None):
+    """(poses, joints, margin, grid size): usable() of grid(robot, step) at the nominal
+    parameters (``points``, ``joints``: that grid and its IK, if the caller has them).
+
+    The last answers are kept (GRIDS_KEPT of them, GRIDS_BYTES at most), by the robot's
+    values (robot_key), the step and the margin: the grid rule of select_uniform tries
+    the same grids for every budget, and each costs the forward kinematics of its poses
+    (a continuation from the reference where the mechanism has no closed form: 0.6 s of
+    grids for the three-RPR robot's default selection).  Each call gets arrays of its own.
+    """
+    try:
+        key = (robot_key(robot), step, min_margin, MAX_GRID)
+        kept = _GRIDS.pop(key, None)
+    except TypeError:  # no key (an argument that is none): as it is
+        key = kept = None
+    if kept is None:
+        g = grid(robot, step) if points is None else np.asarray(points, dtype=np.float64)
+        x, q, m = usable(robot, g, min_margin, joints=joints)
+        kept = (x, q, m, len(g))
+        if key is None:
+            return kept
+        for a in (x, q, m):
+            a.setflags(write=False)  # only ever copied out
+    _GRIDS[key] = kept  # the most recently used last
+    while len(_GRIDS) > GRIDS_KEPT or (
+            len(_GRIDS) > 1 and sum(a.nbytes for v in _GRIDS.values() for a in v[:3])
+            > GRIDS_BYTES):
+        _GRIDS.pop(next(iter(_GRIDS)))
+    x, q, m, size = kept
+    return x.copy(), q.copy(), m.copy(), size
+
+
+GRIDS_KEPT = 64
+GRIDS_BYTES = 64 * 2**20
+_GRIDS: dict[tuple, tuple] = {}
+
+
 def lattice_unit(robot: Robot) -> float:
     """The grid rule's lattice of steps (mm): 0.01 mm per 200 mm of the largest
     workspace range (never finer than 0.01 mm)."""
@@ -297,9 +353,8 @@ def select_uniform(robot: Robot, *, budget: int | None = DEFAULT_BUDGET,
         raise InputError(f"singularity margin must be >= 0, got {min_margin}")
 
     def at(h: float, g=None, q=None) -> Selection:
-        g = grid(robot, h) if g is None else g
-        x, q, m = usable(robot, g, min_margin, joints=q)
-        return Selection(h, x, q, m, len(g), budget, min_margin)
+        x, q, m, size = usable_grid(robot, h, min_margin, g, q)
+        return Selection(h, x, q, m, size, budget, min_margin)
 
     if step is not None:
         return at(float(step))
