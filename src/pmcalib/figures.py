@@ -39,7 +39,10 @@ def pyplot():
     return plt
 
 
-#: The resolution of every figure pmcalib writes.
+#: The resolution of every figure pmcalib writes, and that each is made at: its layout
+#: (tight or constrained) is then worked out at the resolution written, with the text
+#: measured by the renderer that draws it (measuring the text again at another
+#: resolution, mathtext's tick labels most of all, took a sixth of a figure's time).
 DPI = 120
 
 
@@ -124,7 +127,7 @@ def points_figure(robot: Robot, joints: npt.NDArray[np.float64],
         return spatial_points_figure(robot, joints, poses, step, region)
     plt = pyplot()
     mech = robot.mechanism
-    fig, (aj, ac) = plt.subplots(1, 2, figsize=(11, 4.8))
+    fig, (aj, ac) = plt.subplots(1, 2, dpi=DPI, figsize=(11, 4.8))
     jn = mech.joints
     if len(jn) >= 2:
         aj.scatter(joints[:, 0], joints[:, 1], s=10, color="tab:red")
@@ -160,7 +163,7 @@ def points_figure(robot: Robot, joints: npt.NDArray[np.float64],
 def convergence_figure(residual_norms: list[float], step_norms: list[float]) -> bytes:
     """Figure 2: (a) ‖f‖ per iteration and (b) ‖Δd‖ per iteration, log scale."""
     plt = pyplot()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, (a, b) = plt.subplots(1, 2, dpi=DPI, figsize=(10, 3.8))
     a.semilogy(range(len(residual_norms)), residual_norms, "o-", color="tab:blue")
     a.set_xlabel("iteration k")
     a.set_ylabel("‖f(d_k)‖ (residual norm)")
@@ -191,7 +194,7 @@ def error_map_figure(robot: Robot, poses: npt.NDArray[np.float64],
     lo = max(min(before.min(), after.min()), 1e-4)
     hi = max(before.max(), after.max(), lo * 10)
     norm = LogNorm(vmin=lo, vmax=hi)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), sharex=True, sharey=True,
+    fig, axes = plt.subplots(1, 2, dpi=DPI, figsize=(11, 4.8), sharex=True, sharey=True,
                              layout="constrained")
     for ax, err, title in ((axes[0], before, "before (nominal parameters)"),
                            (axes[1], after, "after calibration")):
@@ -221,7 +224,7 @@ def position_map_figure(robot: Robot, covariance: npt.ArrayLike,
     x, sd = position_map(robot, covariance, step)
     xs, ys = np.unique(x[:, 0]), np.unique(x[:, 1])
     img = sd.reshape(len(xs), len(ys)).T
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, ax = plt.subplots(dpi=DPI, figsize=(6, 5))
     mesh = ax.pcolormesh(xs, ys, img, shading="nearest", cmap="viridis")
     fig.colorbar(mesh, ax=ax, label=f"position standard error ({mech.units[mech.pose[0]]})")
     if poses is not None:
@@ -244,7 +247,7 @@ def study_figure(results: Sequence[StudyResult]) -> bytes:
     names = results[0].robot.mechanism.params
     pos = np.arange(len(names))
     width = 0.8 / len(results)
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig, (ax1, ax2) = plt.subplots(2, 1, dpi=DPI, figsize=(8, 6), sharex=True)
     for i, res in enumerate(results):
         label = f"{res.formulation}" + (f", {res.loss}" if res.loss != "linear" else "")
         ax1.bar(pos + (i - (len(results) - 1) / 2) * width, res.ratio, width, label=label)
@@ -367,7 +370,7 @@ def spatial_points_figure(robot: Robot, joints: npt.NDArray[np.float64],
     mech = robot.mechanism
     i, j, k = spatial_axes(robot)
     centre = _centre_pose(poses)
-    fig = plt.figure(figsize=(15, 9.2))
+    fig = plt.figure(dpi=DPI, figsize=(15, 9.2))
     ax3 = fig.add_subplot(2, 3, 1, projection="3d")
     ax3.scatter(poses[:, i], poses[:, j], poses[:, k], s=6, color="tab:green",
                 depthshade=False, label="calibration points")
@@ -440,7 +443,7 @@ def spatial_error_figure(robot: Robot, poses: npt.NDArray[np.float64],
     lo = max(min(before.min(), after.min()), 1e-4)
     hi = max(before.max(), after.max(), lo * 10)
     norm = LogNorm(vmin=lo, vmax=hi)
-    fig, axes = plt.subplots(2, SECTIONS, figsize=(4.2 * SECTIONS + 1.5, 8.4), sharex=True,
+    fig, axes = plt.subplots(2, SECTIONS, dpi=DPI, figsize=(4.2 * SECTIONS + 1.5, 8.4), sharex=True,
                              sharey=True, layout="constrained", squeeze=False)
     z_lo, z_hi = robot.workspace[k]
     sc = None
@@ -502,7 +505,7 @@ def spatial_position_figure(robot: Robot, covariance: npt.ArrayLike,
         maps.append(sd.reshape(gx.shape))
     finite = np.concatenate([m[np.isfinite(m)] for m in maps])
     vmin, vmax = (finite.min(), finite.max()) if len(finite) else (0.0, 1.0)
-    fig, axes = plt.subplots(1, SECTIONS, figsize=(4.3 * SECTIONS + 1.5, 4.6),
+    fig, axes = plt.subplots(1, SECTIONS, dpi=DPI, figsize=(4.3 * SECTIONS + 1.5, 4.6),
                              layout="constrained", squeeze=False)
     band = (robot.workspace[k, 1] - robot.workspace[k, 0]) / (2 * (SECTIONS - 1) or 1)
     mesh = None

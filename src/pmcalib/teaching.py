@@ -113,7 +113,7 @@ def cost_grid(result: CalibrationResult, joints: Array, poses: Array, i: int, j:
 def cost_figure(robot: Robot, result: CalibrationResult, joints: Array, poses: Array,
                 size: int = 61) -> bytes | None:
     """The cost over the most correlated pair, with the iterates (None if there is none)."""
-    from pmcalib.figures import png_bytes, pyplot
+    from pmcalib.figures import DPI, png_bytes, pyplot
 
     pair = most_correlated(result)
     if pair is None or not result.history or not result.history[0].values:
@@ -134,7 +134,7 @@ def cost_figure(robot: Robot, result: CalibrationResult, joints: Array, poses: A
     with np.errstate(all="ignore"):
         s = cost_grid(result, joints, poses, i, j, a, b, noise)
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    fig, ax = plt.subplots(dpi=DPI, figsize=(6.4, 5.0))
     # the result's own cost is the floor; the levels above it spaced geometrically, so the
     # narrow valley of a strong correlation shows however finely the grid resolves it
     low = float(cost_grid(result, joints, poses, i, j, np.array([result.values[i]]),
