@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
+from sympy.series.order import Order
 
 from .declarations import check_declared
 from .model import GenerationError, Step
@@ -37,8 +38,6 @@ class OldOrder:
     comparison: the matching was most of the time spent printing."""
 
     def _compare_pretty(self, a, b) -> int:
-        from sympy.series.order import Order
-
         if isinstance(a, Order) and not isinstance(b, Order):
             return 1
         if not isinstance(a, Order) and isinstance(b, Order):

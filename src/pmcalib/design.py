@@ -212,7 +212,7 @@ def candidates(robot: Robot, step: float | None = None, margin: float = DEFAULT_
 #: corner of the tolerance box took ~0.9 s for them, asked for several times by one
 #: `pmcalib select` or test run).
 CANDIDATES_KEPT = 16
-CANDIDATES_BYTES = 64 * 2**20
+CANDIDATES_BYTES = 32 * 2**20
 _CANDIDATES: dict[tuple, Candidates] = {}
 
 

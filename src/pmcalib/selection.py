@@ -287,7 +287,7 @@ def usable_grid(robot: Robot, step: float, min_margin: float = DEFAULT_MARGIN,
 
 
 GRIDS_KEPT = 64
-GRIDS_BYTES = 64 * 2**20
+GRIDS_BYTES = 32 * 2**20
 _GRIDS: dict[tuple, tuple] = {}
 
 
