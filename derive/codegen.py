@@ -8,23 +8,84 @@ template imports exactly those.
 
 from __future__ import annotations
 
+from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
+from sympy.series.order import Order
 
 from .declarations import check_declared
 from .model import GenerationError, Step
 
+#: Each term's exponent p3 in its match against p1 * p2**p3 (None: no match), once per
+#: process: what SymPy's printers compare terms by to sort a sum in order="old".
+_POWERS: dict[sp.Expr, sp.Expr | None] = {}
 
-class Printer(NumPyPrinter):
-    """NumPy printer that names functions bare (``cos``) and records them."""
+
+def _power(term: sp.Expr) -> sp.Expr | None:
+    if term not in _POWERS:
+        p1, p2, p3 = sp.Wild("p1"), sp.Wild("p2"), sp.Wild("p3")
+        found = term.match(p1 * p2**p3)
+        _POWERS[term] = found[p3] if found and p3 in found else None
+    return _POWERS[term]
+
+
+class OldOrder:
+    """order="old" as SymPy's printers sort the terms of a sum (Printer._compare_pretty,
+    the same comparisons) with each term matched against p1 * p2**p3 once, not at every
+    comparison: the matching was most of the time spent printing."""
+
+    def _compare_pretty(self, a, b) -> int:
+        if isinstance(a, Order) and not isinstance(b, Order):
+            return 1
+        if not isinstance(a, Order) and isinstance(b, Order):
+            return -1
+        if isinstance(a, sp.Rational) and isinstance(b, sp.Rational):
+            left, right = a.p * b.q, b.p * a.q
+            return (left > right) - (left < right)
+        a3 = _power(a)
+        if a3 is not None:
+            b3 = _power(b)
+            if b3 is not None:
+                c = sp.Basic.compare(a3, b3)
+                if c != 0:
+                    return c
+        return sp.Basic.compare(a, b)
+
+
+class Printer(OldOrder, NumPyPrinter):
+    """NumPy printer that names functions bare (``cos``) and records them.
+
+    Each expression is printed once per process (_PRINTED): the modules print many
+    of them several times (``constraints`` is cut from ``linearize``, whose statements
+    ``linearize_sparse`` and ``linearize_full`` share, and the code without CSE repeats
+    the Jacobians), and ordering the terms of a sum is most of the printing.  What a
+    print adds to ``module_imports`` is kept with its text and added again."""
 
     def __init__(self) -> None:
         super().__init__(
             {"fully_qualified_modules": False, "allow_unknown_functions": False, "order": "old"}
         )
+
+    def doprint(self, expr, assign_to=None) -> str:
+        if type(self) is not Printer:  # a printer of other settings or state
+            return super().doprint(expr, assign_to)
+        key = (expr, assign_to)
+        hit = _PRINTED.get(key)
+        if hit is None:
+            kept, self.module_imports = self.module_imports, defaultdict(set)
+            try:
+                text = super().doprint(expr, assign_to)
+                hit = _PRINTED[key] = (text, {m: frozenset(v)
+                                              for m, v in self.module_imports.items()})
+            finally:
+                self.module_imports = kept
+        text, imports = hit
+        for module, members in imports.items():
+            self.module_imports[module] |= members
+        return text
 
     def used(self) -> list[str]:
         names: set[str] = set()
@@ -47,6 +108,10 @@ class Body:
     @property
     def names(self) -> set[str]:
         return {t for t, _ in self.intermediates}
+
+
+#: (expression, assign_to) -> (the code Printer prints for it, the imports it records).
+_PRINTED: dict[tuple, tuple[str, dict[str, frozenset[str]]]] = {}
 
 
 def needed_steps(exprs: Sequence[sp.Expr], steps: Sequence[Step]) -> list[Step]:

@@ -382,3 +382,59 @@ def test_three_fold_over_the_guarded_region(robot, fine, budget):
     seed = select_uniform(robot, budget=budget)
     s = design.predict(robot, seed.joints, seed.poses, cand, pose_std=sigma)
     assert s.worst_position_std < 3 * sigma * np.sqrt(p / budget)
+
+
+def test_candidates_kept_are_the_candidates_computed_and_every_call_owns_its_arrays(robot):
+    """candidates() keeps its last answers by everything they follow from: a second call
+    gives what computing again gives, in arrays of its own; a robot changed in place, or
+    another argument, is computed afresh."""
+    first = design.candidates(robot, step=3.0)
+    again = design.candidates(robot, step=3.0)
+    fresh = design._candidates(robot, 3.0, DEFAULT_MARGIN, robot.nominal, None)
+    for name in ("poses", "joints", "margin"):
+        a, b, c = (getattr(x, name) for x in (first, again, fresh))
+        assert np.array_equal(a, c) and np.array_equal(b, c)
+        assert a.flags.writeable and not np.shares_memory(a, b)
+        a[...] = np.nan  # a caller may change what it was given
+    assert again.step == fresh.step == 3.0
+    assert np.array_equal(design.candidates(robot, step=3.0).poses, fresh.poses)
+    changed = pmcalib.load_robot("prrr")
+    changed.nominal[0] += 5.0  # the same mechanism, another geometry
+    moved = design.candidates(changed, step=3.0)
+    assert np.array_equal(moved.poses, design._candidates(
+        changed, 3.0, DEFAULT_MARGIN, changed.nominal, None).poses)
+    assert not np.array_equal(moved.poses, fresh.poses)
+    spelt = {n: design.PARAMETER_TOLERANCE["rad" if n in robot.mechanism.angles else "length"]
+             for n in robot.mechanism.params}  # the default, spelt out
+    tolerances = (None, 0.0, 3.0, {"l21": 2.0}, spelt)
+    for margin, tolerance in itertools.product((DEFAULT_MARGIN, 0.2), tolerances):
+        assert np.array_equal(design.candidates(robot, 3.0, margin, tolerance=tolerance).poses,
+                              design._candidates(robot, 3.0, margin, robot.nominal,
+                                                 tolerance).poses)
+
+
+def test_usable_grids_kept_are_the_grids_computed(robot):
+    """selection.usable_grid keeps its last answers by the robot's values, the step and
+    the margin (select_uniform's grid rule tries the same grids for every budget): a
+    second call gives what usable() of the grid gives, in arrays of its own; a robot
+    changed in place is computed afresh, and every budget selects as before."""
+    from pmcalib.selection import grid, usable, usable_grid
+
+    first = usable_grid(robot, 7.5, DEFAULT_MARGIN)
+    again = usable_grid(robot, 7.5, DEFAULT_MARGIN)
+    fresh = (*usable(robot, grid(robot, 7.5), DEFAULT_MARGIN), len(grid(robot, 7.5)))
+    for a, b, c in zip(first[:3], again[:3], fresh[:3], strict=True):
+        assert np.array_equal(a, c) and np.array_equal(b, c)
+        assert a.flags.writeable and not np.shares_memory(a, b)
+        a[...] = np.nan
+    assert first[3] == again[3] == fresh[3]
+    assert np.array_equal(usable_grid(robot, 7.5, DEFAULT_MARGIN)[0], fresh[0])
+    changed = pmcalib.load_robot("prrr")
+    changed.joint_limits[0, 1] -= 50.0
+    assert np.array_equal(usable_grid(changed, 7.5, DEFAULT_MARGIN)[0],
+                          usable(changed, grid(changed, 7.5), DEFAULT_MARGIN)[0])
+    assert len(usable_grid(changed, 7.5, DEFAULT_MARGIN)[0]) < len(fresh[0])
+    for budget in (250, 40, 250, 12):  # the same selection with and without kept grids
+        sel = select_uniform(robot, budget=budget)
+        assert np.array_equal(sel.poses, usable(robot, grid(robot, sel.step),
+                                                DEFAULT_MARGIN)[0])

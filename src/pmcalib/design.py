@@ -30,12 +30,14 @@ from pmcalib.selection import (
     SEQUENCE_START,
     STRATEGIES,
     Selection,
+    array_key,
     grid,
     gridded,
     lattice_rule,
     lattice_unit,
     quasi_random,
     reachable,
+    robot_key,
     select_uniform,
     singularity_margin,
     usable,
@@ -184,8 +186,53 @@ def candidates(robot: Robot, step: float | None = None, margin: float = DEFAULT_
     if it passes the Guard: the forward kinematics at its joints still exists
     with the parameters at every corner of the box nominal ± ``tolerance``
     (default PARAMETER_TOLERANCE: 1 length unit, 0.02 rad; 0: no guard).
+
+    The last answers are kept (CANDIDATES_KEPT of them, CANDIDATES_BYTES at most), by
+    everything they follow from (_candidates_key); each call returns arrays of its own.
     """
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
+    try:
+        key = _candidates_key(robot, step, margin, p, tolerance)
+        kept = _CANDIDATES.pop(key, None)
+    except (TypeError, ValueError, InputError):  # no key (a bad argument): as it is
+        return _candidates(robot, step, margin, p, tolerance)
+    if kept is None:
+        kept = _candidates(robot, step, margin, p, tolerance)
+        for a in (kept.poses, kept.joints, kept.margin):
+            a.setflags(write=False)  # only ever copied out
+    _CANDIDATES[key] = kept  # the most recently used last
+    while len(_CANDIDATES) > CANDIDATES_KEPT or (
+            len(_CANDIDATES) > 1 and sum(map(_nbytes, _CANDIDATES.values())) > CANDIDATES_BYTES):
+        _CANDIDATES.pop(next(iter(_CANDIDATES)))
+    return Candidates(kept.poses.copy(), kept.joints.copy(), kept.margin.copy(), kept.step)
+
+
+#: How many answers of candidates() are kept, and how many bytes of arrays at most (the
+#: default robot's 38 126 candidates are 2 MB; the guard's forward kinematics at every
+#: corner of the tolerance box took ~0.9 s for them, asked for several times by one
+#: `pmcalib select` or test run).
+CANDIDATES_KEPT = 16
+CANDIDATES_BYTES = 32 * 2**20
+_CANDIDATES: dict[tuple, Candidates] = {}
+
+
+def _nbytes(c: Candidates) -> int:
+    return c.poses.nbytes + c.joints.nbytes + c.margin.nbytes
+
+
+def _candidates_key(robot: Robot, step: float | None, margin: float, p: Array,
+                    tolerance: float | dict[str, float] | None) -> tuple:
+    """What candidates() follows from: the robot (selection.robot_key: the mechanism and
+    each value the usable test, the grid and the guard read), the arguments (the
+    tolerance as the guard reads it: one per parameter) and the module settings."""
+    tol = array_key(parameter_tolerance(robot, tolerance))  # what the guard uses
+    return (robot_key(robot), step, margin, array_key(p), tol, CANDIDATE_STEP,
+            MAX_CANDIDATES, SEQUENCE_CANDIDATES, SEQUENCE_START)
+
+
+def _candidates(robot: Robot, step: float | None, margin: float, p: Array,
+                tolerance: float | dict[str, float] | None) -> Candidates:
+    """candidates(), computed."""
     if not gridded(robot):  # quasi-random points, as many as the grid would have (capped)
         count = SEQUENCE_CANDIDATES if step is None else min(
             SEQUENCE_CANDIDATES, _grid_points(robot, step))
