@@ -201,6 +201,18 @@ def test_calibrate_a_hexapod_measurement_file(tmp_path, capsys):
     assert "roll" in capsys.readouterr().err
 
 
+def test_an_optimal_selection_on_a_hexapod_compares_with_its_quasi_random_poses(tmp_path,
+                                                                                capsys):
+    """select --strategy d-optimal on a spatial robot, whose uniform poses come from the
+    quasi-random sequence (no grid step): the comparison says so (it crashed on the step)."""
+    points = tmp_path / "p.csv"
+    assert main(["select", "--robot", "hexapod", "--strategy", "d-optimal", "--budget", "50",
+                 "--out", str(points)]) == 0
+    out = capsys.readouterr().out
+    assert "uniform: 50 poses from the first usable points of a quasi-random sequence" in out
+    assert "d-optimal" in points.read_text()
+
+
 def test_a_small_study_sits_near_the_cramer_rao_bound():
     """20 trials (the 300-trial figures: docs/spatial.md, `pmcalib study --robot hexapod`)."""
     from pmcalib.study import run_study

@@ -131,9 +131,8 @@ def _check_budget(strategy: str, budget: int, step: float | None) -> None:
 
 
 def _no_poses(robot: Robot, sel, how: str) -> InputError:
-    return InputError(f"{robot.source}: no usable pose on the workspace grid at step "
-                      f"{sel.step:g} mm ({sel.grid_size} grid poses, {how}): choose a smaller "
-                      "--step or check the workspace, joint limits and modes")
+    return InputError(f"{robot.source}: no usable pose from {sel.source} ({how}): choose a "
+                      "smaller --step or check the workspace, joint limits and modes")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -294,8 +293,8 @@ def _select_optimal(robot: Robot, args: argparse.Namespace, outputs: Outputs, ta
     outputs.commit()
     print(f"{budget} {strategy} calibration poses ({chosen.distinct} distinct) from "
           f"{len(cand)} candidates -> {args.out}")
-    print(f"\npredicted standard errors at σ = {sigma:g} (uniform grid: {len(uni)} poses, "
-          f"step {uni.step:g}; the same rule on the guarded region: {len(ug)} poses; "
+    print(f"\npredicted standard errors at σ = {sigma:g} (uniform: {len(uni)} poses from "
+          f"{uni.source}; the same rule on the guarded region: {len(ug)} poses; "
           f"position over the {len(cand)} guarded candidate poses and over the "
           f"{len(usable)} usable workspace poses)")
     print(report.text_table(*report.comparison_table(robot, reports)))

@@ -276,9 +276,8 @@ def _run(robot, budget, step, margin, seed, noise_std, estimator, stopping, stra
         fix = ("choose a smaller --step" if sel.budget is None else
                "the grid rule found no finer grid within the budget: check the [workspace] "
                "against where the robot reaches")
-        raise InputError(f"{robot.source}: {len(sel)} usable pose(s) on the workspace grid at "
-                         f"step {sel.step:g} mm ({sel.grid_size} grid poses), too few to "
-                         f"calibrate (at least {robot.mechanism.min_poses}); {fix}")
+        raise InputError(f"{robot.source}: {len(sel)} usable pose(s) from {sel.source}, too "
+                         f"few to calibrate (at least {robot.mechanism.min_poses}); {fix}")
     if strategy != "uniform":
         sel, chosen = _optimal_selection(robot, sel, strategy, budget, margin, tolerance,
                                          formulation)

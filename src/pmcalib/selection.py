@@ -219,6 +219,13 @@ class Selection:
     def __len__(self) -> int:
         return len(self.poses)
 
+    @property
+    def source(self) -> str:
+        """Where the poses come from, in a few words (for messages)."""
+        if self.step is None:
+            return f"the first usable points of a quasi-random sequence ({self.grid_size} points)"
+        return f"workspace grid step {self.step:g} mm ({self.grid_size} grid poses)"
+
 
 def usable(robot: Robot, poses: npt.ArrayLike, min_margin: float = DEFAULT_MARGIN,
            params: npt.ArrayLike | None = None, joints: npt.ArrayLike | None = None):
