@@ -29,6 +29,7 @@ from pmcalib.selection import (
     DEFAULT_MARGIN,
     SEQUENCE_START,
     STRATEGIES,
+    Kept,
     Selection,
     array_key,
     grid,
@@ -187,37 +188,24 @@ def candidates(robot: Robot, step: float | None = None, margin: float = DEFAULT_
     with the parameters at every corner of the box nominal ± ``tolerance``
     (default PARAMETER_TOLERANCE: 1 length unit, 0.02 rad; 0: no guard).
 
-    The last answers are kept (CANDIDATES_KEPT of them, CANDIDATES_BYTES at most), by
+    The last answers are kept (_CANDIDATES: 16 of them, 32 MB at most), by
     everything they follow from (_candidates_key); each call returns arrays of its own.
     """
     p = robot.nominal if params is None else np.asarray(params, dtype=np.float64)
     try:
         key = _candidates_key(robot, step, margin, p, tolerance)
-        kept = _CANDIDATES.pop(key, None)
+        hash(key)
     except (TypeError, ValueError, InputError):  # no key (a bad argument): as it is
         return _candidates(robot, step, margin, p, tolerance)
-    if kept is None:
-        kept = _candidates(robot, step, margin, p, tolerance)
-        for a in (kept.poses, kept.joints, kept.margin):
-            a.setflags(write=False)  # only ever copied out
-    _CANDIDATES[key] = kept  # the most recently used last
-    while len(_CANDIDATES) > CANDIDATES_KEPT or (
-            len(_CANDIDATES) > 1 and sum(map(_nbytes, _CANDIDATES.values())) > CANDIDATES_BYTES):
-        _CANDIDATES.pop(next(iter(_CANDIDATES)))
+    kept = _CANDIDATES(key, lambda: _candidates(robot, step, margin, p, tolerance))
     return Candidates(kept.poses.copy(), kept.joints.copy(), kept.margin.copy(), kept.step)
 
 
-#: How many answers of candidates() are kept, and how many bytes of arrays at most (the
-#: default robot's 38 126 candidates are 2 MB; the guard's forward kinematics at every
-#: corner of the tolerance box took ~0.9 s for them, asked for several times by one
-#: `pmcalib select` or test run).
-CANDIDATES_KEPT = 16
-CANDIDATES_BYTES = 32 * 2**20
-_CANDIDATES: dict[tuple, Candidates] = {}
-
-
-def _nbytes(c: Candidates) -> int:
-    return c.poses.nbytes + c.joints.nbytes + c.margin.nbytes
+#: The last 16 answers of candidates() kept, 32 MB of arrays at most (the default robot's
+#: 38 126 candidates are 2 MB; the guard's forward kinematics at every corner of the
+#: tolerance box took ~0.9 s for them, asked for several times by one `pmcalib select` or
+#: test run).
+_CANDIDATES = Kept(16, 32 * 2**20, lambda c: (c.poses, c.joints, c.margin))
 
 
 def _candidates_key(robot: Robot, step: float | None, margin: float, p: Array,

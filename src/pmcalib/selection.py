@@ -260,42 +260,54 @@ def robot_key(robot: Robot) -> tuple:
             robot.workspace_round)
 
 
+class Kept:
+    """The last answers of a costly function, by key: at most ``count`` of them and
+    ``nbytes`` of their arrays (``arrays(answer)``), the most recently used kept longest.
+    The arrays are made read-only: callers copy them out."""
+
+    def __init__(self, count: int, nbytes: int, arrays) -> None:
+        self.count, self.nbytes, self.arrays = count, nbytes, arrays
+        self.answers: dict = {}
+
+    def __call__(self, key, compute):
+        """The answer kept under ``key``, else ``compute()`` (then kept)."""
+        kept = self.answers.pop(key, None)
+        if kept is None:
+            kept = compute()
+            for a in self.arrays(kept):
+                a.setflags(write=False)
+        self.answers[key] = kept
+        while len(self.answers) > self.count or (len(self.answers) > 1 and sum(
+                a.nbytes for v in self.answers.values() for a in self.arrays(v)) > self.nbytes):
+            self.answers.pop(next(iter(self.answers)))
+        return kept
+
+
 def usable_grid(robot: Robot, step: float, min_margin: float = DEFAULT_MARGIN,
                 points: npt.ArrayLike | None = None, joints: npt.ArrayLike | None = None):
     """(poses, joints, margin, grid size): usable() of grid(robot, step) at the nominal
     parameters (``points``, ``joints``: that grid and its IK, if the caller has them).
 
-    The last answers are kept (GRIDS_KEPT of them, GRIDS_BYTES at most), by the robot's
+    The last answers are kept (_GRIDS: 64 of them, 32 MB at most), by the robot's
     values (robot_key), the step and the margin: the grid rule of select_uniform tries
     the same grids for every budget, and each costs the forward kinematics of its poses
     (a continuation from the reference where the mechanism has no closed form: 0.6 s of
     grids for the three-RPR robot's default selection).  Each call gets arrays of its own.
     """
+    def compute():
+        g = grid(robot, step) if points is None else np.asarray(points, dtype=np.float64)
+        return (*usable(robot, g, min_margin, joints=joints), len(g))
+
     try:
         key = (robot_key(robot), step, min_margin, MAX_GRID)
-        kept = _GRIDS.pop(key, None)
+        hash(key)
     except TypeError:  # no key (an argument that is none): as it is
-        key = kept = None
-    if kept is None:
-        g = grid(robot, step) if points is None else np.asarray(points, dtype=np.float64)
-        x, q, m = usable(robot, g, min_margin, joints=joints)
-        kept = (x, q, m, len(g))
-        if key is None:
-            return kept
-        for a in (x, q, m):
-            a.setflags(write=False)  # only ever copied out
-    _GRIDS[key] = kept  # the most recently used last
-    while len(_GRIDS) > GRIDS_KEPT or (
-            len(_GRIDS) > 1 and sum(a.nbytes for v in _GRIDS.values() for a in v[:3])
-            > GRIDS_BYTES):
-        _GRIDS.pop(next(iter(_GRIDS)))
-    x, q, m, size = kept
+        return compute()
+    x, q, m, size = _GRIDS(key, compute)
     return x.copy(), q.copy(), m.copy(), size
 
 
-GRIDS_KEPT = 64
-GRIDS_BYTES = 32 * 2**20
-_GRIDS: dict[tuple, tuple] = {}
+_GRIDS = Kept(64, 32 * 2**20, lambda answer: answer[:3])
 
 
 def lattice_unit(robot: Robot) -> float:
